@@ -1,0 +1,143 @@
+"""dualmpc: dual model predictive control and the separation principle.
+
+A reference implementation of "The Separation Principle and the Dual--Certainty
+Equivalence Gap in Model Predictive Control" (Baltussen et al.): Bayesian linear
+regression over ``theta = vec([A B])``, certainty-equivalent, information-weighted dual
+and oracle MPC solved as batched box QPs, and the separation and validation metrics.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .belief import (
+    Belief,
+    blr_update,
+    information_gain,
+    information_gain_approx,
+    mahalanobis2,
+    mat,
+    regressor,
+    vec,
+)
+from .boxqp import (
+    PATH_ACTIVE_SET,
+    PATH_ENUMERATION,
+    PATH_FALLBACK,
+    STATUS_FAILED,
+    STATUS_GLOBAL,
+    STATUS_OPTIMAL,
+    BoxQPSolution,
+    kkt_residual,
+    solve_box_qp,
+)
+from .condense import CondensedQP, condense, mpc_cost, prediction_matrices, predict_states
+from .exceptions import (
+    ConfigError,
+    DualMPCError,
+    InvalidTypeError,
+    NonConvexError,
+    NonFiniteError,
+    NotPositiveDefiniteError,
+    NotSymmetricError,
+    OutOfRangeError,
+    ProblemTooLargeError,
+    ShapeError,
+    UncertifiedSolutionError,
+    UnknownKeywordError,
+)
+from .information import info_weight, max_alpha_hessian, max_alpha_stage, stage_matrix
+from .metrics import (
+    covariance_sensitivity,
+    cumulative_cost,
+    model_error,
+    oracle_mismatch,
+    separation_gap,
+    stage_cost,
+    trace_cov,
+)
+from .policies import (
+    CEPolicy,
+    DualPolicy,
+    FunctionPolicy,
+    MPCCost,
+    OraclePolicy,
+    Policy,
+    PolicyResult,
+    as_policy,
+    make_policy,
+)
+from .systems import LinearSystem, double_integrator
+
+try:
+    __version__ = version("dualmpc")
+except PackageNotFoundError:  # pragma: no cover - running from a source tree
+    __version__ = "0.0.0+unknown"
+
+__all__ = [
+    "__version__",
+    # systems
+    "LinearSystem",
+    "double_integrator",
+    # belief
+    "Belief",
+    "blr_update",
+    "information_gain",
+    "information_gain_approx",
+    "mahalanobis2",
+    "mat",
+    "vec",
+    "regressor",
+    # information
+    "info_weight",
+    "stage_matrix",
+    "max_alpha_stage",
+    "max_alpha_hessian",
+    # condensing
+    "CondensedQP",
+    "condense",
+    "prediction_matrices",
+    "predict_states",
+    "mpc_cost",
+    # box QP
+    "BoxQPSolution",
+    "solve_box_qp",
+    "kkt_residual",
+    "STATUS_OPTIMAL",
+    "STATUS_GLOBAL",
+    "STATUS_FAILED",
+    "PATH_ACTIVE_SET",
+    "PATH_FALLBACK",
+    "PATH_ENUMERATION",
+    # policies
+    "MPCCost",
+    "Policy",
+    "PolicyResult",
+    "CEPolicy",
+    "DualPolicy",
+    "OraclePolicy",
+    "FunctionPolicy",
+    "as_policy",
+    "make_policy",
+    # metrics
+    "separation_gap",
+    "covariance_sensitivity",
+    "model_error",
+    "oracle_mismatch",
+    "stage_cost",
+    "cumulative_cost",
+    "trace_cov",
+    # exceptions
+    "DualMPCError",
+    "ShapeError",
+    "NonFiniteError",
+    "NotSymmetricError",
+    "NotPositiveDefiniteError",
+    "OutOfRangeError",
+    "InvalidTypeError",
+    "UnknownKeywordError",
+    "ConfigError",
+    "NonConvexError",
+    "ProblemTooLargeError",
+    "UncertifiedSolutionError",
+]

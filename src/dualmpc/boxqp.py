@@ -1,0 +1,488 @@
+"""Batched box-constrained QP solver with certificates.
+
+Solves, for a batch of problems at once,
+
+    minimise 1/2 u' H u + f' u   subject to   lb <= u <= ub.
+
+Two paths, chosen per problem from the smallest eigenvalue of ``H``:
+
+* **convex** (``lambda_min(H) > pd_tol * max(1, |lambda|_max)``): a primal-dual active-set
+  (semismooth Newton) iteration, vectorised over the batch, warm-startable from an
+  active set; problems that do not settle within ``max_iter`` iterations go to a
+  primal active-set method with Bland's rule (finite for strictly convex QPs), and,
+  if that does not certify either and the problem is small, to face enumeration.
+* **non-convex** (everything else): the exact global minimiser over the box by
+  enumerating the ``3^k`` faces of the box (each variable at its lower bound, its upper
+  bound, or free). On a face whose free block ``H_FF`` is positive definite the face's
+  stationary point is a candidate; faces with an indefinite or singular ``H_FF`` attain
+  their minimum on their boundary, i.e. on a smaller face, so the candidates contain the
+  global minimiser. Limited to ``k <= max_enum_size`` variables (default 12, i.e.
+  531,441 faces per problem); larger problems raise :class:`ProblemTooLargeError`.
+
+Every returned solution carries its KKT residual (relative, see :func:`kkt_residual`);
+a solution whose residual exceeds ``tol`` is never returned silently: by default the
+solver raises :class:`UncertifiedSolutionError`.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _validate as v
+from .exceptions import (
+    NonConvexError,
+    OutOfRangeError,
+    ProblemTooLargeError,
+    ShapeError,
+    UncertifiedSolutionError,
+)
+
+__all__ = [
+    "BoxQPSolution",
+    "solve_box_qp",
+    "kkt_residual",
+    "STATUS_OPTIMAL",
+    "STATUS_GLOBAL",
+    "STATUS_FAILED",
+    "PATH_ACTIVE_SET",
+    "PATH_FALLBACK",
+    "PATH_ENUMERATION",
+    "PATH_NAMES",
+    "STATUS_NAMES",
+]
+
+F64 = NDArray[np.float64]
+
+STATUS_OPTIMAL = 0
+"""Convex problem, KKT conditions certified to ``tol``: the unique global minimiser."""
+STATUS_GLOBAL = 1
+"""Non-convex (or forced) problem solved by face enumeration: a global minimiser, KKT certified."""
+STATUS_FAILED = -1
+"""No certified solution (only returned with ``on_failure="flag"``)."""
+STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_FAILED: "failed"}
+
+PATH_ACTIVE_SET = 0
+"""Convex path: batched primal-dual active-set iteration."""
+PATH_FALLBACK = 1
+"""Convex path: primal active-set method with Bland's rule (problems the first path left unsettled)."""
+PATH_ENUMERATION = 2
+"""Exact face enumeration (non-convex problems, or ``method="enumerate"``)."""
+PATH_NAMES = {PATH_ACTIVE_SET: "active_set", PATH_FALLBACK: "fallback", PATH_ENUMERATION: "enumeration"}
+
+MAX_ENUM_SIZE_LIMIT = 16
+
+
+@dataclass(frozen=True, eq=False)
+class BoxQPSolution:
+    """Solutions of a batch of box QPs and their diagnostics.
+
+    Attributes
+    ----------
+    u : ndarray, shape (..., k)
+        Minimisers.
+    objective : ndarray, shape (...)
+        ``1/2 u' H u + f' u`` at ``u``.
+    status : ndarray of int, shape (...)
+        :data:`STATUS_OPTIMAL`, :data:`STATUS_GLOBAL` or :data:`STATUS_FAILED`.
+    path : ndarray of int, shape (...)
+        Which path produced ``u`` (:data:`PATH_NAMES`).
+    kkt : ndarray, shape (...)
+        Relative KKT residual, see :func:`kkt_residual`.
+    lambda_min : ndarray, shape (...)
+        Smallest eigenvalue of ``H``.
+    iterations : ndarray of int, shape (...)
+        Active-set iterations (0 for enumeration).
+    active : ndarray of int8, shape (..., k)
+        -1 at the lower bound, +1 at the upper bound, 0 free; a warm start for the next solve.
+    """
+
+    u: F64
+    objective: F64
+    status: NDArray[np.int8]
+    path: NDArray[np.int8]
+    kkt: F64
+    lambda_min: F64
+    iterations: NDArray[np.int32]
+    active: NDArray[np.int8]
+
+    @property
+    def certified(self) -> bool:
+        """True when every problem of the batch has a certified solution."""
+        return bool(np.all(self.status != STATUS_FAILED))
+
+    @property
+    def convex(self) -> NDArray[np.bool_]:
+        """Per problem: whether ``H`` was positive definite (the convex path)."""
+        return self.path != PATH_ENUMERATION
+
+
+def kkt_residual(H: F64, f: F64, lb: F64, ub: F64, u: F64) -> F64:
+    """Relative KKT residual of ``u`` for the box QP, shape (...).
+
+    With ``g = H u + f`` the residual is the largest of: the bound violation
+    ``max(lb - u, u - ub, 0)``; ``|g_i|`` for ``lb_i < u_i < ub_i``; ``max(-g_i, 0)`` at a
+    lower bound; ``max(g_i, 0)`` at an upper bound; divided by
+    ``1 + max|f| + max|H u|``. (Variables with ``lb_i = ub_i`` contribute only bound violation.)
+    For a convex problem a residual of 0 certifies the global minimiser; for a non-convex
+    one it certifies a KKT point.
+    """
+    Hu = np.einsum("...ij,...j->...i", H, u)
+    g = Hu + f
+    at_lb = u <= lb
+    at_ub = u >= ub
+    r = np.where(at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0), np.where(at_ub, np.maximum(g, 0.0), np.abs(g))))
+    viol = np.maximum(np.maximum(lb - u, u - ub), 0.0)
+    res = np.max(np.maximum(r, viol), axis=-1, initial=0.0)
+    scale = 1.0 + np.max(np.abs(f), axis=-1, initial=0.0) + np.max(np.abs(Hu), axis=-1, initial=0.0)
+    return res / scale
+
+
+def _objective(H: F64, f: F64, u: F64) -> F64:
+    return 0.5 * np.einsum("...i,...ij,...j->...", u, H, u) + np.einsum("...i,...i->...", f, u)
+
+
+def _solve_face(H: F64, f: F64, lb: F64, ub: F64, state: NDArray[np.int8]) -> F64:
+    """Minimise over the face given by ``state`` (free variables solved, the rest at their bound)."""
+    free = state == 0
+    vfix = np.where(state < 0, lb, np.where(state > 0, ub, 0.0))
+    k = H.shape[-1]
+    eye = np.eye(k, dtype=bool)
+    both = free[..., :, None] & free[..., None, :]
+    M = np.where(both, H, np.where(eye & ~free[..., :, None], 1.0, 0.0))
+    rhs = np.where(free, -f - np.einsum("...ij,...j->...i", H, vfix), vfix)
+    u = np.linalg.solve(M, rhs[..., None])[..., 0]
+    # one step of iterative refinement
+    r = rhs - np.einsum("...ij,...j->...i", M, u)
+    u = u + np.linalg.solve(M, r[..., None])[..., 0]
+    return np.where(free, u, vfix)
+
+
+def _classify(H: F64, f: F64, lb: F64, ub: F64, u: F64) -> NDArray[np.int8]:
+    """The semismooth-Newton active-set guess from ``u``: ``w = u - g / diag(H)``."""
+    g = np.einsum("...ij,...j->...i", H, u) + f
+    w = u - g / np.diagonal(H, axis1=-2, axis2=-1)
+    return np.where(w < lb, -1, np.where(w > ub, 1, 0)).astype(np.int8)
+
+
+def _pdas(
+    H: F64, f: F64, lb: F64, ub: F64, state0: NDArray[np.int8], max_iter: int
+) -> tuple[F64, NDArray[np.int8], NDArray[np.int32], NDArray[np.bool_]]:
+    """Batched primal-dual active-set iteration (Hintermueller, Ito and Kunisch's semismooth Newton).
+
+    Returns ``u, state, iterations, converged`` (flat batch).
+    """
+    nb, k = f.shape
+    state = state0.copy()
+    u = np.zeros((nb, k))
+    iters = np.zeros(nb, dtype=np.int32)
+    conv = np.zeros(nb, dtype=bool)
+    todo = np.arange(nb)
+    for _ in range(max_iter):
+        if todo.size == 0:
+            break
+        us = _solve_face(H[todo], f[todo], lb[todo], ub[todo], state[todo])
+        new = _classify(H[todo], f[todo], lb[todo], ub[todo], us)
+        u[todo] = us
+        iters[todo] += 1
+        same = np.all(new == state[todo], axis=-1)
+        conv[todo[same]] = True
+        state[todo] = new
+        todo = todo[~same]
+    return u, state, iters, conv
+
+
+def _active_set_single(H: F64, f: F64, lb: F64, ub: F64, u0: F64, max_iter: int) -> tuple[F64, int]:
+    """Primal (feasible) active-set method for one strictly convex box QP, Bland's rule on release."""
+    k = f.shape[0]
+    u = np.clip(u0, lb, ub)
+    state = np.where(u <= lb, -1, np.where(u >= ub, 1, 0)).astype(np.int8)
+    it = 0
+    for it in range(1, max_iter + 1):
+        target = _solve_face(H, f, lb, ub, state)
+        p = target - u
+        free = state == 0
+        if np.max(np.abs(p), initial=0.0) <= 1e-15 * (1.0 + np.max(np.abs(u), initial=0.0)):
+            g = H @ u + f
+            mult = np.where(state < 0, g, np.where(state > 0, -g, 0.0))
+            neg = np.flatnonzero((mult < 0.0) & (lb < ub))
+            if neg.size == 0:
+                return u, it
+            state[neg[0]] = 0  # Bland: release the lowest index with a wrong-signed multiplier
+            continue
+        steps = np.full(k, np.inf)
+        dn = free & (p < 0)
+        up = free & (p > 0)
+        steps[dn] = (lb[dn] - u[dn]) / p[dn]
+        steps[up] = (ub[up] - u[up]) / p[up]
+        j = int(np.argmin(steps))
+        alpha = min(1.0, float(steps[j]))
+        u = u + alpha * p
+        if alpha < 1.0:
+            if p[j] < 0:
+                u[j] = lb[j]
+                state[j] = -1
+            else:
+                u[j] = ub[j]
+                state[j] = 1
+        else:
+            u = target
+    return u, it
+
+
+_FACE_CACHE: dict[int, list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]]] = {}
+
+
+def _face_groups(k: int) -> list[tuple[NDArray[np.intp], NDArray[np.intp], NDArray[np.float64]]]:
+    """For every free set F: (free indices, fixed indices, all 0/1 bound choices of the fixed ones)."""
+    if k not in _FACE_CACHE:
+        groups = []
+        for mask in itertools.product((False, True), repeat=k):
+            free = np.flatnonzero(mask)
+            fixed = np.flatnonzero(~np.array(mask, dtype=bool))
+            choices = list(itertools.product((0.0, 1.0), repeat=fixed.size))
+            combos = np.array(choices, dtype=float).reshape(len(choices), fixed.size)
+            groups.append((free, fixed, combos))
+        _FACE_CACHE[k] = groups
+    return _FACE_CACHE[k]
+
+
+def _enumerate(H: F64, f: F64, lb: F64, ub: F64, pd_tol: float, feas_tol: float) -> F64:
+    """Exact global minimiser over the box by enumerating its faces (flat batch)."""
+    nb, k = f.shape
+    best_u = np.empty((nb, k))
+    best_J = np.full(nb, np.inf)
+    width = ub - lb
+    hscale = np.maximum(1.0, np.max(np.abs(H), axis=(-1, -2)))
+    for free, fixed, combos in _face_groups(k):
+        nc = combos.shape[0]
+        # fixed values for every combo: (nb, nc, |A|)
+        uA = lb[:, None, fixed] + combos[None, :, :] * width[:, None, fixed]
+        cand = np.zeros((nb, nc, k))
+        cand[:, :, fixed] = uA
+        valid = np.ones((nb, nc), dtype=bool)
+        if free.size:
+            HFF = H[:, free[:, None], free[None, :]]
+            lam = np.linalg.eigvalsh(HFF)
+            pd = lam[:, 0] > pd_tol * hscale
+            if not np.any(pd):
+                continue
+            idx = np.flatnonzero(pd)
+            HFA = H[idx][:, free[:, None], fixed[None, :]]
+            rhs = -(f[idx][:, None, free] + np.einsum("bij,bcj->bci", HFA, uA[idx]))
+            uF = np.linalg.solve(HFF[idx][:, None, :, :], rhs[..., None])[..., 0]
+            lo = lb[idx][:, None, free]
+            hi = ub[idx][:, None, free]
+            tol = feas_tol * (1.0 + np.maximum(np.abs(lo), np.abs(hi)))
+            ok = np.all((uF >= lo - tol) & (uF <= hi + tol), axis=-1)
+            full = np.zeros((nb, nc), dtype=bool)
+            full[idx] = ok
+            valid = full
+            # advanced indices (idx, free) around a slice: the target has shape (|idx|, |F|, nc)
+            cand[idx[:, None], :, free[None, :]] = np.clip(uF, lo, hi).transpose(0, 2, 1)
+        J = 0.5 * np.einsum("bci,bij,bcj->bc", cand, H, cand) + np.einsum("bci,bi->bc", cand, f)
+        J = np.where(valid, J, np.inf)
+        j = np.argmin(J, axis=1)
+        Jb = J[np.arange(nb), j]
+        better = Jb < best_J
+        best_J = np.where(better, Jb, best_J)
+        best_u[better] = cand[np.flatnonzero(better), j[better]]
+    return best_u
+
+
+def _state_from_u(u: F64, lb: F64, ub: F64) -> NDArray[np.int8]:
+    return np.where(u <= lb, -1, np.where(u >= ub, 1, 0)).astype(np.int8)
+
+
+def solve_box_qp(
+    H: ArrayLike,
+    f: ArrayLike,
+    lb: ArrayLike,
+    ub: ArrayLike,
+    *,
+    nonconvex: Literal["global", "raise"] = "global",
+    method: Literal["auto", "enumerate"] = "auto",
+    warm_start: ArrayLike | None = None,
+    tol: float = 1e-10,
+    pd_tol: float = 1e-12,
+    max_iter: int | None = None,
+    max_enum_size: int = 12,
+    on_failure: Literal["raise", "flag"] = "raise",
+    validate: bool = True,
+) -> BoxQPSolution:
+    """Solve a batch of box-constrained QPs ``min 1/2 u'Hu + f'u  s.t.  lb <= u <= ub``.
+
+    Parameters
+    ----------
+    H : array_like, shape (..., k, k)
+        Symmetric Hessians (any inertia).
+    f : array_like, shape (..., k)
+        Linear terms.
+    lb, ub : array_like, shape (..., k)
+        Bounds, ``lb <= ub``; infinite bounds are allowed on convex problems only.
+    nonconvex : {"global", "raise"}
+        What to do with a problem whose ``H`` is not positive definite: its exact global
+        minimiser by face enumeration (default), or raise :class:`NonConvexError`.
+    method : {"auto", "enumerate"}
+        ``"enumerate"`` solves every problem by face enumeration (a brute-force reference).
+    warm_start : array_like of int, shape (..., k), optional
+        Active set to start from (-1 lower, 0 free, +1 upper), e.g. ``previous.active``.
+    tol : float
+        Certification threshold on the relative KKT residual (:func:`kkt_residual`).
+    pd_tol : float
+        ``H`` counts as positive definite when ``lambda_min > pd_tol * max(1, |lambda|_max)``.
+    max_iter : int, optional
+        Iterations of the batched active-set path before the fallback (default ``max(10, 2 k)``).
+    max_enum_size : int
+        Largest ``k`` for face enumeration (``3^k`` faces), at most 16.
+    on_failure : {"raise", "flag"}
+        Raise :class:`UncertifiedSolutionError` if any solution fails certification (default),
+        or return it with ``status == STATUS_FAILED``.
+    validate : bool
+        Check the inputs (shapes, finiteness, symmetry, ``lb <= ub``).
+
+    Returns
+    -------
+    BoxQPSolution
+    """
+    if nonconvex not in ("global", "raise"):
+        raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {nonconvex!r}")
+    if method not in ("auto", "enumerate"):
+        raise OutOfRangeError(f"method: expected 'auto' or 'enumerate', found {method!r}")
+    if on_failure not in ("raise", "flag"):
+        raise OutOfRangeError(f"on_failure: expected 'raise' or 'flag', found {on_failure!r}")
+    if validate:
+        tol = v.scalar("tol", tol, low=0.0, low_open=True)
+        pd_tol = v.scalar("pd_tol", pd_tol, low=0.0)
+        max_enum_size = v.integer("max_enum_size", max_enum_size, low=1, high=MAX_ENUM_SIZE_LIMIT)
+        Ha = v.array("H", H, (None, None))
+        k = Ha.shape[-1]
+        if Ha.shape[-2] != k:
+            raise ShapeError(f"H: expected square matrices (..., k, k), found shape {Ha.shape}")
+        Ha = v.symmetric("H", Ha)
+        fa = v.array("f", f, (k,))
+        lba = v.array("lb", lb, (k,), finite=False)
+        uba = v.array("ub", ub, (k,), finite=False)
+        for name, arr in (("lb", lba), ("ub", uba)):
+            if np.any(np.isnan(arr)):
+                raise OutOfRangeError(f"{name}: expected numbers or +-inf, found NaN")
+        if np.any(lba > uba):
+            i = np.argwhere(lba > uba)[0]
+            raise OutOfRangeError(
+                f"lb, ub: expected lb <= ub, found lb = {lba[tuple(i)]:g} > ub = {uba[tuple(i)]:g} at index {tuple(int(j) for j in i)}"
+            )
+        if np.any(lba == np.inf) or np.any(uba == -np.inf):
+            raise OutOfRangeError("lb, ub: expected lb < +inf and ub > -inf, found an empty box")
+    else:
+        Ha = np.asarray(H, dtype=float)
+        fa = np.asarray(f, dtype=float)
+        lba = np.asarray(lb, dtype=float)
+        uba = np.asarray(ub, dtype=float)
+        k = Ha.shape[-1]
+    if max_iter is None:
+        max_iter = max(10, 2 * k)
+    batch = np.broadcast_shapes(Ha.shape[:-2], fa.shape[:-1], lba.shape[:-1], uba.shape[:-1])
+    Hf = np.broadcast_to(Ha, (*batch, k, k)).reshape(-1, k, k)
+    ff = np.broadcast_to(fa, (*batch, k)).reshape(-1, k)
+    lbf = np.broadcast_to(lba, (*batch, k)).reshape(-1, k)
+    ubf = np.broadcast_to(uba, (*batch, k)).reshape(-1, k)
+    nb = ff.shape[0]
+
+    lam = np.linalg.eigvalsh(Hf) if nb else np.zeros((0, k))
+    lam_min = lam[:, 0] if k else np.zeros(nb)
+    lam_scale = np.maximum(1.0, np.max(np.abs(lam), axis=-1, initial=0.0))
+    convex = lam_min > pd_tol * lam_scale
+    if method == "enumerate":
+        use_enum = np.ones(nb, dtype=bool)
+    else:
+        use_enum = ~convex
+    if np.any(~convex) and method == "auto":
+        if nonconvex == "raise":
+            i = int(np.flatnonzero(~convex)[0])
+            raise NonConvexError(
+                f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam_min[i]:.6g} "
+                f"for problem {np.unravel_index(i, batch) if batch else ()}"
+            )
+    if np.any(use_enum):
+        if k > max_enum_size:
+            raise ProblemTooLargeError(
+                f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
+                f"(3^k faces), found k = {k}"
+            )
+        if np.any(~np.isfinite(lbf[use_enum])) or np.any(~np.isfinite(ubf[use_enum])):
+            raise NonConvexError("lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf")
+
+    u = np.zeros((nb, k))
+    path = np.zeros(nb, dtype=np.int8)
+    iters = np.zeros(nb, dtype=np.int32)
+    status = np.full(nb, STATUS_FAILED, dtype=np.int8)
+    feas_tol = 1e-9
+
+    cidx = np.flatnonzero(~use_enum)
+    if cidx.size:
+        if warm_start is not None:
+            ws = np.asarray(warm_start)
+            if ws.shape[-1:] != (k,):
+                raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
+            state0 = np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(-1, k)[cidx]
+        else:
+            state0 = np.zeros((cidx.size, k), dtype=np.int8)
+        Hc, fc, lc, uc = Hf[cidx], ff[cidx], lbf[cidx], ubf[cidx]
+        uc_sol, _, it, conv = _pdas(Hc, fc, lc, uc, state0, max_iter)
+        res = kkt_residual(Hc, fc, lc, uc, uc_sol)
+        ok = conv & (res <= tol)
+        u[cidx] = uc_sol
+        iters[cidx] = it
+        path[cidx] = PATH_ACTIVE_SET
+        status[cidx[ok]] = STATUS_OPTIMAL
+        for j in np.flatnonzero(~ok):
+            i = cidx[j]
+            ui, itf = _active_set_single(Hf[i], ff[i], lbf[i], ubf[i], uc_sol[j], max_iter=50 * k + 50)
+            r = kkt_residual(Hf[i], ff[i], lbf[i], ubf[i], ui)
+            if not r <= tol and k <= max_enum_size and np.all(np.isfinite(lbf[i])) and np.all(np.isfinite(ubf[i])):
+                ue = _enumerate(Hf[i : i + 1], ff[i : i + 1], lbf[i : i + 1], ubf[i : i + 1], pd_tol, feas_tol)[0]
+                re = kkt_residual(Hf[i], ff[i], lbf[i], ubf[i], ue)
+                if re < r:
+                    ui, r, itf = ue, re, 0
+            u[i] = ui
+            iters[i] += itf
+            path[i] = PATH_FALLBACK
+            if r <= tol:
+                status[i] = STATUS_OPTIMAL
+
+    eidx = np.flatnonzero(use_enum)
+    if eidx.size:
+        # chunk so that the candidate arrays stay within a few million numbers
+        per = max(1, int(4_000_000 // (max(1, 2**k) * max(1, k))))
+        for s in range(0, eidx.size, per):
+            sl = eidx[s : s + per]
+            u[sl] = _enumerate(Hf[sl], ff[sl], lbf[sl], ubf[sl], pd_tol, feas_tol)
+        path[eidx] = PATH_ENUMERATION
+        res_e = kkt_residual(Hf[eidx], ff[eidx], lbf[eidx], ubf[eidx], u[eidx])
+        # a global minimiser is a KKT point; certify it as such
+        good = res_e <= max(tol, 1e-9)
+        status[eidx[good]] = np.where(convex[eidx[good]], STATUS_OPTIMAL, STATUS_GLOBAL)
+
+    kkt = kkt_residual(Hf, ff, lbf, ubf, u)
+    if on_failure == "raise" and np.any(status == STATUS_FAILED):
+        i = int(np.flatnonzero(status == STATUS_FAILED)[0])
+        raise UncertifiedSolutionError(
+            f"solve_box_qp: expected a certified solution (relative KKT residual <= {tol:g}), "
+            f"found residual {kkt[i]:.3g} for problem {np.unravel_index(i, batch) if batch else ()} "
+            f"(lambda_min(H) = {lam_min[i]:.3g}, path {PATH_NAMES[int(path[i])]})"
+        )
+    obj = _objective(Hf, ff, u)
+    return BoxQPSolution(
+        u=u.reshape(*batch, k),
+        objective=obj.reshape(batch),
+        status=status.reshape(batch),
+        path=path.reshape(batch),
+        kkt=kkt.reshape(batch),
+        lambda_min=lam_min.reshape(batch),
+        iterations=iters.reshape(batch),
+        active=_state_from_u(u, lbf, ubf).reshape(*batch, k),
+    )

@@ -1,0 +1,75 @@
+"""Exception classes of :mod:`dualmpc`.
+
+Every error raised for bad user input is a :class:`DualMPCError` that also
+subclasses the matching builtin (:class:`ValueError` or :class:`TypeError`), so
+``except ValueError`` keeps working for callers who do not know the package.
+Messages name the argument, what was expected and what was found.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DualMPCError",
+    "ShapeError",
+    "NonFiniteError",
+    "NotSymmetricError",
+    "NotPositiveDefiniteError",
+    "OutOfRangeError",
+    "InvalidTypeError",
+    "UnknownKeywordError",
+    "NonConvexError",
+    "ProblemTooLargeError",
+    "UncertifiedSolutionError",
+    "ConfigError",
+]
+
+
+class DualMPCError(Exception):
+    """Base class of every exception raised by :mod:`dualmpc`."""
+
+
+class ShapeError(DualMPCError, ValueError):
+    """An array argument has the wrong shape or number of dimensions."""
+
+
+class NonFiniteError(DualMPCError, ValueError):
+    """An argument contains NaN or infinity."""
+
+
+class NotSymmetricError(DualMPCError, ValueError):
+    """A matrix that must be symmetric is not (to a relative tolerance)."""
+
+
+class NotPositiveDefiniteError(DualMPCError, ValueError):
+    """A matrix that must be positive definite is not."""
+
+
+class OutOfRangeError(DualMPCError, ValueError):
+    """A scalar or array argument lies outside its admissible range."""
+
+
+class InvalidTypeError(DualMPCError, TypeError):
+    """An argument has the wrong type (e.g. a string where a number is expected)."""
+
+
+class UnknownKeywordError(DualMPCError, TypeError):
+    """A keyword (or configuration key) that the callee does not know."""
+
+
+class ConfigError(DualMPCError, ValueError):
+    """A configuration file or mapping is malformed."""
+
+
+class NonConvexError(DualMPCError, ValueError):
+    """A QP is not convex and the caller asked for an error in that case."""
+
+
+class ProblemTooLargeError(DualMPCError, ValueError):
+    """A non-convex QP is too large for the exact global (face enumeration) path."""
+
+
+class UncertifiedSolutionError(DualMPCError, ArithmeticError):
+    """A QP solution could not be certified by its KKT residuals.
+
+    Raised instead of handing back an answer whose optimality is not shown.
+    """
