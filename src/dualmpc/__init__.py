@@ -31,7 +31,7 @@ from .boxqp import (
     kkt_residual,
     solve_box_qp,
 )
-from .condense import CondensedQP, condense, mpc_cost, prediction_matrices, predict_states
+from .condense import CondensedQP, condense, mpc_cost, predict_states, prediction_matrices
 from .exceptions import (
     ConfigError,
     DualMPCError,

@@ -105,7 +105,7 @@ def scalar(
             value = float(value)
         else:
             raise InvalidTypeError(f"{name}: expected a real number, found {type(value).__name__} {value!r}")
-    v = float(value)  # type: ignore[arg-type]
+    v = float(value)
     if not np.isfinite(v):
         raise NonFiniteError(f"{name}: expected a finite number, found {v}")
     if low is not None and (v < low or (low_open and v == low)):
@@ -121,7 +121,7 @@ def integer(name: str, value: object, *, low: int | None = None, high: int | Non
     """Validate an integer (not bool) within ``[low, high]`` and return it."""
     if isinstance(value, bool) or not isinstance(value, (numbers.Integral, np.integer)):
         raise InvalidTypeError(f"{name}: expected an integer, found {type(value).__name__} {value!r}")
-    v = int(value)  # type: ignore[arg-type]
+    v = int(value)
     if low is not None and v < low:
         raise OutOfRangeError(f"{name}: expected an integer >= {low}, found {v}")
     if high is not None and v > high:

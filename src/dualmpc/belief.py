@@ -21,13 +21,13 @@ from .exceptions import OutOfRangeError, ShapeError
 __all__ = [
     "Belief",
     "UpdateForm",
-    "vec",
-    "mat",
-    "regressor",
     "blr_update",
     "information_gain",
     "information_gain_approx",
     "mahalanobis2",
+    "mat",
+    "regressor",
+    "vec",
 ]
 
 UpdateForm = Literal["covariance", "joseph", "information"]
@@ -46,8 +46,9 @@ def vec(Theta: ArrayLike) -> F64:
 
 def mat(theta: ArrayLike, n: int) -> F64:
     """Inverse of :func:`vec`: (..., n d) -> (..., n, d) (the paper's ``mat``)."""
+    n = v.integer("n", n, low=1)
     t = np.asarray(theta, dtype=float)
-    if t.ndim < 1 or n < 1 or t.shape[-1] % n:
+    if t.ndim < 1 or t.shape[-1] % n:
         raise ShapeError(f"theta: expected shape (..., n*d) with n = {n}, found {t.shape}")
     d = t.shape[-1] // n
     return np.swapaxes(t.reshape(*t.shape[:-1], d, n), -1, -2)
@@ -55,6 +56,7 @@ def mat(theta: ArrayLike, n: int) -> F64:
 
 def regressor(z: ArrayLike, n: int) -> F64:
     """The regression matrix ``Phi = z' kron I_n``: (..., d) -> (..., n, n d) (eq:regression)."""
+    n = v.integer("n", n, low=1)
     za = np.asarray(z, dtype=float)
     eye = np.eye(n)
     return (za[..., None, :, None] * eye[:, None, :]).reshape(*za.shape[:-1], n, za.shape[-1] * n)
@@ -175,11 +177,12 @@ def information_gain(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, n: int)
     ndarray, shape (...)
     """
     s2 = v.scalar("sigma_w2", sigma_w2, low=0.0, low_open=True)
+    n = v.integer("n", n, low=1)
     za = v.array("z", z, (None,))
     p = n * za.shape[-1]
-    S = v.array("Sigma", Sigma, (p, p))
+    S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
     Nmat = _sym(s2 * np.eye(n) + _phi_m(_sigma_phi_t(S, za, n), za, n)) / s2
-    sign, logdet = np.linalg.slogdet(Nmat)
+    _, logdet = np.linalg.slogdet(Nmat)
     return np.asarray(logdet)
 
 
@@ -194,8 +197,10 @@ def information_gain_approx(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, 
 
 def mahalanobis2(theta_true: ArrayLike, theta: ArrayLike, Sigma: ArrayLike) -> F64:
     """``(theta* - theta)' Sigma^{-1} (theta* - theta)``; chi-square with p dof under the posterior."""
-    e = np.asarray(theta_true, dtype=float) - np.asarray(theta, dtype=float)
-    S = np.asarray(Sigma, dtype=float)
+    ts = v.array("theta_true", theta_true, (None,))
+    p = ts.shape[-1]
+    e = ts - v.array("theta", theta, (p,))
+    S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
     c = np.linalg.cholesky(S)
     y = np.linalg.solve(c, e[..., None])[..., 0]
     return np.sum(y * y, axis=-1)

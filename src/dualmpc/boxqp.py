@@ -43,17 +43,17 @@ from .exceptions import (
 )
 
 __all__ = [
-    "BoxQPSolution",
-    "solve_box_qp",
-    "kkt_residual",
-    "STATUS_OPTIMAL",
-    "STATUS_GLOBAL",
-    "STATUS_FAILED",
     "PATH_ACTIVE_SET",
-    "PATH_FALLBACK",
     "PATH_ENUMERATION",
+    "PATH_FALLBACK",
     "PATH_NAMES",
+    "STATUS_FAILED",
+    "STATUS_GLOBAL",
     "STATUS_NAMES",
+    "STATUS_OPTIMAL",
+    "BoxQPSolution",
+    "kkt_residual",
+    "solve_box_qp",
 ]
 
 F64 = NDArray[np.float64]
@@ -135,7 +135,9 @@ def kkt_residual(H: F64, f: F64, lb: F64, ub: F64, u: F64) -> F64:
     g = Hu + f
     at_lb = u <= lb
     at_ub = u >= ub
-    r = np.where(at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0), np.where(at_ub, np.maximum(g, 0.0), np.abs(g))))
+    r = np.where(
+        at_lb & at_ub, 0.0, np.where(at_lb, np.maximum(-g, 0.0), np.where(at_ub, np.maximum(g, 0.0), np.abs(g)))
+    )
     viol = np.maximum(np.maximum(lb - u, u - ub), 0.0)
     res = np.max(np.maximum(r, viol), axis=-1, initial=0.0)
     scale = 1.0 + np.max(np.abs(f), axis=-1, initial=0.0) + np.max(np.abs(Hu), axis=-1, initial=0.0)
@@ -256,12 +258,13 @@ def _enumerate(H: F64, f: F64, lb: F64, ub: F64, pd_tol: float, feas_tol: float)
     nb, k = f.shape
     best_u = np.empty((nb, k))
     best_J = np.full(nb, np.inf)
-    width = ub - lb
     hscale = np.maximum(1.0, np.max(np.abs(H), axis=(-1, -2)))
     for free, fixed, combos in _face_groups(k):
         nc = combos.shape[0]
         # fixed values for every combo: (nb, nc, |A|)
-        uA = lb[:, None, fixed] + combos[None, :, :] * width[:, None, fixed]
+        # pick the bounds themselves: lb + 1 * (ub - lb) can miss ub by an ulp, which kkt_residual
+        # then reads as a free variable with a nonzero gradient
+        uA = np.where(combos[None, :, :] > 0.5, ub[:, None, fixed], lb[:, None, fixed])
         cand = np.zeros((nb, nc, k))
         cand[:, :, fixed] = uA
         valid = np.ones((nb, nc), dtype=bool)
@@ -414,7 +417,9 @@ def solve_box_qp(
                 f"(3^k faces), found k = {k}"
             )
         if np.any(~np.isfinite(lbf[use_enum])) or np.any(~np.isfinite(ubf[use_enum])):
-            raise NonConvexError("lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf")
+            raise NonConvexError(
+                "lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf"
+            )
 
     u = np.zeros((nb, k))
     path = np.zeros(nb, dtype=np.int8)
@@ -425,7 +430,7 @@ def solve_box_qp(
     cidx = np.flatnonzero(~use_enum)
     if cidx.size:
         if warm_start is not None:
-            ws = np.asarray(warm_start)
+            ws = v.array("warm_start", warm_start, (None,))
             if ws.shape[-1:] != (k,):
                 raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
             state0 = np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(-1, k)[cidx]
@@ -463,8 +468,8 @@ def solve_box_qp(
             u[sl] = _enumerate(Hf[sl], ff[sl], lbf[sl], ubf[sl], pd_tol, feas_tol)
         path[eidx] = PATH_ENUMERATION
         res_e = kkt_residual(Hf[eidx], ff[eidx], lbf[eidx], ubf[eidx], u[eidx])
-        # a global minimiser is a KKT point; certify it as such
-        good = res_e <= max(tol, 1e-9)
+        # a global minimiser is a KKT point; certify it as such, to the same tol as the convex path
+        good = res_e <= tol
         status[eidx[good]] = np.where(convex[eidx[good]], STATUS_OPTIMAL, STATUS_GLOBAL)
 
     kkt = kkt_residual(Hf, ff, lbf, ubf, u)
@@ -482,7 +487,7 @@ def solve_box_qp(
         status=status.reshape(batch),
         path=path.reshape(batch),
         kkt=kkt.reshape(batch),
-        lambda_min=lam_min.reshape(batch),
+        lambda_min=np.asarray(lam_min, dtype=np.float64).reshape(batch),
         iterations=iters.reshape(batch),
         active=_state_from_u(u, lbf, ubf).reshape(*batch, k),
     )

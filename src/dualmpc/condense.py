@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CondensedQP", "prediction_matrices", "condense", "predict_states", "mpc_cost"]
+__all__ = ["CondensedQP", "condense", "mpc_cost", "predict_states", "prediction_matrices"]
 
 F64 = NDArray[np.float64]
 
@@ -99,7 +99,8 @@ def condense(A: F64, B: F64, x0: F64, L: F64, P: F64, N: int) -> CondensedQP:
     # E_k selects u_k: the cross Hessian is sum_k G_k' Lxu E_k (+ transpose)
     batch = H_xx.shape[:-2]
     C = np.zeros((*batch, N * m, N * m))
-    f_cross = np.zeros((*batch, N * m))
+    # the linear term also carries x0's batch dimensions (a batch of states with one shared model)
+    f_cross = np.zeros((*np.broadcast_shapes(batch, x0.shape[:-1]), N * m))
     x0b = x0[..., None, :]
     for k in range(N):
         blk = GT[..., k, :, :] @ Lxu  # (..., N m, m)
@@ -130,7 +131,9 @@ def predict_states(A: F64, B: F64, x0: F64, U: F64) -> F64:
     X = np.empty((*batch, N + 1, x0.shape[-1]))
     X[..., 0, :] = x0
     for k in range(N):
-        X[..., k + 1, :] = np.einsum("...ij,...j->...i", A, X[..., k, :]) + np.einsum("...ij,...j->...i", B, U[..., k, :])
+        X[..., k + 1, :] = np.einsum("...ij,...j->...i", A, X[..., k, :]) + np.einsum(
+            "...ij,...j->...i", B, U[..., k, :]
+        )
     return X
 
 

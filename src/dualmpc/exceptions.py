@@ -9,18 +9,18 @@ Messages name the argument, what was expected and what was found.
 from __future__ import annotations
 
 __all__ = [
-    "DualMPCError",
-    "ShapeError",
-    "NonFiniteError",
-    "NotSymmetricError",
-    "NotPositiveDefiniteError",
-    "OutOfRangeError",
-    "InvalidTypeError",
-    "UnknownKeywordError",
-    "NonConvexError",
-    "ProblemTooLargeError",
-    "UncertifiedSolutionError",
     "ConfigError",
+    "DualMPCError",
+    "InvalidTypeError",
+    "NonConvexError",
+    "NonFiniteError",
+    "NotPositiveDefiniteError",
+    "NotSymmetricError",
+    "OutOfRangeError",
+    "ProblemTooLargeError",
+    "ShapeError",
+    "UncertifiedSolutionError",
+    "UnknownKeywordError",
 ]
 
 

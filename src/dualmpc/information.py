@@ -15,7 +15,7 @@ from . import _validate as v
 from .condense import condense
 from .exceptions import ShapeError
 
-__all__ = ["info_weight", "stage_matrix", "max_alpha_stage", "max_alpha_hessian"]
+__all__ = ["info_weight", "max_alpha_hessian", "max_alpha_stage", "stage_matrix"]
 
 F64 = NDArray[np.float64]
 
@@ -51,6 +51,7 @@ def info_weight(Sigma: ArrayLike, *, sigma_w2: float, n: int) -> F64:
     p = S.shape[-1]
     if S.shape[-2] != p or p % nn:
         raise ShapeError(f"Sigma: expected shape (..., p, p) with p a multiple of n = {nn}, found {S.shape}")
+    S = v.positive_definite("Sigma", S, semi=True)
     return _info_weight(S, s2, nn)
 
 

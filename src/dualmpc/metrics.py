@@ -9,12 +9,12 @@ from . import _validate as v
 from .belief import mat
 
 __all__ = [
-    "separation_gap",
     "covariance_sensitivity",
+    "cumulative_cost",
     "model_error",
     "oracle_mismatch",
+    "separation_gap",
     "stage_cost",
-    "cumulative_cost",
     "trace_cov",
 ]
 

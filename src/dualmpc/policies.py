@@ -30,13 +30,13 @@ from .information import _info_weight, _max_alpha_pencil, stage_matrix
 from .systems import LinearSystem
 
 __all__ = [
-    "MPCCost",
-    "PolicyResult",
-    "Policy",
     "CEPolicy",
     "DualPolicy",
-    "OraclePolicy",
     "FunctionPolicy",
+    "MPCCost",
+    "OraclePolicy",
+    "Policy",
+    "PolicyResult",
     "as_policy",
     "make_policy",
 ]
@@ -77,8 +77,8 @@ class MPCCost:
         m = R.shape[0]
         P = v.positive_definite("P", v.array("P", _matrix("P", self.P), (n, n), batch=False))
         N = v.integer("N", self.N, low=1)
-        umin = v.array("u_min", np.broadcast_to(_num(self.u_min, "u_min"), (m,)), (m,), batch=False)
-        umax = v.array("u_max", np.broadcast_to(_num(self.u_max, "u_max"), (m,)), (m,), batch=False)
+        umin = v.array("u_min", _bound("u_min", self.u_min, m), (m,), batch=False)
+        umax = v.array("u_max", _bound("u_max", self.u_max, m), (m,), batch=False)
         if np.any(umin > umax):
             i = int(np.flatnonzero(umin > umax)[0])
             raise OutOfRangeError(
@@ -121,13 +121,22 @@ class MPCCost:
         return cls(**_checked_keywords("MPCCost", data, ("Q", "R", "P", "N", "u_min", "u_max")))
 
 
-def _matrix(name: str, value: object) -> F64:
+def _matrix(name: str, value: Any) -> F64:
     """A scalar weight stands for a 1 x 1 matrix."""
     arr = _num(value, name)
     return arr.reshape(1, 1) if arr.ndim == 0 else arr
 
 
-def _num(value: object, name: str) -> F64:
+def _bound(name: str, value: object, m: int) -> F64:
+    """An input bound broadcast to shape (m,); a shape that does not broadcast raises :class:`ShapeError`."""
+    arr = _num(value, name)
+    try:
+        return np.broadcast_to(arr, (m,))
+    except ValueError:
+        raise ShapeError(f"{name}: expected a scalar or shape ({m},), found {arr.shape}") from None
+
+
+def _num(value: Any, name: str) -> F64:
     if isinstance(value, (str, bytes)):
         raise InvalidTypeError(f"{name}: expected a real number or array, found {type(value).__name__}")
     return v.as_float_array(name, value)
@@ -264,9 +273,7 @@ class DualPolicy:
         _check_belief(belief, self.cost)
         return self.solve_model(xa, belief.A, belief.B, belief.Sigma, warm_start=warm_start)
 
-    def solve_model(
-        self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None
-    ) -> PolicyResult:
+    def solve_model(self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
         """eq:dual_mpc for model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p)."""
         cost = self.cost
         W = _info_weight(Sigma, self.sigma_w2, cost.n)
@@ -278,18 +285,18 @@ class DualPolicy:
             amax = _max_alpha_pencil(qp_ce.H, qp_w.H)
             alpha = np.minimum(alpha, self.clip_fraction * amax)
         L = M - alpha[..., None, None] * W
-        lam_L = np.linalg.eigvalsh(L)[..., 0]
+        lam_L: F64 = np.asarray(np.linalg.eigvalsh(L)[..., 0], dtype=np.float64)
         mode = "raise" if self.nonconvex == "raise" else "global"
         try:
             res, sol = _solve_mpc(cost, x, A, B, L, nonconvex=mode, warm_start=warm_start)
         except NonConvexError as exc:
             qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
             qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            amax = np.min(_max_alpha_pencil(qp_ce.H, qp_w.H))
+            safe = float(np.min(_max_alpha_pencil(qp_ce.H, qp_w.H)))
             raise NonConvexError(
                 f"alpha: expected alpha below the largest value that keeps the dual QP convex "
                 f"(nonconvex='raise'), found alpha = {self.alpha:g} with lambda_min(L) = {np.min(lam_L):.6g}; "
-                f"largest safe alpha for this batch: {amax:.6g}. ({exc})"
+                f"largest safe alpha for this batch: {safe:.6g}. ({exc})"
             ) from None
         return PolicyResult(u=res.u, U=res.U, qp=sol, lambda_min_L=lam_L, alpha=alpha)
 
@@ -312,7 +319,9 @@ class OraclePolicy:
                 f"found n = {self.system.n}, m = {self.system.m}"
             )
 
-    def __call__(self, x: ArrayLike, belief: Belief | None = None, *, warm_start: ArrayLike | None = None) -> PolicyResult:
+    def __call__(
+        self, x: ArrayLike, belief: Belief | None = None, *, warm_start: ArrayLike | None = None
+    ) -> PolicyResult:
         """First input of eq:ce_mpc with the true model."""
         xa = _check_x(x, self.cost.n)
         res, _ = _solve_mpc(
@@ -367,7 +376,8 @@ def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePoli
     if kind not in table:
         raise OutOfRangeError(f"kind: expected one of {sorted(table)}, found {kind!r}")
     cls, allowed = table[kind]
-    return cls(**_checked_keywords(f"make_policy({kind!r})", options, allowed))  # type: ignore[no-any-return]
+    policy: CEPolicy | DualPolicy | OraclePolicy = cls(**_checked_keywords(f"make_policy({kind!r})", options, allowed))
+    return policy
 
 
 def _check_belief(belief: Belief, cost: MPCCost) -> None:

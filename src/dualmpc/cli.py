@@ -1,0 +1,237 @@
+"""The ``dualmpc`` command: wiring only (config -> study -> results -> figures -> report)."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import shlex
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from .exceptions import ConfigError, DualMPCError
+
+__all__ = ["main"]
+
+DEFAULT_OUT = Path("results") / "paper"
+
+
+def _positive_int(name: str) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a positive integer, found {text!r}") from None
+        if value < 1:
+            raise argparse.ArgumentTypeError(f"{name}: expected a positive integer, found {value}")
+        return value
+
+    return parse
+
+
+def _nonneg_int(name: str) -> Any:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a non-negative integer, found {text!r}") from None
+        if value < 0:
+            raise argparse.ArgumentTypeError(f"{name}: expected a non-negative integer, found {value}")
+        return value
+
+    return parse
+
+
+def _nonneg_float(name: str) -> Any:
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{name}: expected a number >= 0, found {text!r}") from None
+        if not value >= 0 or value == float("inf"):
+            raise argparse.ArgumentTypeError(f"{name}: expected a finite number >= 0, found {text}")
+        return value
+
+    return parse
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="dualmpc",
+        description="Dual MPC and the separation principle: reproduce the paper's study, plot and report.",
+    )
+    sub = p.add_subparsers(dest="command", required=True)
+    pp = sub.add_parser(
+        "paper", help="run the paper's study (learning + post-learning), write results, figures, report"
+    )
+    pp.add_argument("--episodes", type=_positive_int("--episodes"), help="Monte Carlo episodes E (paper: 20)")
+    pp.add_argument("--steps", type=_positive_int("--steps"), help="time steps T per episode (paper: 100)")
+    pp.add_argument("--seed", type=_nonneg_int("--seed"), help="root seed of the noise (default 0)")
+    pp.add_argument("--alpha", type=_nonneg_float("--alpha"), help="exploration weight alpha (paper: 1)")
+    pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
+    pp.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
+    pp.add_argument("--no-figures", action="store_true", help="skip the figures")
+    pl = sub.add_parser("plot", help="redo the figures from a results file")
+    pl.add_argument("file", type=Path)
+    pl.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
+    pr = sub.add_parser("report", help="redo the reproduction report from a results file")
+    pr.add_argument("file", type=Path)
+    pr.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
+    sub.add_parser("config", help="print the paper preset as TOML, to start a config from")
+    return p
+
+
+def _check_out_dir(out: Path) -> None:
+    """Fail before any work if the output folder cannot be created or written."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
+    probe = out / f".dualmpc-write-test-{os.getpid()}"
+    try:
+        probe.write_bytes(b"")
+    except OSError as exc:
+        raise ConfigError(f"--out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
+    finally:
+        with contextlib.suppress(OSError):
+            probe.unlink()
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from .config import load_config, paper_config
+
+    t_start = time.perf_counter()
+    cfg = load_config(args.config) if args.config is not None else paper_config()
+    changes = {k: getattr(args, k) for k in ("episodes", "steps", "seed", "alpha") if getattr(args, k) is not None}
+    if changes:
+        cfg = cfg.replace(**changes)
+    out: Path = args.out
+    _check_out_dir(out)
+
+    from .results import write_results
+    from .study import run_study
+
+    bar = _progress_bar(total=cfg.study.steps * (2 if cfg.study.post_learning else 1))
+
+    def progress(done: int, total: int) -> None:
+        if bar is not None:
+            bar.n = done
+            bar.refresh()
+
+    try:
+        ds = run_study(cfg, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
+    t_study = time.perf_counter()
+    command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
+    ds.attrs["command"] = command
+    res_path = write_results(ds, out / "results.nc")
+    _write_text_atomic(out / "config.toml", cfg.to_toml())
+    written = [res_path, out / "config.toml"]
+    if not args.no_figures:
+        from .plots import save_figures
+
+        written += save_figures(ds, out)
+    written.append(_write_report(ds, out, command))
+    t_end = time.perf_counter()
+    _print_summary(ds, written, timings={"study": t_study - t_start, "total": t_end - t_start})
+    return 0
+
+
+def _progress_bar(total: int) -> Any:
+    if not sys.stderr.isatty():
+        return None
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover - tqdm is a dependency
+        return None
+    return tqdm(total=total, desc="time steps", unit="step", leave=False, file=sys.stderr)
+
+
+def _write_report(ds: Any, out: Path, command: str | None) -> Path:
+    from .report import render_markdown
+
+    path = out / "report.md"
+    _write_text_atomic(path, render_markdown(ds, command=command))
+    return path
+
+
+def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | None = None) -> None:
+    from .report import evaluate_claims, render_table
+
+    print(render_table(evaluate_claims(ds)))
+    print()
+    for path in written:
+        print(f"wrote {path}")
+    if timings:
+        print(f"study {timings['study']:.2f} s, total {timings['total']:.2f} s")
+
+
+def _cmd_plot(args: argparse.Namespace) -> int:
+    from .plots import save_figures
+    from .results import read_results
+
+    ds = read_results(args.file)
+    out = args.out if args.out is not None else args.file.parent
+    _check_out_dir(out)
+    for path in save_figures(ds, out):
+        print(f"wrote {path}")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .report import evaluate_claims, render_table
+    from .results import read_results
+
+    ds = read_results(args.file)
+    out = args.out if args.out is not None else args.file.parent
+    _check_out_dir(out)
+    path = _write_report(ds, out, ds.attrs.get("command"))
+    print(render_table(evaluate_claims(ds)))
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``dualmpc`` command; returns the exit code."""
+    args_list = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    args = parser.parse_args(args_list)
+    try:
+        if args.command == "paper":
+            return _cmd_paper(args, args_list)
+        if args.command == "plot":
+            return _cmd_plot(args)
+        if args.command == "report":
+            return _cmd_report(args)
+        if args.command == "config":
+            from .config import paper_config
+
+            sys.stdout.write(paper_config().to_toml())
+            return 0
+    except DualMPCError as exc:
+        print(f"dualmpc: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("dualmpc: interrupted; no partial results file was written", file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command!r}")  # pragma: no cover
+    return 2  # pragma: no cover
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,400 @@
+"""The reproduction report (design note section 5): each claim of the paper, its statistic, a verdict.
+
+Every claim is tested on paired episode statistics ``d_e`` (the same noise drives every
+method in an episode, so differences are paired). The report gives the mean of ``d_e`` with
+a 95% Student-t interval and the number of episodes in which the claimed direction holds
+("wins"). Verdicts:
+
+* **reproduced**: the 95% interval lies entirely on the claimed side;
+* **not reproduced (opposite)**: the interval lies entirely on the other side;
+* **inconclusive**: the interval contains the threshold (or fewer than 2 episodes).
+
+Correlation claims use the per-episode Spearman rank correlation ``r_e`` of two time series
+and the threshold 0 ("a correlation") or 0.5 ("a strong correlation").
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.stats
+import xarray as xr
+
+__all__ = ["Claim", "evaluate_claims", "render_markdown", "render_table"]
+
+REPRODUCED = "reproduced"
+OPPOSITE = "not reproduced (opposite)"
+INCONCLUSIVE = "inconclusive"
+SKIPPED = "not evaluated"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper and what the data say about it."""
+
+    key: str
+    quote: str
+    statistic: str
+    direction: str  # "<" or ">": the claim is mean(d) < threshold or > threshold
+    threshold: float
+    mean: float
+    ci_low: float
+    ci_high: float
+    wins: int
+    episodes: int
+    verdict: str
+    unit: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain mapping (for JSON or tables)."""
+        return dict(self.__dict__)
+
+
+def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
+    d = d[np.isfinite(d)]
+    mean = float(np.mean(d)) if d.size else float("nan")
+    if d.size < 2:
+        return mean, float("nan"), float("nan")
+    half = float(scipy.stats.t.ppf(0.975, d.size - 1) * np.std(d, ddof=1) / np.sqrt(d.size))
+    return mean, mean - half, mean + half
+
+
+def _claim(
+    key: str, quote: str, statistic: str, d: np.ndarray, direction: str, threshold: float = 0.0, unit: str = ""
+) -> Claim:
+    mean, lo, hi = _t_interval(np.asarray(d, dtype=float))
+    wins = int(np.sum(d < threshold)) if direction == "<" else int(np.sum(d > threshold))
+    if not np.isfinite(lo):
+        verdict = INCONCLUSIVE
+    elif (direction == "<" and hi < threshold) or (direction == ">" and lo > threshold):
+        verdict = REPRODUCED
+    elif (direction == "<" and lo > threshold) or (direction == ">" and hi < threshold):
+        verdict = OPPOSITE
+    else:
+        verdict = INCONCLUSIVE
+    return Claim(key, quote, statistic, direction, threshold, mean, lo, hi, wins, int(np.size(d)), verdict, unit)
+
+
+def _skipped(key: str, quote: str, why: str) -> Claim:
+    nan = float("nan")
+    return Claim(key, quote, why, "", 0.0, nan, nan, nan, 0, 0, SKIPPED)
+
+
+def _idx(ds: xr.Dataset, seconds: float) -> int:
+    t = ds["t_seconds"].values
+    return int(np.argmin(np.abs(t - seconds)))
+
+
+def _spearman_per_episode(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    out = np.empty(a.shape[0])
+    for e in range(a.shape[0]):
+        ok = np.isfinite(a[e]) & np.isfinite(b[e])
+        x, y = a[e][ok], b[e][ok]
+        if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
+            out[e] = np.nan
+        else:
+            out[e] = scipy.stats.spearmanr(x, y).statistic
+    return out
+
+
+def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
+    """Evaluate every claim of the paper's Discussion and Conclusion on a results Dataset."""
+    methods = list(ds["method"].values)
+    T = ds.sizes["time"] - 1  # number of steps
+    last = T - 1
+    claims: list[Claim] = []
+    have = {"dual", "ce"} <= set(methods)
+
+    def sel(var: str, method: str) -> np.ndarray:
+        return np.asarray(ds[var].sel({"method": method}).values)
+
+    if "dual" in methods:
+        S = sel("S", "dual")[:, :T]
+        G = sel("G", "dual")[:, :T]
+        tr = sel("tr_Sigma", "dual")[:, :T]
+        early = slice(0, max(1, T // 10))
+        late = slice(T // 2, T)
+        claims.append(
+            _claim(
+                "S_decays",
+                "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (S_t)",
+                f"mean S over the first {early.stop} steps minus mean S over steps {late.start}..{T - 1} (dual run)",
+                np.mean(S[:, early], 1) - np.mean(S[:, late], 1),
+                ">",
+            )
+        )
+        claims.append(
+            _claim(
+                "G_decays",
+                "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (G_t)",
+                f"mean G over the first {early.stop} steps minus mean G over steps {late.start}..{T - 1} (dual run)",
+                np.mean(G[:, early], 1) - np.mean(G[:, late], 1),
+                ">",
+            )
+        )
+        a, b = _idx(ds, 3.5), _idx(ds, 4.5)
+        c0, c1 = _idx(ds, 2.0), _idx(ds, 3.0)
+        if b > a and c1 > c0 and b <= T:
+            claims.append(
+                _claim(
+                    "S_rises_at_4s",
+                    "the sensitivity to the covariance increases again, followed by an increased separation gap "
+                    "(around t = 4 seconds)",
+                    "mean S over t in [3.5, 4.5] s minus mean S over t in [2, 3] s (dual run)",
+                    np.mean(S[:, a:b], 1) - np.mean(S[:, c0:c1], 1),
+                    ">",
+                )
+            )
+        claims.append(
+            _claim(
+                "S_corr_trSigma",
+                "there is a strong correlation between the separation gap and the covariance trace",
+                "per-episode Spearman correlation of S_t and tr Sigma_t over time (dual run); strong: > 0.5",
+                _spearman_per_episode(S, tr),
+                ">",
+                0.5,
+            )
+        )
+        claims.append(
+            _claim(
+                "S_corr_Morc",
+                "we can observe a correlation between the separation gap and the oracle mismatch of the dual MPC",
+                "per-episode Spearman correlation of S_t and M_orc_t over time (dual run)",
+                _spearman_per_episode(S, sel("M_orc", "dual")[:, :T]),
+                ">",
+                0.0,
+            )
+        )
+    else:
+        claims.append(_skipped("S_decays", "S_t and G_t diminish as Sigma_t contracts", "needs the dual method"))
+
+    if have:
+        J = sel("J_reg", "dual") - sel("J_reg", "ce")
+        i2 = min(_idx(ds, 2.0), last)
+        claims.append(
+            _claim(
+                "dual_costlier_early",
+                "the initial excitation of the dual MPC leads to higher regulation cost than CE-MPC (up to t = 2 seconds)",
+                f"J_reg(dual) - J_reg(CE) at t = {float(ds['t_seconds'][i2]):g} s",
+                J[:, i2],
+                ">",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_J",
+                "The dual MPC attains a lower cumulative regulation cost than CE-MPC",
+                f"J_reg(dual) - J_reg(CE) at the final step t = {last}",
+                J[:, last],
+                "<",
+            )
+        )
+        i4 = min(_idx(ds, 4.0), last)
+        sc = sel("stage_cost", "dual")[:, i4:T].sum(1) - sel("stage_cost", "ce")[:, i4:T].sum(1)
+        claims.append(
+            _claim(
+                "dual_better_exploitation",
+                "which in turn leads to better control performance during the exploitation phase (after t = 4 seconds)",
+                f"sum of stage costs from t = {float(ds['t_seconds'][i4]):g} s to the end, dual minus CE",
+                sc,
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_trSigma",
+                "The dual MPC reduces parameter uncertainty ... faster than CE-MPC",
+                f"tr Sigma(dual) - tr Sigma(CE) at t = {T} (after the last update)",
+                sel("tr_Sigma", "dual")[:, T] - sel("tr_Sigma", "ce")[:, T],
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_Epar",
+                "The dual MPC reduces ... model error faster than CE-MPC",
+                f"E_par(dual) - E_par(CE) at t = {T}",
+                sel("E_par", "dual")[:, T] - sel("E_par", "ce")[:, T],
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_Morc",
+                "Overall, the dual MPC achieves lower regulation cost and oracle mismatch",
+                "time-mean of M_orc, dual minus CE",
+                np.mean(sel("M_orc", "dual")[:, :T], 1) - np.mean(sel("M_orc", "ce")[:, :T], 1),
+                "<",
+            )
+        )
+        if "post_J_reg" in ds and {"dual", "ce"} <= set(ds["model"].values):
+            pj = ds["post_J_reg"].isel(time=T - 1)
+            pe = ds["post_E_par"]
+            claims.append(
+                _claim(
+                    "post_dual_more_accurate",
+                    "the identified model under dual MPC is more accurate",
+                    "post-learning model error E_par, dual-learned minus CE-learned model",
+                    np.asarray(pe.sel(model="dual") - pe.sel(model="ce")),
+                    "<",
+                )
+            )
+            claims.append(
+                _claim(
+                    "post_dual_lower_J",
+                    "and leads to better closed-loop performance even when both controllers use the same cost "
+                    "function (alpha = 0)",
+                    "post-learning J_reg at the final step, dual-learned minus CE-learned model",
+                    np.asarray(pj.sel(model="dual") - pj.sel(model="ce")),
+                    "<",
+                )
+            )
+        else:
+            claims.append(
+                _skipped(
+                    "post_dual_lower_J",
+                    "post-learning: dual's model performs better",
+                    "needs the post-learning evaluation",
+                )
+            )
+    else:
+        claims.append(
+            _skipped(
+                "dual_lower_J",
+                "dual attains a lower cumulative regulation cost than CE",
+                "needs both the dual and the CE method",
+            )
+        )
+    return claims
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "n/a"
+    return f"{x:.4g}"
+
+
+def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
+    """Convexity and certificate facts of the run for the report."""
+    out: dict[str, Any] = {}
+    if "qp_path_dual" in ds:
+        path = ds["qp_path_dual"].values
+        valid = path >= 0
+        out["nonconvex_fraction"] = {
+            str(mth): float(np.mean(path[i][valid[i]] == 2)) for i, mth in enumerate(ds["method"].values)
+        }
+        out["first_convex_step_dual"] = None
+        if "dual" in ds["method"].values:
+            pd_ = ds["qp_path_dual"].sel({"method": "dual"}).values
+            steps = [int(np.argmax(row != 2)) if np.any(row[row >= 0] != 2) else None for row in pd_]
+            out["first_convex_step_dual"] = steps
+    if "kkt_max" in ds:
+        out["kkt_max"] = float(np.nanmax(ds["kkt_max"].values))
+    if "lambda_min_L" in ds:
+        out["lambda_min_L_t0"] = float(ds["lambda_min_L"].isel(time=0).values.min())
+    return out
+
+
+def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, command: str | None = None) -> str:
+    """The report as Markdown: setting, claims table, details, diagnostics."""
+    claims = evaluate_claims(ds) if claims is None else claims
+    E = ds.sizes["episode"]
+    T = ds.sizes["time"] - 1
+    n_rep = sum(c.verdict == REPRODUCED for c in claims)
+    n_eval = sum(c.verdict != SKIPPED for c in claims)
+    lines = [
+        "# Reproduction report",
+        "",
+        f"{n_rep} of {n_eval} evaluated claims reproduced; methods {list(map(str, ds['method'].values))}, "
+        f"E = {E} episodes, T = {T} steps, seed = {ds.attrs.get('seed')}, dualmpc {ds.attrs.get('dualmpc_version')}.",
+        "",
+    ]
+    if command:
+        lines += [f"Made by: `{command}`", ""]
+    lines += [
+        "Each statistic is paired over episodes (common noise). Interval: 95% Student-t. "
+        "Verdict 'reproduced' needs the whole interval on the claimed side of the threshold.",
+        "",
+        "| claim | statistic | claimed | mean | 95% CI | wins | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in claims:
+        if c.verdict == SKIPPED:
+            lines.append(f"| {c.quote} | {c.statistic} | | | | | {c.verdict} |")
+            continue
+        lines.append(
+            f"| {c.quote} | {c.statistic} | {c.direction} {c.threshold:g} | {_fmt(c.mean)} | "
+            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {c.wins}/{c.episodes} | **{c.verdict}** |"
+        )
+    diag = diagnostics(ds)
+    lines += ["", "## Convexity and certificates", ""]
+    if "lambda_min_L_t0" in diag:
+        lines.append(
+            f"- smallest eigenvalue of L(Sigma_0): {diag['lambda_min_L_t0']:.6g} "
+            "(the paper asks for L > 0; its alpha = 1 violates it: design note, decision 4)"
+        )
+    if "nonconvex_fraction" in diag:
+        frac = ", ".join(f"{k}: {100 * val:.1f}%" for k, val in diag["nonconvex_fraction"].items())
+        lines.append(
+            f"- share of steps whose dual shadow QP was non-convex (solved exactly by face enumeration): {frac}"
+        )
+    if diag.get("first_convex_step_dual"):
+        fc = [s for s in diag["first_convex_step_dual"] if s is not None]
+        if fc:
+            lines.append(f"- dual run: first step with a convex dual QP: min {min(fc)}, max {max(fc)} over episodes")
+    if "kkt_max" in diag:
+        lines.append(f"- largest relative KKT residual of any QP solved: {diag['kkt_max']:.3g}")
+    lines += [
+        "",
+        "## Mean final values per method",
+        "",
+        "| method | J_reg(T-1) | tr Sigma(T) | E_par(T) | mean M_orc |",
+        "|---|---|---|---|---|",
+    ]
+    for mth in ds["method"].values:
+        d = ds.sel({"method": mth})
+        lines.append(
+            f"| {mth} | {_fmt(float(d['J_reg'].isel(time=T - 1).mean()))} | {_fmt(float(d['tr_Sigma'].isel(time=T).mean()))} | "
+            f"{_fmt(float(d['E_par'].isel(time=T).mean()))} | {_fmt(float(d['M_orc'].isel(time=slice(0, T)).mean()))} |"
+        )
+    if "post_J_reg" in ds:
+        lines += [
+            "",
+            "## Post-learning evaluation (alpha = 0, frozen models)",
+            "",
+            "| model | J_reg(T-1) mean | std | E_par |",
+            "|---|---|---|---|",
+        ]
+        for mdl in ds["model"].values:
+            pj = ds["post_J_reg"].sel(model=mdl).isel(time=T - 1)
+            lines.append(
+                f"| {mdl} | {_fmt(float(pj.mean()))} | {_fmt(float(pj.std(ddof=1)) if E > 1 else float('nan'))} | "
+                f"{_fmt(float(ds['post_E_par'].sel(model=mdl).mean()))} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def render_table(claims: list[Claim]) -> str:
+    """A compact plain-text table for the terminal."""
+    rows = [("claim", "mean [95% CI]", "wins", "verdict")]
+    for c in claims:
+        if c.verdict == SKIPPED:
+            rows.append((c.key, "", "", c.verdict))
+        else:
+            rows.append(
+                (
+                    c.key,
+                    f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] ({c.direction}{c.threshold:g})",
+                    f"{c.wins}/{c.episodes}",
+                    c.verdict,
+                )
+            )
+    widths = [max(len(r[i]) for r in rows) for i in range(4)]
+    out = []
+    for j, r in enumerate(rows):
+        out.append("  ".join(s.ljust(w) for s, w in zip(r, widths, strict=True)).rstrip())
+        if j == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
