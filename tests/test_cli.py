@@ -1,0 +1,171 @@
+"""The `dualmpc` command: outputs, exit codes, messages, no partial results."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dualmpc.cli import main
+from dualmpc.config import load_config, paper_config
+from dualmpc.results import read_results
+
+
+def test_config_prints_the_paper_preset(capsys, tmp_path):
+    assert main(["config"]) == 0
+    text = capsys.readouterr().out
+    path = tmp_path / "c.toml"
+    path.write_text(text)
+    assert load_config(path) == paper_config()
+
+
+def test_paper_small_run_writes_results_and_report(tmp_path, capsys):
+    out = tmp_path / "out"
+    rc = main(
+        [
+            "paper",
+            "--episodes",
+            "2",
+            "--steps",
+            "12",
+            "--seed",
+            "3",
+            "--alpha",
+            "0.5",
+            "--out",
+            str(out),
+            "--no-figures",
+        ]
+    )
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "verdict" in printed and f"wrote {out / 'results.nc'}" in printed
+    ds = read_results(out / "results.nc")
+    assert ds.sizes["episode"] == 2 and ds.sizes["time"] == 13 and ds.attrs["seed"] == 3
+    assert "alpha = 0.5" in ds.attrs["config_toml"]
+    report = (out / "report.md").read_text()
+    assert report.startswith("# Reproduction report") and "| claim |" in report
+    assert load_config(out / "config.toml").study.alpha == 0.5
+    # report and plot subcommands redo outputs from the file
+    (out / "report.md").unlink()
+    assert main(["report", str(out / "results.nc")]) == 0
+    assert (out / "report.md").read_text() == report
+
+
+def test_config_file_and_flags(tmp_path):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text('[study]\nsteps = 6\nepisodes = 2\nmethods = ["dual", "ce"]\n')
+    out = tmp_path / "o"
+    assert main(["paper", "--config", str(cfg), "--episodes", "1", "--out", str(out), "--no-figures"]) == 0
+    ds = read_results(out / "results.nc")
+    assert ds.sizes["episode"] == 1 and ds.sizes["time"] == 7 and list(ds["method"].values) == ["dual", "ce"]
+
+
+@pytest.mark.parametrize(
+    ("toml", "match"),
+    [
+        ("[study]\nepisdoes = 3\n", r"\[study\]: expected keys among .* found unknown \['episdoes'\]"),
+        ('[study]\nsteps = "many"\n', r"study.steps: expected an integer, found str"),
+        ("[study]\nsteps = 0\n", r"study.steps: expected an integer >= 1, found 0"),
+        ("[study]\nalpha = -2.0\n", r"study.alpha: expected a value >= 0, found -2"),
+        ("[cost]\nN = 0\n", r"N: expected an integer >= 1, found 0"),
+        ("[study\n", r"expected valid TOML"),
+    ],
+)
+def test_bad_config_file_exits_nonzero_without_results(tmp_path, capsys, toml, match):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(toml)
+    out = tmp_path / "o"
+    assert main(["paper", "--config", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dualmpc: error: ")
+    import re
+
+    assert re.search(match, err), err
+    assert not (out / "results.nc").exists()
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "match"),
+    [
+        ("--steps", "0", "--steps: expected a positive integer, found 0"),
+        ("--episodes", "-5", "--episodes: expected a positive integer, found -5"),
+        ("--episodes", "two", "--episodes: expected a positive integer, found 'two'"),
+        ("--seed", "-1", "--seed: expected a non-negative integer, found -1"),
+        ("--alpha", "-0.1", "--alpha: expected a finite number >= 0, found -0.1"),
+        ("--alpha", "nan", "--alpha: expected a finite number >= 0, found nan"),
+    ],
+)
+def test_bad_flags(tmp_path, capsys, flag, value, match):
+    with pytest.raises(SystemExit) as info:
+        main(["paper", flag, value, "--out", str(tmp_path / "o")])
+    assert info.value.code == 2
+    assert match in capsys.readouterr().err
+    assert not (tmp_path / "o" / "results.nc").exists()
+
+
+def test_unwritable_output_folder(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["paper", "--out", str(blocker / "sub"), "--steps", "3", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "--out: expected a writable folder" in err and str(blocker / "sub") in err
+
+
+def test_missing_results_file(tmp_path, capsys):
+    assert main(["report", str(tmp_path / "none.nc")]) == 2
+    assert "results file: expected an existing netCDF file" in capsys.readouterr().err
+
+
+def test_ctrl_c_leaves_no_results_file(tmp_path):
+    out = tmp_path / "o"
+    env = dict(os.environ)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "dualmpc",
+            "paper",
+            "--episodes",
+            "4000",
+            "--steps",
+            "100",
+            "--no-figures",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+    )
+    # wait until the run is under way (the output folder is created after validation), then interrupt
+    deadline = time.monotonic() + 60
+    while not out.exists() and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    time.sleep(1.0)
+    assert proc.poll() is None, "the run finished before it could be interrupted"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert b"interrupted; no partial results file was written" in err
+    assert not (out / "results.nc").exists()
+    assert [p for p in out.iterdir()] == []
+
+
+def test_reproducible_from_the_command(tmp_path):
+    args = ["paper", "--episodes", "2", "--steps", "10", "--no-figures"]
+    assert main([*args, "--out", str(tmp_path / "a")]) == 0
+    assert main([*args, "--out", str(tmp_path / "b")]) == 0
+    a, b = read_results(tmp_path / "a" / "results.nc"), read_results(tmp_path / "b" / "results.nc")
+    for name in a.data_vars:
+        np.testing.assert_array_equal(a[name].values, b[name].values)
+    assert (
+        Path(tmp_path / "a" / "report.md").read_text().split("\n", 3)[2]
+        == Path(tmp_path / "b" / "report.md").read_text().split("\n", 3)[2]
+    )

@@ -1,0 +1,97 @@
+"""The results file: data contract, atomic write, read back."""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import xarray as xr
+
+import dualmpc as dm
+from dualmpc.config import load_config, paper_config
+from dualmpc.results import VARIABLES, ResultsError, read_results, write_results
+from dualmpc.study import run_study
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+@pytest.fixture(scope="module")
+def ds() -> xr.Dataset:
+    return run_study(paper_config().replace(steps=12, episodes=2))
+
+
+def test_every_contract_variable_is_present_and_documented(ds):
+    design = {
+        "x",
+        "u",
+        "u_ce",
+        "u_dual",
+        "u_dual_eps",
+        "u_oracle",
+        "theta_hat",
+        "Sigma",
+        "S",
+        "G",
+        "E_par",
+        "M_orc",
+        "stage_cost",
+        "J_reg",
+        "tr_Sigma",
+        "lambda_min_L",
+        "lambda_min_H",
+        "qp_path_dual",
+    }
+    assert design <= set(ds.data_vars)
+    for name, (dims, desc, eq) in VARIABLES.items():
+        assert ds[name].dims == dims
+        assert ds[name].attrs["description"] == desc and ds[name].attrs["equation"] == eq
+    readme = README.read_text()
+    for name in ds.data_vars:
+        assert re.search(rf"\| `{re.escape(str(name))}` \|", readme), f"README does not document {name}"
+
+
+def test_attributes_say_how_the_file_was_made(ds, tmp_path):
+    assert ds.attrs["seed"] == 0 and ds.attrs["seed_entropy"] == str(np.random.SeedSequence(0).entropy)
+    assert ds.attrs["dualmpc_version"] == dm.__version__ and ds.attrs["schema_version"] == 1
+    cfg_path = tmp_path / "c.toml"
+    cfg_path.write_text(ds.attrs["config_toml"])
+    assert load_config(cfg_path) == paper_config().replace(steps=12, episodes=2)
+
+
+def test_write_read_round_trip(ds, tmp_path):
+    path = write_results(ds, tmp_path / "sub" / "results.nc")
+    back = read_results(path)
+    xr.testing.assert_identical(back.drop_attrs(), ds.drop_attrs())
+    assert back.attrs["config_toml"] == ds.attrs["config_toml"]
+    assert [p.name for p in path.parent.iterdir()] == ["results.nc"]  # no temporary left over
+
+
+def test_failed_write_leaves_no_file_and_keeps_the_old_one(ds, tmp_path, monkeypatch):
+    path = write_results(ds, tmp_path / "results.nc")
+    before = path.read_bytes()
+
+    def boom(self, target, *args, **kwargs):
+        Path(target).write_bytes(b"partial")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(xr.Dataset, "to_netcdf", boom)
+    with pytest.raises(KeyboardInterrupt):
+        write_results(ds, path)
+    assert path.read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["results.nc"]
+
+
+def test_read_errors(tmp_path):
+    with pytest.raises(ResultsError, match="expected an existing netCDF file"):
+        read_results(tmp_path / "nope.nc")
+    junk = tmp_path / "junk.nc"
+    junk.write_bytes(b"not netcdf")
+    with pytest.raises(ResultsError, match="expected a readable netCDF file"):
+        read_results(junk)
+    other = tmp_path / "other.nc"
+    xr.Dataset({"a": ("t", np.arange(3.0))}).to_netcdf(other, engine="h5netcdf")
+    with pytest.raises(ResultsError, match="expected a dualmpc results file"):
+        read_results(other)
