@@ -316,6 +316,9 @@ def solve_box_qp(
     max_enum_size: int = 12,
     on_failure: Literal["raise", "flag"] = "raise",
     validate: bool = True,
+    backend: Literal["auto", "numba", "numpy"] = "auto",
+    compute_lambda_min: bool = True,
+    threads: int | None = None,
 ) -> BoxQPSolution:
     """Solve a batch of box-constrained QPs ``min 1/2 u'Hu + f'u  s.t.  lb <= u <= ub``.
 
@@ -347,6 +350,16 @@ def solve_box_qp(
         or return it with ``status == STATUS_FAILED``.
     validate : bool
         Check the inputs (shapes, finiteness, symmetry, ``lb <= ub``).
+    backend : {"auto", "numba", "numpy"}
+        The compiled kernel (default when numba is importable and every bound is finite) or the
+        numpy reference path. They take the same decisions and agree to rounding; the compiled
+        kernel solves the small systems by Cholesky and finds ``lambda_min`` by Jacobi rotations.
+    compute_lambda_min : bool
+        Compiled backend only: with ``False`` convexity is decided by a Cholesky factorisation
+        (pivots > ``pd_tol * max(1, max|H|)``) and ``lambda_min`` is returned as NaN, which is faster
+        for large ``k``.
+    threads : int, optional
+        Threads of the compiled backend (default: the usable cores).
 
     Returns
     -------
@@ -394,6 +407,22 @@ def solve_box_qp(
     lbf = np.broadcast_to(lba, (*batch, k)).reshape(-1, k)
     ubf = np.broadcast_to(uba, (*batch, k)).reshape(-1, k)
     nb = ff.shape[0]
+
+    from .closed_loop import resolve_backend
+
+    if (
+        resolve_backend(backend) == "numba"
+        and nb
+        and k
+        and np.all(np.isfinite(lbf))
+        and np.all(np.isfinite(ubf))
+        and (max_iter is None or max_iter >= 1)
+    ):
+        return _solve_numba(
+            Hf, ff, lbf, ubf, batch, k, warm_start=warm_start, tol=tol, pd_tol=pd_tol, max_iter=max_iter,
+            max_enum_size=max_enum_size, nonconvex=nonconvex, method=method, on_failure=on_failure,
+            compute_lambda_min=compute_lambda_min, threads=threads,
+        )  # fmt: skip
 
     lam = np.linalg.eigvalsh(Hf) if nb else np.zeros((0, k))
     lam_min = lam[:, 0] if k else np.zeros(nb)
@@ -490,4 +519,89 @@ def solve_box_qp(
         lambda_min=np.asarray(lam_min, dtype=np.float64).reshape(batch),
         iterations=iters.reshape(batch),
         active=_state_from_u(u, lbf, ubf).reshape(*batch, k),
+    )
+
+
+def _solve_numba(
+    Hf: F64,
+    ff: F64,
+    lbf: F64,
+    ubf: F64,
+    batch: tuple[int, ...],
+    k: int,
+    *,
+    warm_start: ArrayLike | None,
+    tol: float,
+    pd_tol: float,
+    max_iter: int | None,
+    max_enum_size: int,
+    nonconvex: str,
+    method: str,
+    on_failure: str,
+    compute_lambda_min: bool,
+    threads: int | None,
+) -> BoxQPSolution:
+    """The compiled path of :func:`solve_box_qp` (flat batch in, shaped solution out)."""
+    from . import _kernels as K
+    from .closed_loop import _run_split, default_threads
+
+    nb = ff.shape[0]
+    if warm_start is not None:
+        ws = v.array("warm_start", warm_start, (None,))
+        if ws.shape[-1:] != (k,):
+            raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
+        state = np.array(np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(nb, k), order="C")
+    else:
+        state = np.zeros((nb, k), dtype=np.int8)
+    # writeable C-contiguous float64 (read-only broadcast views would compile a second signature)
+    Hc, fc, lc, uc = (np.require(a, dtype=np.float64, requirements=("C", "W", "A")) for a in (Hf, ff, lbf, ubf))
+    u = np.empty((nb, k))
+    status = np.empty(nb, dtype=np.int8)
+    path = np.empty(nb, dtype=np.int8)
+    kkt = np.empty(nb)
+    lam = np.empty(nb)
+    iters = np.empty(nb, dtype=np.int32)
+    code = np.empty(nb, dtype=np.int8)
+    mi = max(10, 2 * k) if max_iter is None else int(max_iter)
+    want_lam = bool(compute_lambda_min) or method == "enumerate"
+
+    def work(a: int, b: int) -> None:
+        res = K.boxqp_batch(
+            Hc[a:b], fc[a:b], lc[a:b], uc[a:b], state[a:b], pd_tol, tol, mi, max_enum_size,
+            want_lam, nonconvex == "raise", method == "enumerate",
+        )  # fmt: skip
+        u[a:b], status[a:b], path[a:b], kkt[a:b], lam[a:b], iters[a:b], code[a:b] = res
+
+    _run_split(work, nb, default_threads() if threads is None else threads)
+    if np.any(code == 1):
+        i = int(np.flatnonzero(code == 1)[0])
+        raise NonConvexError(
+            f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam[i]:.6g} "
+            f"for problem {np.unravel_index(i, batch) if batch else ()}"
+        )
+    if np.any(code == 3):
+        raise ProblemTooLargeError(
+            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
+            f"(3^k faces), found k = {k}"
+        )
+    if method == "enumerate":
+        convex = lam > pd_tol * np.maximum(1.0, np.abs(lam))
+        status = np.where((status == STATUS_GLOBAL) & convex, STATUS_OPTIMAL, status).astype(np.int8)
+    if on_failure == "raise" and np.any(status == STATUS_FAILED):
+        i = int(np.flatnonzero(status == STATUS_FAILED)[0])
+        raise UncertifiedSolutionError(
+            f"solve_box_qp: expected a certified solution (relative KKT residual <= {tol:g}), "
+            f"found residual {kkt[i]:.3g} for problem {np.unravel_index(i, batch) if batch else ()} "
+            f"(lambda_min(H) = {lam[i]:.3g}, path {PATH_NAMES[int(path[i])]})"
+        )
+    obj = _objective(Hc, fc, u)
+    return BoxQPSolution(
+        u=u.reshape(*batch, k),
+        objective=obj.reshape(batch),
+        status=status.reshape(batch),
+        path=path.reshape(batch),
+        kkt=kkt.reshape(batch),
+        lambda_min=lam.reshape(batch),
+        iterations=iters.reshape(batch),
+        active=state.reshape(*batch, k),
     )

@@ -21,8 +21,12 @@ the number of episodes, the batch or the chunk it is computed in.
 
 from __future__ import annotations
 
+import itertools
+import os
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,11 +36,86 @@ from .information import _info_weight
 from .policies import CEPolicy, DualPolicy, MPCCost, OraclePolicy
 from .systems import LinearSystem
 
-__all__ = ["EVAL_PHASE", "LEARN_PHASE", "LearningSpec", "episode_noise", "simulate_learning", "simulate_post_learning"]
+__all__ = [
+    "EVAL_PHASE",
+    "LEARN_PHASE",
+    "LearningSpec",
+    "default_threads",
+    "episode_noise",
+    "numba_available",
+    "resolve_backend",
+    "simulate_learning",
+    "simulate_post_learning",
+]
 
 F64 = NDArray[np.float64]
 LEARN_PHASE = 0
 EVAL_PHASE = 1
+
+Backend = Literal["auto", "numba", "numpy"]
+_METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2}
+_NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}
+
+
+def numba_available() -> bool:
+    """Whether the compiled kernels (numba) can be used."""
+    try:
+        import numba  # noqa: F401
+    except ImportError:  # pragma: no cover - numba is a dependency
+        return False
+    return True
+
+
+def resolve_backend(backend: str, *, belief_form: str = "covariance") -> Literal["numba", "numpy"]:
+    """``"numba"`` or ``"numpy"`` for a requested backend (``"auto"``: numba when importable).
+
+    The compiled kernels implement the covariance and Joseph forms of the belief update; the
+    information form always runs on the numpy reference path.
+    """
+    from .exceptions import OutOfRangeError
+
+    if backend not in ("auto", "numba", "numpy"):
+        raise OutOfRangeError(f"backend: expected 'auto', 'numba' or 'numpy', found {backend!r}")
+    if backend == "numpy" or belief_form == "information":
+        return "numpy"
+    if not numba_available():
+        if backend == "numba":
+            raise OutOfRangeError("backend: expected numba to be importable for backend='numba', found it missing")
+        return "numpy"
+    return "numba"
+
+
+def default_threads() -> int:
+    """Worker threads for the compiled kernels: ``DUALMPC_THREADS`` or the number of usable cores."""
+    env = os.environ.get("DUALMPC_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _c(a: Any, dtype: Any = np.float64) -> NDArray[Any]:
+    """A writeable C-contiguous copy: the compiled kernels get one array type, hence one signature."""
+    return np.array(a, dtype=dtype, order="C")
+
+
+def _run_split(fn: Callable[[int, int], None], total: int, threads: int) -> None:
+    """Call ``fn(start, stop)`` on contiguous slices of ``range(total)`` on ``threads`` threads.
+
+    Each item (a pair or a problem) is computed independently of the others, so the split does
+    not change any number.
+    """
+    threads = max(1, min(threads, total))
+    if threads == 1:
+        fn(0, total)
+        return
+    bounds = np.linspace(0, total, threads + 1).astype(int)
+    with ThreadPoolExecutor(max_workers=threads) as pool:
+        futures = [pool.submit(fn, int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+        for fut in futures:
+            fut.result()
 
 
 def episode_noise(
@@ -68,7 +147,13 @@ class LearningSpec:
 
 
 def simulate_learning(
-    spec: LearningSpec, noise: F64, *, progress: Callable[[int, int], None] | None = None
+    spec: LearningSpec,
+    noise: F64,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    backend: Backend = "auto",
+    store_belief: bool = True,
+    threads: int | None = None,
 ) -> dict[str, F64]:
     """Run Algorithm 1 for all methods and episodes; return every trace.
 
@@ -87,8 +172,21 @@ def simulate_learning(
         ``theta_hat`` (M, E, T+1, p); ``Sigma`` (M, E, T+1, p, p); ``S``, ``G``, ``E_par``, ``M_orc``,
         ``stage_cost``, ``info_gain``, ``info_gain_approx``, ``lambda_min_L``, ``lambda_min_H``,
         ``lambda_min_H_eps``, ``kkt_max`` (M, E, T); ``qp_path_dual``, ``qp_path_dual_eps`` (M, E, T) int8;
-        ``E_par_final`` (M, E) and ``tr_Sigma`` (M, E, T+1).
+        ``E_par_final`` (M, E), ``theta_final`` (M, E, p) and ``tr_Sigma`` (M, E, T+1).
+        With ``store_belief=False`` (compiled backend only) ``theta_hat`` and ``Sigma`` are omitted.
+
+    Other Parameters
+    ----------------
+    backend : {"auto", "numba", "numpy"}
+        The compiled kernels (default when numba is importable) or the numpy reference path;
+        they agree to rounding (about 1e-12).
+    store_belief : bool
+        Keep the full ``theta_hat`` and ``Sigma`` traces.
+    threads : int, optional
+        Threads for the compiled kernels (default :func:`default_threads`).
     """
+    if resolve_backend(backend, belief_form=spec.belief_form) == "numba":
+        return _simulate_learning_numba(spec, noise, store_belief=store_belief, threads=threads, progress=progress)
     sysm, cost = spec.system, spec.cost
     n, m, p = sysm.n, sysm.m, sysm.p
     E, T = noise.shape[0], noise.shape[1]
@@ -177,12 +275,146 @@ def simulate_learning(
     out["theta_hat"][:, :, T] = theta
     out["Sigma"][:, :, T] = Sigma
     out["E_par_final"] = np.linalg.norm(theta - theta_star, axis=-1)
+    out["theta_final"] = theta
     out["tr_Sigma"] = np.trace(out["Sigma"], axis1=-2, axis2=-1)
     return out
 
 
+_SCALAR_NAMES = (
+    ("S", "I_S"),
+    ("G", "I_G"),
+    ("E_par", "I_EPAR"),
+    ("M_orc", "I_MORC"),
+    ("stage_cost", "I_STAGE"),
+    ("info_gain", "I_INFO"),
+    ("info_gain_approx", "I_INFO_APX"),
+    ("lambda_min_L", "I_LAM_L"),
+    ("lambda_min_H", "I_LAM_H"),
+    ("lambda_min_H_eps", "I_LAM_HE"),
+    ("kkt_max", "I_KKT"),
+)
+
+
+def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec) -> None:
+    from . import _kernels as K
+    from .exceptions import NonConvexError, ProblemTooLargeError, UncertifiedSolutionError
+
+    codes = set(np.unique(err).tolist()) - {K.ERR_NONE}
+    if not codes:
+        return
+    if K.ERR_NONCONVEX in codes:
+        raise NonConvexError(
+            f"alpha: expected alpha below the largest value that keeps the dual QP convex (nonconvex='raise'), "
+            f"found alpha = {spec.alpha:g} with a non-convex dual QP; use nonconvex='global' (exact) or 'clip'"
+        )
+    if K.ERR_TOO_LARGE in codes:
+        raise ProblemTooLargeError(
+            f"N * m: expected at most 12 decision variables for the exact non-convex path, found {spec.cost.N * spec.cost.m}"
+        )
+    if K.ERR_BELIEF in codes:
+        raise UncertifiedSolutionError(
+            "Sigma: expected a positive definite innovation covariance, found a failed factorisation"
+        )
+    raise UncertifiedSolutionError(
+        "solve_box_qp: expected certified QP solutions (KKT residual <= 1e-10), found a failure"
+    )
+
+
+def _simulate_learning_numba(
+    spec: LearningSpec,
+    noise: F64,
+    *,
+    store_belief: bool,
+    threads: int | None,
+    progress: Callable[[int, int], None] | None,
+) -> dict[str, F64]:
+    from . import _kernels as K
+
+    sysm, cost = spec.system, spec.cost
+    n, m, p = sysm.n, sysm.m, sysm.p
+    E, T = noise.shape[0], noise.shape[1]
+    M = len(spec.methods)
+    npairs = M * E
+    method_code = np.repeat([_METHOD_CODES[mth] for mth in spec.methods], E).astype(np.int64)
+    episode_idx = np.tile(np.arange(E), M).astype(np.int64)
+    xs = np.empty((npairs, T + 1, n))
+    us = np.empty((npairs, T, m))
+    uce, udu, ude, uor = (np.empty((npairs, T, m)) for _ in range(4))
+    ths = np.empty((npairs, T + 1, p)) if store_belief else np.empty((npairs, 1, p))
+    Sigs = np.empty((npairs, T + 1, p, p)) if store_belief else np.empty((npairs, 1, p, p))
+    trS = np.empty((npairs, T + 1))
+    scal = np.empty((npairs, T, K.N_SCAL))
+    fe = np.empty(npairs)
+    ft = np.empty((npairs, p))
+    err = np.zeros(npairs, dtype=np.int8)
+    noise_c = _c(noise, dtype=np.float64)
+    consts = (
+        _c(sysm.A),
+        _c(sysm.B),
+        _c(cost.Q),
+        _c(cost.R),
+        _c(cost.P),
+        int(cost.N),
+        _c(cost.u_min),
+        _c(cost.u_max),
+        float(sysm.sigma_w2),
+        float(spec.alpha),
+        float(spec.eps),
+        _c(spec.theta0, dtype=np.float64),
+        _c(spec.Sigma0, dtype=np.float64),
+        _c(spec.x0, dtype=np.float64),
+        spec.belief_form == "joseph",
+        _NONCONVEX_CODES[spec.nonconvex],
+        0.9,
+        bool(store_belief),
+    )
+
+    def work(a: int, b: int) -> None:
+        K.learn_kernel(
+            method_code[a:b], episode_idx[a:b], noise_c, *consts,
+            xs[a:b], us[a:b], uce[a:b], udu[a:b], ude[a:b], uor[a:b], ths[a:b], Sigs[a:b], trS[a:b],
+            scal[a:b], fe[a:b], ft[a:b], err[a:b],
+        )  # fmt: skip
+
+    _run_split(work, npairs, default_threads() if threads is None else threads)
+    _raise_kernel_error(err, spec)
+    if progress is not None:
+        progress(T, T)
+
+    def r(a: NDArray[Any]) -> NDArray[Any]:
+        return a.reshape(M, E, *a.shape[1:])
+
+    out: dict[str, F64] = {
+        "x": r(xs),
+        "u": r(us),
+        "u_ce": r(uce),
+        "u_dual": r(udu),
+        "u_dual_eps": r(ude),
+        "u_oracle": r(uor),
+        "tr_Sigma": r(trS),
+        "E_par_final": r(fe),
+        "theta_final": r(ft),
+    }
+    if store_belief:
+        out["theta_hat"] = r(ths)
+        out["Sigma"] = r(Sigs)
+    for name, idx in _SCALAR_NAMES:
+        out[name] = r(_c(scal[:, :, getattr(K, idx)]))
+    out["qp_path_dual"] = r(scal[:, :, K.I_PATH_DU].astype(np.int8))
+    out["qp_path_dual_eps"] = r(scal[:, :, K.I_PATH_DE].astype(np.int8))
+    return out
+
+
 def simulate_post_learning(
-    system: LinearSystem, cost: MPCCost, A_models: F64, B_models: F64, x0: F64, noise: F64
+    system: LinearSystem,
+    cost: MPCCost,
+    A_models: F64,
+    B_models: F64,
+    x0: F64,
+    noise: F64,
+    *,
+    backend: Backend = "auto",
+    threads: int | None = None,
 ) -> dict[str, F64]:
     """Post-learning evaluation (decision 9): CE MPC (alpha = 0) with frozen models, no belief update.
 
@@ -200,6 +432,8 @@ def simulate_post_learning(
     dict of ndarray
         ``x`` (K, E, T+1, n), ``u`` (K, E, T, m), ``stage_cost`` (K, E, T).
     """
+    if resolve_backend(backend) == "numba":
+        return _post_numba(system, cost, A_models, B_models, x0, noise, threads=threads)
     K, E = A_models.shape[:2]
     T = noise.shape[1]
     n, m = system.n, system.m
@@ -220,3 +454,46 @@ def simulate_post_learning(
         x = x @ system.A.T + u @ system.B.T + noise[:, t][None]
     xs[:, :, T] = x
     return {"x": xs, "u": us, "stage_cost": stage}
+
+
+def _post_numba(
+    system: LinearSystem, cost: MPCCost, A_models: F64, B_models: F64, x0: F64, noise: F64, *, threads: int | None
+) -> dict[str, F64]:
+    from . import _kernels as K
+    from .exceptions import UncertifiedSolutionError
+
+    nK, E = A_models.shape[:2]
+    T = noise.shape[1]
+    n, m = system.n, system.m
+    npairs = nK * E
+    Am = _c(A_models.reshape(npairs, n, n), dtype=np.float64)
+    Bm = _c(B_models.reshape(npairs, n, m), dtype=np.float64)
+    episode_idx = np.tile(np.arange(E), nK).astype(np.int64)
+    xs = np.empty((npairs, T + 1, n))
+    xs[:, 0] = x0
+    us = np.empty((npairs, T, m))
+    stage = np.empty((npairs, T))
+    err = np.zeros(npairs, dtype=np.int8)
+    noise_c = _c(noise, dtype=np.float64)
+    consts = (
+        _c(system.A),
+        _c(system.B),
+        _c(cost.Q),
+        _c(cost.R),
+        _c(cost.P),
+        int(cost.N),
+        _c(cost.u_min),
+        _c(cost.u_max),
+    )
+
+    def work(a: int, b: int) -> None:
+        K.post_kernel(Am[a:b], Bm[a:b], episode_idx[a:b], noise_c, *consts, xs[a:b], us[a:b], stage[a:b], err[a:b])
+
+    _run_split(work, npairs, default_threads() if threads is None else threads)
+    if np.any(err != K.ERR_NONE):
+        raise UncertifiedSolutionError("post-learning: expected certified CE QP solutions, found a failure")
+    return {
+        "x": xs.reshape(nK, E, T + 1, n),
+        "u": us.reshape(nK, E, T, m),
+        "stage_cost": stage.reshape(nK, E, T),
+    }

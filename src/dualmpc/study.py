@@ -8,7 +8,16 @@ import numpy as np
 import xarray as xr
 
 from .belief import mat
-from .closed_loop import EVAL_PHASE, LEARN_PHASE, LearningSpec, episode_noise, simulate_learning, simulate_post_learning
+from .closed_loop import (
+    EVAL_PHASE,
+    LEARN_PHASE,
+    Backend,
+    LearningSpec,
+    episode_noise,
+    resolve_backend,
+    simulate_learning,
+    simulate_post_learning,
+)
 from .config import StudyConfig, paper_config
 from .exceptions import InvalidTypeError
 from .results import build_dataset
@@ -16,7 +25,13 @@ from .results import build_dataset
 __all__ = ["run_study"]
 
 
-def run_study(config: StudyConfig | None = None, *, progress: Callable[[int, int], None] | None = None) -> xr.Dataset:
+def run_study(
+    config: StudyConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    backend: Backend = "auto",
+    threads: int | None = None,
+) -> xr.Dataset:
     """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
 
     Learning phase: every applied method of ``config.study.methods`` in closed loop over
@@ -29,6 +44,11 @@ def run_study(config: StudyConfig | None = None, *, progress: Callable[[int, int
     config : StudyConfig, optional
     progress : callable, optional
         ``progress(done, total)`` over the time steps of both phases.
+    backend : {"auto", "numba", "numpy"}
+        Compiled kernels (default when numba is importable) or the numpy reference path; they
+        agree to rounding (about 1e-12, checked by the tests).
+    threads : int, optional
+        Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).
 
     Returns
     -------
@@ -65,17 +85,20 @@ def run_study(config: StudyConfig | None = None, *, progress: Callable[[int, int
         nonconvex=s.nonconvex,
     )
     noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=LEARN_PHASE)
-    learn = simulate_learning(spec, noise, progress=prog(0))
+    used = resolve_backend(backend, belief_form=s.belief_form)
+    learn = simulate_learning(spec, noise, progress=prog(0), backend=used, threads=threads)
 
     post = None
     post_E = None
     models = [*s.methods, "true"]
     if s.post_learning:
-        theta_final = learn["theta_hat"][:, :, -1]  # (M, E, p)
+        theta_final = learn["theta_final"]  # (M, E, p)
         thetas = np.concatenate([theta_final, np.broadcast_to(system.theta, (1, s.episodes, system.p))], axis=0)
         Theta = mat(thetas, n)
         eval_noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=EVAL_PHASE)
-        post = simulate_post_learning(system, cost, Theta[..., :n], Theta[..., n:], spec.x0, eval_noise)
+        post = simulate_post_learning(
+            system, cost, Theta[..., :n], Theta[..., n:], spec.x0, eval_noise, backend=used, threads=threads
+        )
         post_E = np.linalg.norm(thetas - system.theta, axis=-1)
         if progress is not None:
             progress(total, total)
@@ -91,6 +114,7 @@ def run_study(config: StudyConfig | None = None, *, progress: Callable[[int, int
         "dualmpc_version": __version__,
         "system_name": system.name,
         "theta_star": system.theta.tolist(),
+        "backend": used,
     }
     return build_dataset(
         learn=learn,

@@ -1,0 +1,1004 @@
+"""Compiled (numba) kernels: the batched box-QP solver and the fused closed loop of Algorithm 1.
+
+These mirror the numpy reference implementation (:mod:`dualmpc.boxqp`, :mod:`dualmpc.condense`,
+:mod:`dualmpc.belief`, :mod:`dualmpc.closed_loop`) operation by operation, but run one problem
+(or one (method, episode) pair) per iteration of a parallel loop with no temporary arrays, which is
+where the speed comes from. Results agree with the reference path to rounding (tests check 1e-10);
+they are not bit-identical to it because small linear systems are solved by Cholesky here and by
+LU in numpy.
+
+Every kernel works on one problem or pair at a time, so the result for a problem does not depend
+on the batch it is solved in, on the chunking, or on the number of threads.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# status and path codes, as in dualmpc.boxqp
+_OPTIMAL = 0
+_GLOBAL = 1
+_FAILED = -1
+_P_ACTIVE = 0
+_P_FALLBACK = 1
+_P_ENUM = 2
+
+# per-step scalar outputs of the closed-loop kernel (column of `scal`)
+I_S = 0
+I_G = 1
+I_EPAR = 2
+I_MORC = 3
+I_STAGE = 4
+I_INFO = 5
+I_INFO_APX = 6
+I_LAM_L = 7
+I_LAM_H = 8
+I_LAM_HE = 9
+I_KKT = 10
+I_PATH_DU = 11
+I_PATH_DE = 12
+I_ALPHA = 13
+N_SCAL = 14
+
+# error flags of the closed-loop kernel
+ERR_NONE = 0
+ERR_NONCONVEX = 1  # nonconvex = "raise" met a non-convex dual QP
+ERR_UNCERTIFIED = 2  # a QP failed its certificate
+ERR_TOO_LARGE = 3  # a non-convex QP above the enumeration size limit
+ERR_BELIEF = 4  # the innovation covariance was not positive definite
+
+
+# ----------------------------------------------------------------------------------------------
+# small dense linear algebra
+# ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _chol(A, k, L, tol):  # pragma: no cover - compiled
+    """Lower Cholesky factor of A[:k, :k] into L; False if a pivot is <= tol."""
+    for j in range(k):
+        s = A[j, j]
+        for q in range(j):
+            s -= L[j, q] * L[j, q]
+        if not s > tol:
+            return False
+        d = math.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, k):
+            s2 = A[i, j]
+            for q in range(j):
+                s2 -= L[i, q] * L[j, q]
+            L[i, j] = s2 / d
+    return True
+
+
+@njit(cache=True)
+def _chol_solve(L, k, b, out):  # pragma: no cover - compiled
+    """Solve (L L') out = b for the first k entries."""
+    for i in range(k):
+        s = b[i]
+        for q in range(i):
+            s -= L[i, q] * out[q]
+        out[i] = s / L[i, i]
+    for i in range(k - 1, -1, -1):
+        s = out[i]
+        for q in range(i + 1, k):
+            s -= L[q, i] * out[q]
+        out[i] = s / L[i, i]
+
+
+@njit(cache=True)
+def _eig_min_max(A, k, W):  # pragma: no cover - compiled
+    """Smallest and largest eigenvalue of the symmetric A[:k, :k] by cyclic Jacobi rotations (W: scratch)."""
+    for i in range(k):
+        for j in range(k):
+            W[i, j] = A[i, j]
+    if k == 1:
+        return W[0, 0], W[0, 0]
+    for _sweep in range(60):
+        off = 0.0
+        tot = 0.0
+        for i in range(k):
+            for j in range(k):
+                if i != j:
+                    off += W[i, j] * W[i, j]
+                tot += W[i, j] * W[i, j]
+        if off <= 1e-30 * tot or off == 0.0:
+            break
+        for p in range(k - 1):
+            for q in range(p + 1, k):
+                apq = W[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (W[q, q] - W[p, p]) / (2.0 * apq)
+                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                s = t * c
+                for r in range(k):
+                    wrp = W[r, p]
+                    wrq = W[r, q]
+                    W[r, p] = c * wrp - s * wrq
+                    W[r, q] = s * wrp + c * wrq
+                for r in range(k):
+                    wpr = W[p, r]
+                    wqr = W[q, r]
+                    W[p, r] = c * wpr - s * wqr
+                    W[q, r] = s * wpr + c * wqr
+    lo = W[0, 0]
+    hi = W[0, 0]
+    for i in range(1, k):
+        lo = min(lo, W[i, i])
+        hi = max(hi, W[i, i])
+    return lo, hi
+
+
+# ----------------------------------------------------------------------------------------------
+# box QP
+# ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _kkt(H, f, lb, ub, u, k):  # pragma: no cover - compiled
+    """Relative KKT residual (see dualmpc.boxqp.kkt_residual)."""
+    res = 0.0
+    fmax = 0.0
+    humax = 0.0
+    for i in range(k):
+        hu = 0.0
+        for j in range(k):
+            hu += H[i, j] * u[j]
+        g = hu + f[i]
+        humax = max(humax, abs(hu))
+        fmax = max(fmax, abs(f[i]))
+        at_lb = u[i] <= lb[i]
+        at_ub = u[i] >= ub[i]
+        if at_lb and at_ub:
+            r = 0.0
+        elif at_lb:
+            r = max(-g, 0.0)
+        elif at_ub:
+            r = max(g, 0.0)
+        else:
+            r = abs(g)
+        viol = max(max(lb[i] - u[i], u[i] - ub[i]), 0.0)
+        res = max(res, max(r, viol))
+    return res / (1.0 + fmax + humax)
+
+
+@njit(cache=True)
+def _solve_face(H, f, lb, ub, state, k, u, M, Lw, rhs, sol, fidx):  # pragma: no cover - compiled
+    """Minimise over the face `state` (free variables by Cholesky of H_FF); False if H_FF is not PD."""
+    nf = 0
+    for i in range(k):
+        if state[i] < 0:
+            u[i] = lb[i]
+        elif state[i] > 0:
+            u[i] = ub[i]
+        else:
+            fidx[nf] = i
+            nf += 1
+    if nf == 0:
+        return True
+    for a in range(nf):
+        i = fidx[a]
+        r = -f[i]
+        for j in range(k):
+            if state[j] != 0:
+                r -= H[i, j] * u[j]
+        rhs[a] = r
+        for b in range(nf):
+            M[a, b] = H[i, fidx[b]]
+    if not _chol(M, nf, Lw, 0.0):
+        return False
+    _chol_solve(Lw, nf, rhs, sol)
+    # one step of iterative refinement
+    for a in range(nf):
+        r = rhs[a]
+        for b in range(nf):
+            r -= M[a, b] * sol[b]
+        rhs[a] = r
+    _chol_solve(Lw, nf, rhs, rhs)  # in place: forward and back substitution read each entry before writing it
+    for a in range(nf):
+        u[fidx[a]] = sol[a] + rhs[a]
+    return True
+
+
+@njit(cache=True)
+def _pdas(H, f, lb, ub, state, k, max_iter, u, new, M, Lw, rhs, sol, fidx):  # pragma: no cover - compiled
+    """Primal-dual active-set iteration from `state`; returns (iterations, converged)."""
+    for it in range(max_iter):
+        if not _solve_face(H, f, lb, ub, state, k, u, M, Lw, rhs, sol, fidx):
+            return it + 1, False
+        same = True
+        for i in range(k):
+            g = f[i]
+            for j in range(k):
+                g += H[i, j] * u[j]
+            w = u[i] - g / H[i, i]
+            s = 0
+            if w < lb[i]:
+                s = -1
+            elif w > ub[i]:
+                s = 1
+            new[i] = s
+            if s != state[i]:
+                same = False
+        for i in range(k):
+            state[i] = new[i]
+        if same:
+            return it + 1, True
+    return max_iter, False
+
+
+@njit(cache=True)
+def _active_set(H, f, lb, ub, k, u, state, max_iter, target, M, Lw, rhs, sol, fidx):  # pragma: no cover
+    """Primal active-set method from the feasible point u (Bland's rule on release); returns iterations."""
+    for i in range(k):
+        u[i] = min(max(u[i], lb[i]), ub[i])
+        state[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+    for it in range(1, max_iter + 1):
+        _solve_face(H, f, lb, ub, state, k, target, M, Lw, rhs, sol, fidx)
+        pmax = 0.0
+        umax = 0.0
+        for i in range(k):
+            pmax = max(pmax, abs(target[i] - u[i]))
+            umax = max(umax, abs(u[i]))
+        if pmax <= 1e-15 * (1.0 + umax):
+            release = -1
+            for i in range(k):
+                if state[i] != 0 and lb[i] < ub[i]:
+                    g = f[i]
+                    for j in range(k):
+                        g += H[i, j] * u[j]
+                    mult = g if state[i] < 0 else -g
+                    if mult < 0.0:
+                        release = i
+                        break
+            if release < 0:
+                return it
+            state[release] = 0
+            continue
+        step = np.inf
+        jblk = -1
+        for i in range(k):
+            if state[i] == 0:
+                p = target[i] - u[i]
+                if p < 0:
+                    s = (lb[i] - u[i]) / p
+                elif p > 0:
+                    s = (ub[i] - u[i]) / p
+                else:
+                    continue
+                if s < step:
+                    step = s
+                    jblk = i
+        alpha = min(1.0, step)
+        if alpha < 1.0:
+            downward = target[jblk] < u[jblk]
+            for i in range(k):
+                u[i] = u[i] + alpha * (target[i] - u[i])
+            if downward:
+                u[jblk] = lb[jblk]
+                state[jblk] = -1
+            else:
+                u[jblk] = ub[jblk]
+                state[jblk] = 1
+        else:
+            for i in range(k):
+                u[i] = target[i]
+    return max_iter
+
+
+@njit(cache=True)
+def _enumerate(H, f, lb, ub, k, pd_tol, feas_tol, best, cand, state, M, Lw, rhs, sol, fidx):  # pragma: no cover
+    """Exact global minimiser over the box by enumerating its faces (same order as the numpy path)."""
+    hscale = 1.0
+    for i in range(k):
+        for j in range(k):
+            hscale = max(hscale, abs(H[i, j]))
+    best_J = np.inf
+    nmask = 1 << k
+    for mask in range(nmask):
+        # variable i is free when bit (k - 1 - i) of mask is set (itertools.product order)
+        nfix = 0
+        for i in range(k):
+            if (mask >> (k - 1 - i)) & 1:
+                state[i] = 0
+            else:
+                nfix += 1
+        # fixed variables take every lower/upper combination, first fixed variable most significant
+        for combo in range(1 << nfix):
+            pos = 0
+            for i in range(k):
+                if not (mask >> (k - 1 - i)) & 1:
+                    bit = (combo >> (nfix - 1 - pos)) & 1
+                    state[i] = 1 if bit else -1
+                    pos += 1
+            nfree = k - nfix
+            if nfree:
+                # PD check of H_FF with the pivot threshold pd_tol * max(1, max|H|)
+                na = 0
+                for i in range(k):
+                    if state[i] == 0:
+                        fidx[na] = i
+                        na += 1
+                for a in range(nfree):
+                    for b in range(nfree):
+                        M[a, b] = H[fidx[a], fidx[b]]
+                if not _chol(M, nfree, Lw, pd_tol * hscale):
+                    break  # the free set is the same for every combo of this mask
+                _solve_face(H, f, lb, ub, state, k, cand, M, Lw, rhs, sol, fidx)
+                ok = True
+                for i in range(k):
+                    if state[i] == 0:
+                        tol = feas_tol * (1.0 + max(abs(lb[i]), abs(ub[i])))
+                        if cand[i] < lb[i] - tol or cand[i] > ub[i] + tol:
+                            ok = False
+                            break
+                        cand[i] = min(max(cand[i], lb[i]), ub[i])
+                if not ok:
+                    continue
+            else:
+                for i in range(k):
+                    cand[i] = lb[i] if state[i] < 0 else ub[i]
+            J = 0.0
+            for i in range(k):
+                hi = 0.0
+                for j in range(k):
+                    hi += H[i, j] * cand[j]
+                J += cand[i] * (0.5 * hi + f[i])
+            if J < best_J:
+                best_J = J
+                for i in range(k):
+                    best[i] = cand[i]
+    return best_J
+
+
+@njit(cache=True)
+def _boxqp_one(H, f, lb, ub, k, state, u, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, S):
+    """Solve one box QP. ``S`` is a scratch tuple. Returns (status, path, kkt, lambda_min, iterations, code).
+
+    code: 0 fine, 1 non-convex with nonconvex_raise, 3 too large for enumeration.
+    """  # pragma: no cover - compiled
+    M, Lw, W, rhs, sol, fidx, new, target, cand = S
+    lam = np.nan
+    if want_lam:
+        lo, hi = _eig_min_max(H, k, W)
+        lam = lo
+        scale = max(1.0, max(abs(lo), abs(hi)))
+        convex = lo > pd_tol * scale
+    else:
+        hmax = 1.0
+        for i in range(k):
+            for j in range(k):
+                hmax = max(hmax, abs(H[i, j]))
+        for i in range(k):
+            for j in range(k):
+                M[i, j] = H[i, j]
+        convex = _chol(M, k, Lw, pd_tol * hmax)
+    if convex:
+        iters, conv = _pdas(H, f, lb, ub, state, k, max_iter, u, new, M, Lw, rhs, sol, fidx)
+        res = _kkt(H, f, lb, ub, u, k)
+        if conv and res <= tol:
+            return _OPTIMAL, _P_ACTIVE, res, lam, iters, 0
+        it2 = _active_set(H, f, lb, ub, k, u, state, 50 * k + 50, target, M, Lw, rhs, sol, fidx)
+        res = _kkt(H, f, lb, ub, u, k)
+        for i in range(k):
+            state[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+        if res <= tol:
+            return _OPTIMAL, _P_FALLBACK, res, lam, iters + it2, 0
+        if k <= max_enum:
+            _enumerate(H, f, lb, ub, k, pd_tol, 1e-9, target, cand, new, M, Lw, rhs, sol, fidx)
+            re = _kkt(H, f, lb, ub, target, k)
+            if re < res:
+                for i in range(k):
+                    u[i] = target[i]
+                res = re
+        for i in range(k):
+            state[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+        return (_OPTIMAL if res <= tol else _FAILED), _P_FALLBACK, res, lam, iters + it2, 0
+    if nonconvex_raise:
+        return _FAILED, _P_ENUM, np.nan, lam, 0, 1
+    if k > max_enum:
+        return _FAILED, _P_ENUM, np.nan, lam, 0, 3
+    _enumerate(H, f, lb, ub, k, pd_tol, 1e-9, u, cand, new, M, Lw, rhs, sol, fidx)
+    res = _kkt(H, f, lb, ub, u, k)
+    for i in range(k):
+        state[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+    return (_GLOBAL if res <= tol else _FAILED), _P_ENUM, res, lam, 0, 0
+
+
+@njit(cache=True)
+def _scratch(k):  # pragma: no cover - compiled
+    return (
+        np.empty((k, k)),
+        np.empty((k, k)),
+        np.empty((k, k)),
+        np.empty(k),
+        np.empty(k),
+        np.empty(k, dtype=np.int64),
+        np.empty(k, dtype=np.int8),
+        np.empty(k),
+        np.empty(k),
+    )
+
+
+@njit(nogil=True, cache=True)
+def boxqp_batch(H, f, lb, ub, state, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum):
+    """Solve a flat batch of box QPs in parallel. ``state`` (nb, k) int8 is the warm start and is overwritten.
+
+    Returns u, status, path, kkt, lambda_min, iterations, code (per problem).
+    """  # pragma: no cover - compiled
+    nb, k = f.shape
+    u = np.zeros((nb, k))
+    status = np.empty(nb, dtype=np.int8)
+    path = np.empty(nb, dtype=np.int8)
+    kkt = np.empty(nb)
+    lam = np.empty(nb)
+    iters = np.empty(nb, dtype=np.int32)
+    code = np.zeros(nb, dtype=np.int8)
+    for b in range(nb):
+        S = _scratch(k)
+        if force_enum:
+            M, Lw, W, rhs, sol, fidx, new, target, cand = S
+            lv = np.nan
+            if want_lam:
+                lv, _hi = _eig_min_max(H[b], k, W)
+            _enumerate(H[b], f[b], lb[b], ub[b], k, pd_tol, 1e-9, u[b], cand, new, M, Lw, rhs, sol, fidx)
+            r = _kkt(H[b], f[b], lb[b], ub[b], u[b], k)
+            for i in range(k):
+                state[b, i] = -1 if u[b, i] <= lb[b, i] else (1 if u[b, i] >= ub[b, i] else 0)
+            status[b] = _GLOBAL if r <= tol else _FAILED
+            path[b] = _P_ENUM
+            kkt[b] = r
+            lam[b] = lv
+            iters[b] = 0
+            continue
+        st, pa, r, lv, it, c = _boxqp_one(
+            H[b], f[b], lb[b], ub[b], k, state[b], u[b], pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, S
+        )
+        status[b] = st
+        path[b] = pa
+        kkt[b] = r
+        lam[b] = lv
+        iters[b] = it
+        code[b] = c
+    return u, status, path, kkt, lam, iters, code
+
+
+# ----------------------------------------------------------------------------------------------
+# condensing and the closed loop
+# ----------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _prediction(A, B, n, m, N, Om, Ga):  # pragma: no cover - compiled
+    """Om[k] = A^k (k = 0..N), Ga[k] (n, N m): block j = A^{k-1-j} B for j < k."""
+    for i in range(n):
+        for j in range(n):
+            Om[0, i, j] = 1.0 if i == j else 0.0
+    for kk in range(1, N + 1):
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += A[i, q] * Om[kk - 1, q, j]
+                Om[kk, i, j] = s
+    Ga[:] = 0.0
+    for kk in range(1, N + 1):
+        for j in range(kk):
+            # A^{kk-1-j} B
+            for i in range(n):
+                for c in range(m):
+                    s = 0.0
+                    for q in range(n):
+                        s += Om[kk - 1 - j, i, q] * B[q, c]
+                    Ga[kk, i, j * m + c] = s
+
+
+@njit(cache=True)
+def _condense_full(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox, T1):  # pragma: no cover - compiled
+    """Like _condense, but fills the full symmetric H (upper-triangle state part mirrored)."""
+    k = N * m
+    _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox)
+    for a in range(k):
+        for b in range(k):
+            T1[a, b] = H[a, b]
+    for a in range(k):
+        for b in range(k):
+            H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
+
+
+@njit(cache=True)
+def _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox):  # pragma: no cover - compiled
+    """H (not yet symmetric: state part on both triangles), f of the condensed MPC cost."""
+    k = N * m
+    for i in range(k):
+        f[i] = 0.0
+        for j in range(k):
+            H[i, j] = 0.0
+    for kk in range(N + 1):
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += Om[kk, i, j] * x0[j]
+            Ox[kk, i] = s
+    for kk in range(N + 1):
+        if kk == N and not with_terminal:
+            break
+        for a in range(k):
+            for b in range(k):
+                s = 0.0
+                for i in range(n):
+                    gi = Ga[kk, i, a]
+                    if gi == 0.0:
+                        continue
+                    for j in range(n):
+                        w = L[i, j] if kk < N else P[i, j]
+                        s += gi * w * Ga[kk, j, b]
+                H[a, b] += 2.0 * s
+            lin = 0.0
+            for i in range(n):
+                gi = Ga[kk, i, a]
+                for j in range(n):
+                    w = L[i, j] if kk < N else P[i, j]
+                    lin += gi * w * Ox[kk, j]
+            f[a] += 2.0 * lin
+    for kk in range(N):
+        for a in range(k):
+            for c in range(m):
+                col = kk * m + c
+                s = 0.0
+                for i in range(n):
+                    s += Ga[kk, i, a] * L[i, n + c]
+                H[a, col] += 2.0 * s
+                H[col, a] += 2.0 * s
+        for c in range(m):
+            col = kk * m + c
+            s = 0.0
+            for i in range(n):
+                s += Ox[kk, i] * L[i, n + c]
+            f[col] += 2.0 * s
+            for c2 in range(m):
+                H[col, kk * m + c2] += 2.0 * L[n + c, n + c2]
+
+
+@njit(nogil=True, cache=True)
+def learn_kernel(
+    method_code,
+    episode_idx,
+    noise,
+    A_true,
+    B_true,
+    Q,
+    R,
+    P,
+    N,
+    umin,
+    umax,
+    s2,
+    alpha,
+    eps,
+    theta0,
+    Sigma0,
+    x0,
+    joseph,
+    nonconvex_code,
+    clip_fraction,
+    store_belief,
+    xs,
+    us,
+    uce,
+    udu,
+    ude,
+    uor,
+    ths,
+    Sigs,
+    trS,
+    scal,
+    final_epar,
+    final_theta,
+    err,
+):  # pragma: no cover - compiled
+    """Algorithm 1 for a flat batch of (method, episode) pairs; one pair per parallel iteration.
+
+    method_code: 0 dual, 1 CE, 2 oracle (which shadow input is applied).
+    nonconvex_code: 0 global (face enumeration), 1 raise (err flag), 2 clip alpha.
+    Writes every output array in place; ``err[pair]`` holds an ERR_* code.
+    """
+    npairs = method_code.shape[0]
+    T = noise.shape[1]
+    n = A_true.shape[0]
+    m = B_true.shape[1]
+    d = n + m
+    p = n * d
+    k = N * m
+    pd_tol = 1e-12
+    tol = 1e-10
+    max_iter = max(10, 2 * k)
+    max_enum = 12
+    lb = np.empty(k)
+    ub = np.empty(k)
+    for kk in range(N):
+        for c in range(m):
+            lb[kk * m + c] = umin[c]
+            ub[kk * m + c] = umax[c]
+    theta_star = np.empty(p)
+    for j in range(d):
+        for i in range(n):
+            theta_star[j * n + i] = A_true[i, j] if j < n else B_true[i, j - n]
+    Mst = np.zeros((d, d))
+    for i in range(n):
+        for j in range(n):
+            Mst[i, j] = Q[i, j]
+    for i in range(m):
+        for j in range(m):
+            Mst[n + i, n + j] = R[i, j]
+    for pr in range(npairs):
+        e = episode_idx[pr]
+        meth = method_code[pr]
+        S = _scratch(k)
+        x = x0.copy()
+        th = theta0.copy()
+        Sig = Sigma0.copy()
+        A = np.empty((n, n))
+        B = np.empty((n, m))
+        Om = np.empty((N + 1, n, n))
+        Ga = np.empty((N + 1, n, k))
+        Om_o = np.empty((N + 1, n, n))
+        Ga_o = np.empty((N + 1, n, k))
+        Ox = np.empty((N + 1, n))
+        Hce = np.empty((k, k))
+        fce = np.empty(k)
+        Hw = np.empty((k, k))
+        fw = np.empty(k)
+        Hq = np.empty((k, k))
+        fq = np.empty(k)
+        T1 = np.empty((k, k))
+        Wm = np.empty((d, d))
+        Lm = np.empty((d, d))
+        Wd = np.empty((d, d))
+        Zp = np.zeros((n, n))
+        u_ce = np.empty(k)
+        u_du = np.empty(k)
+        u_de = np.empty(k)
+        u_or = np.empty(k)
+        st_ce = np.zeros(k, dtype=np.int8)
+        st_du = np.zeros(k, dtype=np.int8)
+        st_de = np.zeros(k, dtype=np.int8)
+        st_or = np.zeros(k, dtype=np.int8)
+        z = np.empty(d)
+        SPt = np.empty((p, n))
+        Nm = np.empty((n, n))
+        Ln = np.empty((n, n))
+        K = np.empty((p, n))
+        col = np.empty(n)
+        sol = np.empty(n)
+        innov = np.empty(n)
+        IKP = np.empty((p, p))
+        Tmp = np.empty((p, p))
+        Wp = np.empty((k, k))
+        Cc = np.empty((k, k))
+        _prediction(A_true, B_true, n, m, N, Om_o, Ga_o)
+        err[pr] = ERR_NONE
+        for t in range(T):
+            for i in range(n):
+                xs[pr, t, i] = x[i]
+            if store_belief:
+                for i in range(p):
+                    ths[pr, t, i] = th[i]
+                    for j in range(p):
+                        Sigs[pr, t, i, j] = Sig[i, j]
+            tr = 0.0
+            for i in range(p):
+                tr += Sig[i, i]
+            trS[pr, t] = tr
+            # model estimate mat(theta)
+            for j in range(d):
+                for i in range(n):
+                    if j < n:
+                        A[i, j] = th[j * n + i]
+                    else:
+                        B[i, j - n] = th[j * n + i]
+            _prediction(A, B, n, m, N, Om, Ga)
+            # W(Sigma) (eq:W)
+            for a in range(d):
+                for b in range(d):
+                    s = 0.0
+                    for i in range(n):
+                        s += Sig[a * n + i, b * n + i]
+                    Wm[a, b] = s / s2
+            _condense_full(Om, Ga, x, Mst, P, n, m, N, Hce, fce, True, Ox, T1)
+            _condense_full(Om, Ga, x, Wm, Zp, n, m, N, Hw, fw, False, Ox, T1)
+            a_eff = alpha
+            if nonconvex_code == 2 and alpha > 0.0:
+                # largest alpha with H_ce - alpha H_w > 0: 1 / lambda_max(C^-1 H_w C^-T), H_ce = C C'
+                _chol(Hce, k, Cc, 0.0)
+                for c2 in range(k):
+                    # columns of C^-1 H_w
+                    for i in range(k):
+                        s = Hw[i, c2]
+                        for q in range(i):
+                            s -= Cc[i, q] * T1[q, c2]
+                        T1[i, c2] = s / Cc[i, i]
+                for r in range(k):
+                    for i in range(k):
+                        s = T1[r, i]
+                        for q in range(i):
+                            s -= Cc[i, q] * Wp[r, q]
+                        Wp[r, i] = s / Cc[i, i]
+                for i in range(k):
+                    for j in range(k):
+                        T1[i, j] = 0.5 * (Wp[i, j] + Wp[j, i])
+                _lo, lmax = _eig_min_max(T1, k, Wp)
+                if lmax > 0.0:
+                    a_eff = min(alpha, clip_fraction / lmax)
+            scal[pr, t, I_ALPHA] = a_eff
+            for a in range(d):
+                for b in range(d):
+                    Lm[a, b] = Mst[a, b] - a_eff * Wm[a, b]
+            lamL, _hi = _eig_min_max(Lm, d, Wd)
+            scal[pr, t, I_LAM_L] = lamL
+            nraise = nonconvex_code == 1
+            # CE shadow
+            st, pa, r1, lv, it, c = _boxqp_one(
+                Hce, fce, lb, ub, k, st_ce, u_ce, pd_tol, tol, max_iter, max_enum, False, False, S
+            )
+            kmax = r1
+            if st == _FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            # dual shadow at Sigma
+            for i in range(k):
+                fq[i] = fce[i] - a_eff * fw[i]
+                for j in range(k):
+                    Hq[i, j] = Hce[i, j] - a_eff * Hw[i, j]
+            st, pa, r2, lv, it, c = _boxqp_one(
+                Hq, fq, lb, ub, k, st_du, u_du, pd_tol, tol, max_iter, max_enum, True, nraise, S
+            )
+            scal[pr, t, I_LAM_H] = lv
+            scal[pr, t, I_PATH_DU] = pa
+            kmax = max(kmax, r2)
+            if c == 1:
+                err[pr] = ERR_NONCONVEX
+            elif c == 3:
+                err[pr] = ERR_TOO_LARGE
+            elif st == _FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            # dual at (1 + eps) Sigma: W scales linearly
+            ae = a_eff * (1.0 + eps)
+            for i in range(k):
+                fq[i] = fce[i] - ae * fw[i]
+                for j in range(k):
+                    Hq[i, j] = Hce[i, j] - ae * Hw[i, j]
+            st, pa, r3, lv, it, c = _boxqp_one(
+                Hq, fq, lb, ub, k, st_de, u_de, pd_tol, tol, max_iter, max_enum, True, nraise, S
+            )
+            scal[pr, t, I_LAM_HE] = lv
+            scal[pr, t, I_PATH_DE] = pa
+            kmax = max(kmax, r3)
+            if c == 1:
+                err[pr] = ERR_NONCONVEX
+            elif c == 3:
+                err[pr] = ERR_TOO_LARGE
+            elif st == _FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            # oracle
+            _condense_full(Om_o, Ga_o, x, Mst, P, n, m, N, Hq, fq, True, Ox, T1)
+            st, pa, r4, lv, it, c = _boxqp_one(
+                Hq, fq, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
+            )
+            kmax = max(kmax, r4)
+            if st == _FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            scal[pr, t, I_KKT] = kmax
+            # record shadow inputs and metrics
+            sS = 0.0
+            sG = 0.0
+            sM = 0.0
+            for c2 in range(m):
+                uce[pr, t, c2] = u_ce[c2]
+                udu[pr, t, c2] = u_du[c2]
+                ude[pr, t, c2] = u_de[c2]
+                uor[pr, t, c2] = u_or[c2]
+                ua = u_du[c2] if meth == 0 else (u_ce[c2] if meth == 1 else u_or[c2])
+                us[pr, t, c2] = ua
+                z[n + c2] = ua
+                sS += (u_du[c2] - u_ce[c2]) ** 2
+                sG += (u_de[c2] - u_du[c2]) ** 2
+                sM += (ua - u_or[c2]) ** 2
+            for i in range(n):
+                z[i] = x[i]
+            fro = 0.0
+            for i in range(p):
+                for j in range(p):
+                    fro += Sig[i, j] * Sig[i, j]
+            scal[pr, t, I_S] = math.sqrt(sS)
+            scal[pr, t, I_G] = math.sqrt(sG) / (eps * math.sqrt(fro))
+            scal[pr, t, I_MORC] = math.sqrt(sM)
+            ep = 0.0
+            for i in range(p):
+                ep += (th[i] - theta_star[i]) ** 2
+            scal[pr, t, I_EPAR] = math.sqrt(ep)
+            stg = 0.0
+            for i in range(n):
+                for j in range(n):
+                    stg += x[i] * Q[i, j] * x[j]
+            for i in range(m):
+                for j in range(m):
+                    stg += z[n + i] * R[i, j] * z[n + j]
+            scal[pr, t, I_STAGE] = stg
+            apx = 0.0
+            for a in range(d):
+                for b in range(d):
+                    apx += z[a] * Wm[a, b] * z[b]
+            scal[pr, t, I_INFO_APX] = apx
+            # belief update (eq:S .. eq:Sigma_update): SPt = Sigma Phi', N = s2 I + Phi SPt
+            for a in range(p):
+                for kk in range(n):
+                    s = 0.0
+                    for j in range(d):
+                        s += Sig[a, j * n + kk] * z[j]
+                    SPt[a, kk] = s
+            for i in range(n):
+                for kk in range(n):
+                    s = 0.0
+                    for j in range(d):
+                        s += z[j] * SPt[j * n + i, kk]
+                    Nm[i, kk] = s
+            for i in range(n):
+                for kk in range(n):
+                    Tmp[i, kk] = 0.5 * (Nm[i, kk] + Nm[kk, i]) + (s2 if i == kk else 0.0)
+            for i in range(n):
+                for kk in range(n):
+                    Nm[i, kk] = Tmp[i, kk]
+            if not _chol(Nm, n, Ln, 0.0):
+                err[pr] = ERR_BELIEF
+                break
+            logdet = 0.0
+            for i in range(n):
+                logdet += 2.0 * math.log(Ln[i, i])
+            scal[pr, t, I_INFO] = logdet - n * math.log(s2)
+            # K = SPt N^{-1}: solve N K' = SPt' row by row
+            for a in range(p):
+                for kk in range(n):
+                    col[kk] = SPt[a, kk]
+                _chol_solve(Ln, n, col, sol)
+                for kk in range(n):
+                    K[a, kk] = sol[kk]
+            # next state
+            for i in range(n):
+                s = noise[e, t, i]
+                for j in range(n):
+                    s += A_true[i, j] * x[j]
+                for j in range(m):
+                    s += B_true[i, j] * z[n + j]
+                innov[i] = s
+            for i in range(n):
+                x[i] = innov[i]
+            # innovation x_{t+1} - Phi theta = x_{t+1} - Theta z
+            for i in range(n):
+                s = x[i]
+                for j in range(d):
+                    s -= th[j * n + i] * z[j]
+                innov[i] = s
+            for a in range(p):
+                s = 0.0
+                for kk in range(n):
+                    s += K[a, kk] * innov[kk]
+                th[a] += s
+            if not joseph:
+                for a in range(p):
+                    for b in range(p):
+                        s = 0.0
+                        for kk in range(n):
+                            s += K[a, kk] * SPt[b, kk]
+                        Tmp[a, b] = Sig[a, b] - s
+            else:
+                # (I - K Phi) Sigma (I - K Phi)' + s2 K K', with (K Phi)[a, j n + i] = K[a, i] z_j
+                for a in range(p):
+                    for j in range(d):
+                        for i in range(n):
+                            IKP[a, j * n + i] = (1.0 if a == j * n + i else 0.0) - K[a, i] * z[j]
+                for a in range(p):
+                    for b in range(p):
+                        s = 0.0
+                        for q in range(p):
+                            s += IKP[a, q] * Sig[q, b]
+                        Tmp[a, b] = s
+                for a in range(p):
+                    for b in range(p):
+                        s = 0.0
+                        for q in range(p):
+                            s += Tmp[a, q] * IKP[b, q]
+                        for kk in range(n):
+                            s += s2 * K[a, kk] * K[b, kk]
+                        Sig[a, b] = s
+                for a in range(p):
+                    for b in range(p):
+                        Tmp[a, b] = Sig[a, b]
+            for a in range(p):
+                for b in range(p):
+                    Sig[a, b] = 0.5 * (Tmp[a, b] + Tmp[b, a])
+        for i in range(n):
+            xs[pr, T, i] = x[i]
+        tr = 0.0
+        for i in range(p):
+            tr += Sig[i, i]
+        trS[pr, T] = tr
+        if store_belief:
+            for i in range(p):
+                ths[pr, T, i] = th[i]
+                for j in range(p):
+                    Sigs[pr, T, i, j] = Sig[i, j]
+        ep = 0.0
+        for i in range(p):
+            ep += (th[i] - theta_star[i]) ** 2
+            final_theta[pr, i] = th[i]
+        final_epar[pr] = math.sqrt(ep)
+
+
+@njit(nogil=True, cache=True)
+def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P, N, umin, umax, xs, us, stage, err):
+    """Post-learning closed loop: CE MPC with frozen models (one (model, episode) pair per iteration)."""  # pragma: no cover
+    npairs = A_models.shape[0]
+    T = noise.shape[1]
+    n = A_true.shape[0]
+    m = B_true.shape[1]
+    d = n + m
+    k = N * m
+    lb = np.empty(k)
+    ub = np.empty(k)
+    for kk in range(N):
+        for c in range(m):
+            lb[kk * m + c] = umin[c]
+            ub[kk * m + c] = umax[c]
+    Mst = np.zeros((d, d))
+    for i in range(n):
+        for j in range(n):
+            Mst[i, j] = Q[i, j]
+    for i in range(m):
+        for j in range(m):
+            Mst[n + i, n + j] = R[i, j]
+    for pr in range(npairs):
+        e = episode_idx[pr]
+        S = _scratch(k)
+        Om = np.empty((N + 1, n, n))
+        Ga = np.empty((N + 1, n, k))
+        Ox = np.empty((N + 1, n))
+        H = np.empty((k, k))
+        f = np.empty(k)
+        T1 = np.empty((k, k))
+        u = np.empty(k)
+        st = np.zeros(k, dtype=np.int8)
+        x = np.empty(n)
+        xn = np.empty(n)
+        _prediction(A_models[pr], B_models[pr], n, m, N, Om, Ga)
+        for i in range(n):
+            x[i] = xs[pr, 0, i]
+        err[pr] = ERR_NONE
+        for t in range(T):
+            for i in range(n):
+                xs[pr, t, i] = x[i]
+            _condense_full(Om, Ga, x, Mst, P, n, m, N, H, f, True, Ox, T1)
+            status, pa, r, lv, it, c = _boxqp_one(
+                H, f, lb, ub, k, st, u, 1e-12, 1e-10, max(10, 2 * k), 12, False, False, S
+            )
+            if status == _FAILED:
+                err[pr] = ERR_UNCERTIFIED if c == 0 else ERR_TOO_LARGE
+            stg = 0.0
+            for i in range(n):
+                for j in range(n):
+                    stg += x[i] * Q[i, j] * x[j]
+            for i in range(m):
+                us[pr, t, i] = u[i]
+                for j in range(m):
+                    stg += u[i] * R[i, j] * u[j]
+            stage[pr, t] = stg
+            for i in range(n):
+                s = noise[e, t, i]
+                for j in range(n):
+                    s += A_true[i, j] * x[j]
+                for j in range(m):
+                    s += B_true[i, j] * u[j]
+                xn[i] = s
+            for i in range(n):
+                x[i] = xn[i]
+        for i in range(n):
+            xs[pr, T, i] = x[i]
