@@ -89,13 +89,57 @@ def _chol_solve(L, k, b, out):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _eig3(A):  # pragma: no cover - compiled
+    """Smallest and largest eigenvalue of a symmetric 3 x 3 matrix (trigonometric closed form).
+
+    Accurate to a few ulps of ||A||, like a Jacobi or LAPACK solver, except where two eigenvalues nearly
+    coincide (``|r| -> 1``): there ``acos`` amplifies rounding by ``1 / sqrt(1 - r^2)`` (half the digits lost
+    at a double eigenvalue, e.g. a rank-1 PSD matrix), so it returns NaN for ``|r| > 0.999`` (amplification
+    <= ~22) and the caller uses Jacobi rotations instead.
+    """
+    p1 = A[0, 1] * A[0, 1] + A[0, 2] * A[0, 2] + A[1, 2] * A[1, 2]
+    if p1 == 0.0:
+        lo = min(A[0, 0], min(A[1, 1], A[2, 2]))
+        hi = max(A[0, 0], max(A[1, 1], A[2, 2]))
+        return lo, hi
+    q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+    d0 = A[0, 0] - q
+    d1 = A[1, 1] - q
+    d2 = A[2, 2] - q
+    p = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+    b00 = d0 / p
+    b11 = d1 / p
+    b22 = d2 / p
+    b01 = A[0, 1] / p
+    b02 = A[0, 2] / p
+    b12 = A[1, 2] / p
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    r = min(1.0, max(-1.0, 0.5 * det))
+    if abs(r) > 0.999:
+        return np.nan, np.nan
+    phi = math.acos(r) / 3.0
+    hi = q + 2.0 * p * math.cos(phi)
+    lo = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return lo, hi
+
+
+@njit(cache=True)
 def _eig_min_max(A, k, W):  # pragma: no cover - compiled
     """Smallest and largest eigenvalue of the symmetric A[:k, :k] by cyclic Jacobi rotations (W: scratch)."""
+    if k == 1:
+        return A[0, 0], A[0, 0]
+    if k == 2:
+        h = 0.5 * (A[0, 0] + A[1, 1])
+        r = math.sqrt((0.5 * (A[0, 0] - A[1, 1])) ** 2 + A[0, 1] * A[1, 0])
+        return h - r, h + r
+    if k == 3:
+        lo, hi = _eig3(A)
+        if not math.isnan(lo):
+            return lo, hi
+        # near-repeated eigenvalues: Jacobi below
     for i in range(k):
         for j in range(k):
             W[i, j] = A[i, j]
-    if k == 1:
-        return W[0, 0], W[0, 0]
     for _sweep in range(60):
         off = 0.0
         tot = 0.0
@@ -299,47 +343,55 @@ def _enumerate(H, f, lb, ub, k, pd_tol, feas_tol, best, cand, state, M, Lw, rhs,
     nmask = 1 << k
     for mask in range(nmask):
         # variable i is free when bit (k - 1 - i) of mask is set (itertools.product order)
+        nfree = 0
         nfix = 0
         for i in range(k):
             if (mask >> (k - 1 - i)) & 1:
-                state[i] = 0
-            else:
-                nfix += 1
+                fidx[nfree] = i
+                nfree += 1
+        if nfree:
+            # PD check of H_FF with the pivot threshold pd_tol * max(1, max|H|), once per free set
+            for a in range(nfree):
+                for b in range(nfree):
+                    M[a, b] = H[fidx[a], fidx[b]]
+            if not _chol(M, nfree, Lw, pd_tol * hscale):
+                continue
+        nfix = k - nfree
         # fixed variables take every lower/upper combination, first fixed variable most significant
         for combo in range(1 << nfix):
             pos = 0
             for i in range(k):
                 if not (mask >> (k - 1 - i)) & 1:
                     bit = (combo >> (nfix - 1 - pos)) & 1
-                    state[i] = 1 if bit else -1
+                    cand[i] = ub[i] if bit else lb[i]
                     pos += 1
-            nfree = k - nfix
             if nfree:
-                # PD check of H_FF with the pivot threshold pd_tol * max(1, max|H|)
-                na = 0
-                for i in range(k):
-                    if state[i] == 0:
-                        fidx[na] = i
-                        na += 1
                 for a in range(nfree):
+                    i = fidx[a]
+                    r = -f[i]
+                    for j in range(k):
+                        if not (mask >> (k - 1 - j)) & 1:
+                            r -= H[i, j] * cand[j]
+                    rhs[a] = r
+                _chol_solve(Lw, nfree, rhs, sol)
+                # one step of iterative refinement, as in _solve_face
+                for a in range(nfree):
+                    r = rhs[a]
                     for b in range(nfree):
-                        M[a, b] = H[fidx[a], fidx[b]]
-                if not _chol(M, nfree, Lw, pd_tol * hscale):
-                    break  # the free set is the same for every combo of this mask
-                _solve_face(H, f, lb, ub, state, k, cand, M, Lw, rhs, sol, fidx)
+                        r -= M[a, b] * sol[b]
+                    rhs[a] = r
+                _chol_solve(Lw, nfree, rhs, rhs)
                 ok = True
-                for i in range(k):
-                    if state[i] == 0:
-                        tol = feas_tol * (1.0 + max(abs(lb[i]), abs(ub[i])))
-                        if cand[i] < lb[i] - tol or cand[i] > ub[i] + tol:
-                            ok = False
-                            break
-                        cand[i] = min(max(cand[i], lb[i]), ub[i])
+                for a in range(nfree):
+                    i = fidx[a]
+                    val = sol[a] + rhs[a]
+                    tol = feas_tol * (1.0 + max(abs(lb[i]), abs(ub[i])))
+                    if val < lb[i] - tol or val > ub[i] + tol:
+                        ok = False
+                        break
+                    cand[i] = min(max(val, lb[i]), ub[i])
                 if not ok:
                     continue
-            else:
-                for i in range(k):
-                    cand[i] = lb[i] if state[i] < 0 else ub[i]
             J = 0.0
             for i in range(k):
                 hi = 0.0
@@ -436,18 +488,21 @@ def boxqp_batch(H, f, lb, ub, state, pd_tol, tol, max_iter, max_enum, want_lam, 
     lam = np.empty(nb)
     iters = np.empty(nb, dtype=np.int32)
     code = np.zeros(nb, dtype=np.int8)
+    S = _scratch(k)
     for b in range(nb):
-        S = _scratch(k)
         if force_enum:
             M, Lw, W, rhs, sol, fidx, new, target, cand = S
             lv = np.nan
+            convex = False
             if want_lam:
-                lv, _hi = _eig_min_max(H[b], k, W)
+                lv, hi = _eig_min_max(H[b], k, W)
+                # the convexity test of _boxqp_one (and of the numpy path): lambda_min > pd_tol * max(1, |lambda|_max)
+                convex = lv > pd_tol * max(1.0, max(abs(lv), abs(hi)))
             _enumerate(H[b], f[b], lb[b], ub[b], k, pd_tol, 1e-9, u[b], cand, new, M, Lw, rhs, sol, fidx)
             r = _kkt(H[b], f[b], lb[b], ub[b], u[b], k)
             for i in range(k):
                 state[b, i] = -1 if u[b, i] <= lb[b, i] else (1 if u[b, i] >= ub[b, i] else 0)
-            status[b] = _GLOBAL if r <= tol else _FAILED
+            status[b] = (_OPTIMAL if convex else _GLOBAL) if r <= tol else _FAILED
             path[b] = _P_ENUM
             kkt[b] = r
             lam[b] = lv
@@ -708,6 +763,7 @@ def learn_kernel(
             _condense_full(Om, Ga, x, Mst, P, n, m, N, Hce, fce, True, Ox, T1)
             _condense_full(Om, Ga, x, Wm, Zp, n, m, N, Hw, fw, False, Ox, T1)
             a_eff = alpha
+            a_eps = alpha  # the (clipped) alpha of the policy at (1 + eps) Sigma
             if nonconvex_code == 2 and alpha > 0.0:
                 # largest alpha with H_ce - alpha H_w > 0: 1 / lambda_max(C^-1 H_w C^-T), H_ce = C C'
                 _chol(Hce, k, Cc, 0.0)
@@ -730,6 +786,8 @@ def learn_kernel(
                 _lo, lmax = _eig_min_max(T1, k, Wp)
                 if lmax > 0.0:
                     a_eff = min(alpha, clip_fraction / lmax)
+                    # the dual policy at (1 + eps) Sigma clips again: its H_w is (1 + eps) H_w
+                    a_eps = min(alpha, clip_fraction / ((1.0 + eps) * lmax))
             scal[pr, t, I_ALPHA] = a_eff
             for a in range(d):
                 for b in range(d):
@@ -762,7 +820,7 @@ def learn_kernel(
             elif st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
             # dual at (1 + eps) Sigma: W scales linearly
-            ae = a_eff * (1.0 + eps)
+            ae = a_eps * (1.0 + eps)
             for i in range(k):
                 fq[i] = fce[i] - ae * fw[i]
                 for j in range(k):

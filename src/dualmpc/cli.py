@@ -74,6 +74,15 @@ def _parser() -> argparse.ArgumentParser:
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
     pp.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     pp.add_argument("--no-figures", action="store_true", help="skip the figures")
+    form = pp.add_mutually_exclusive_group()
+    form.add_argument(
+        "--summary",
+        action="store_true",
+        help="keep per-time statistics over episodes instead of every trace (default above 2000 episodes)",
+    )
+    form.add_argument("--full", action="store_true", help="keep every trace, however many episodes")
+    pp.add_argument("--backend", choices=("auto", "numba", "numpy"), default="auto", help="compute backend")
+    pp.add_argument("--threads", type=_positive_int("--threads"), help="threads of the compiled kernels")
     pl = sub.add_parser("plot", help="redo the figures from a results file")
     pl.add_argument("file", type=Path)
     pl.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
@@ -122,9 +131,16 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     _check_out_dir(out)
 
     from .results import write_results
-    from .study import run_study
+    from .study import SUMMARY_THRESHOLD, run_study
 
-    bar = _progress_bar(total=cfg.study.steps * (2 if cfg.study.post_learning else 1))
+    summary = args.summary or (not args.full and cfg.study.episodes > SUMMARY_THRESHOLD)
+    if summary and not args.summary:
+        print(
+            f"{cfg.study.episodes} episodes > {SUMMARY_THRESHOLD}: keeping per-time statistics over episodes "
+            "(summary form; --full keeps every trace)",
+            file=sys.stderr,
+        )
+    bar = _progress_bar(total=cfg.study.episodes)
 
     def progress(done: int, total: int) -> None:
         if bar is not None:
@@ -132,7 +148,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
             bar.refresh()
 
     try:
-        ds = run_study(cfg, progress=progress)
+        ds = run_study(cfg, progress=progress, summary=summary, backend=args.backend, threads=args.threads)
     finally:
         if bar is not None:
             bar.close()
@@ -159,7 +175,7 @@ def _progress_bar(total: int) -> Any:
         from tqdm import tqdm
     except ImportError:  # pragma: no cover - tqdm is a dependency
         return None
-    return tqdm(total=total, desc="time steps", unit="step", leave=False, file=sys.stderr)
+    return tqdm(total=total, desc="episodes", unit="ep", leave=False, file=sys.stderr)
 
 
 def _write_report(ds: Any, out: Path, command: str | None) -> Path:

@@ -21,7 +21,6 @@ the number of episodes, the batch or the chunk it is computed in.
 
 from __future__ import annotations
 
-import itertools
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -101,21 +100,35 @@ def _c(a: Any, dtype: Any = np.float64) -> NDArray[Any]:
     return np.array(a, dtype=dtype, order="C")
 
 
-def _run_split(fn: Callable[[int, int], None], total: int, threads: int) -> None:
-    """Call ``fn(start, stop)`` on contiguous slices of ``range(total)`` on ``threads`` threads.
+def _run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block: int = 1024) -> None:
+    """Call ``fn(start, stop)`` on contiguous blocks of ``range(total)`` on ``threads`` threads.
 
-    Each item (a pair or a problem) is computed independently of the others, so the split does
-    not change any number.
+    Each item (a pair or a problem) is computed independently of the others, so neither the
+    block size nor the thread count changes any number. The main thread waits with a timeout,
+    so Ctrl-C is handled within one block: pending blocks are cancelled, running ones finish,
+    and ``KeyboardInterrupt`` propagates.
     """
     threads = max(1, min(threads, total))
-    if threads == 1:
+    starts = list(range(0, total, max(1, block)))
+    if threads == 1 and len(starts) <= 1:
         fn(0, total)
         return
-    bounds = np.linspace(0, total, threads + 1).astype(int)
-    with ThreadPoolExecutor(max_workers=threads) as pool:
-        futures = [pool.submit(fn, int(a), int(b)) for a, b in itertools.pairwise(bounds) if b > a]
+    pool = ThreadPoolExecutor(max_workers=threads)
+    futures = [pool.submit(fn, a, min(total, a + block)) for a in starts]
+    try:
         for fut in futures:
-            fut.result()
+            while True:
+                try:
+                    fut.result(timeout=0.2)
+                    break
+                except TimeoutError:
+                    continue
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
 
 
 def episode_noise(

@@ -82,46 +82,31 @@ def _skipped(key: str, quote: str, why: str) -> Claim:
     return Claim(key, quote, why, "", 0.0, nan, nan, nan, 0, 0, SKIPPED)
 
 
-def _idx(ds: xr.Dataset, seconds: float) -> int:
-    t = ds["t_seconds"].values
-    return int(np.argmin(np.abs(t - seconds)))
-
-
-def _spearman_per_episode(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    out = np.empty(a.shape[0])
-    for e in range(a.shape[0]):
-        ok = np.isfinite(a[e]) & np.isfinite(b[e])
-        x, y = a[e][ok], b[e][ok]
-        if x.size < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
-            out[e] = np.nan
-        else:
-            out[e] = scipy.stats.spearmanr(x, y).statistic
-    return out
-
-
 def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
-    """Evaluate every claim of the paper's Discussion and Conclusion on a results Dataset."""
-    methods = list(ds["method"].values)
-    T = ds.sizes["time"] - 1  # number of steps
-    last = T - 1
+    """Evaluate every claim of the paper's Discussion and Conclusion on a results Dataset.
+
+    Works on both result forms: it reads only the per-episode statistics ``ep_*`` and
+    ``post_E_par`` (see :data:`dualmpc.summary.EPISODE_VARIABLES`).
+    """
+    methods = [str(x) for x in ds["method"].values]
+    T = ds.sizes["time"] - 1
+    ts = ds["t_seconds"].values
     claims: list[Claim] = []
-    have = {"dual", "ce"} <= set(methods)
 
-    def sel(var: str, method: str) -> np.ndarray:
-        return np.asarray(ds[var].sel({"method": method}).values)
+    def ep(var: str, method: str) -> np.ndarray:
+        return np.asarray(ds[var].sel({"method": method}).values, dtype=float)
 
+    def t_at(seconds: float) -> float:
+        return float(ts[min(int(np.argmin(np.abs(ts - seconds))), T - 1)])
+
+    early, late = max(1, T // 10), T // 2
     if "dual" in methods:
-        S = sel("S", "dual")[:, :T]
-        G = sel("G", "dual")[:, :T]
-        tr = sel("tr_Sigma", "dual")[:, :T]
-        early = slice(0, max(1, T // 10))
-        late = slice(T // 2, T)
         claims.append(
             _claim(
                 "S_decays",
                 "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (S_t)",
-                f"mean S over the first {early.stop} steps minus mean S over steps {late.start}..{T - 1} (dual run)",
-                np.mean(S[:, early], 1) - np.mean(S[:, late], 1),
+                f"mean S over the first {early} steps minus mean S over steps {late}..{T - 1} (dual run)",
+                ep("ep_S_early_late", "dual"),
                 ">",
             )
         )
@@ -129,21 +114,20 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
             _claim(
                 "G_decays",
                 "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (G_t)",
-                f"mean G over the first {early.stop} steps minus mean G over steps {late.start}..{T - 1} (dual run)",
-                np.mean(G[:, early], 1) - np.mean(G[:, late], 1),
+                f"mean G over the first {early} steps minus mean G over steps {late}..{T - 1} (dual run)",
+                ep("ep_G_early_late", "dual"),
                 ">",
             )
         )
-        a, b = _idx(ds, 3.5), _idx(ds, 4.5)
-        c0, c1 = _idx(ds, 2.0), _idx(ds, 3.0)
-        if b > a and c1 > c0 and b <= T:
+        rise = ep("ep_S_rise_4s", "dual")
+        if np.any(np.isfinite(rise)):
             claims.append(
                 _claim(
                     "S_rises_at_4s",
                     "the sensitivity to the covariance increases again, followed by an increased separation gap "
                     "(around t = 4 seconds)",
-                    "mean S over t in [3.5, 4.5] s minus mean S over t in [2, 3] s (dual run)",
-                    np.mean(S[:, a:b], 1) - np.mean(S[:, c0:c1], 1),
+                    "mean S over t in [3.5, 4.5) s minus mean S over t in [2, 3) s (dual run)",
+                    rise,
                     ">",
                 )
             )
@@ -152,7 +136,7 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
                 "S_corr_trSigma",
                 "there is a strong correlation between the separation gap and the covariance trace",
                 "per-episode Spearman correlation of S_t and tr Sigma_t over time (dual run); strong: > 0.5",
-                _spearman_per_episode(S, tr),
+                ep("ep_corr_S_trSigma", "dual"),
                 ">",
                 0.5,
             )
@@ -162,7 +146,7 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
                 "S_corr_Morc",
                 "we can observe a correlation between the separation gap and the oracle mismatch of the dual MPC",
                 "per-episode Spearman correlation of S_t and M_orc_t over time (dual run)",
-                _spearman_per_episode(S, sel("M_orc", "dual")[:, :T]),
+                ep("ep_corr_S_Morc", "dual"),
                 ">",
                 0.0,
             )
@@ -170,15 +154,17 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
     else:
         claims.append(_skipped("S_decays", "S_t and G_t diminish as Sigma_t contracts", "needs the dual method"))
 
-    if have:
-        J = sel("J_reg", "dual") - sel("J_reg", "ce")
-        i2 = min(_idx(ds, 2.0), last)
+    if {"dual", "ce"} <= set(methods):
+
+        def diff(var: str) -> np.ndarray:
+            return ep(var, "dual") - ep(var, "ce")
+
         claims.append(
             _claim(
                 "dual_costlier_early",
                 "the initial excitation of the dual MPC leads to higher regulation cost than CE-MPC (up to t = 2 seconds)",
-                f"J_reg(dual) - J_reg(CE) at t = {float(ds['t_seconds'][i2]):g} s",
-                J[:, i2],
+                f"J_reg(dual) - J_reg(CE) at t = {t_at(2.0):g} s",
+                diff("ep_J_2s"),
                 ">",
             )
         )
@@ -186,19 +172,17 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
             _claim(
                 "dual_lower_J",
                 "The dual MPC attains a lower cumulative regulation cost than CE-MPC",
-                f"J_reg(dual) - J_reg(CE) at the final step t = {last}",
-                J[:, last],
+                f"J_reg(dual) - J_reg(CE) at the final step t = {T - 1}",
+                diff("ep_J_final"),
                 "<",
             )
         )
-        i4 = min(_idx(ds, 4.0), last)
-        sc = sel("stage_cost", "dual")[:, i4:T].sum(1) - sel("stage_cost", "ce")[:, i4:T].sum(1)
         claims.append(
             _claim(
                 "dual_better_exploitation",
                 "which in turn leads to better control performance during the exploitation phase (after t = 4 seconds)",
-                f"sum of stage costs from t = {float(ds['t_seconds'][i4]):g} s to the end, dual minus CE",
-                sc,
+                f"sum of stage costs from t = {t_at(4.0):g} s to the end, dual minus CE",
+                diff("ep_stage_after_4s"),
                 "<",
             )
         )
@@ -207,7 +191,7 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
                 "dual_lower_trSigma",
                 "The dual MPC reduces parameter uncertainty ... faster than CE-MPC",
                 f"tr Sigma(dual) - tr Sigma(CE) at t = {T} (after the last update)",
-                sel("tr_Sigma", "dual")[:, T] - sel("tr_Sigma", "ce")[:, T],
+                diff("ep_trSigma_T"),
                 "<",
             )
         )
@@ -216,7 +200,7 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
                 "dual_lower_Epar",
                 "The dual MPC reduces ... model error faster than CE-MPC",
                 f"E_par(dual) - E_par(CE) at t = {T}",
-                sel("E_par", "dual")[:, T] - sel("E_par", "ce")[:, T],
+                diff("ep_E_par_T"),
                 "<",
             )
         )
@@ -225,13 +209,12 @@ def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
                 "dual_lower_Morc",
                 "Overall, the dual MPC achieves lower regulation cost and oracle mismatch",
                 "time-mean of M_orc, dual minus CE",
-                np.mean(sel("M_orc", "dual")[:, :T], 1) - np.mean(sel("M_orc", "ce")[:, :T], 1),
+                diff("ep_M_orc_mean"),
                 "<",
             )
         )
-        if "post_J_reg" in ds and {"dual", "ce"} <= set(ds["model"].values):
-            pj = ds["post_J_reg"].isel(time=T - 1)
-            pe = ds["post_E_par"]
+        if "ep_post_J_final" in ds and {"dual", "ce"} <= {str(x) for x in ds["model"].values}:
+            pe, pj = ds["post_E_par"], ds["ep_post_J_final"]
             claims.append(
                 _claim(
                     "post_dual_more_accurate",
@@ -277,23 +260,28 @@ def _fmt(x: float) -> str:
 
 
 def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
-    """Convexity and certificate facts of the run for the report."""
+    """Convexity and certificate facts of the run for the report (either result form)."""
     out: dict[str, Any] = {}
+    summary = "stat" in ds.dims
+    methods = [str(x) for x in ds["method"].values]
     if "qp_path_dual" in ds:
         path = ds["qp_path_dual"].values
         valid = path >= 0
-        out["nonconvex_fraction"] = {
-            str(mth): float(np.mean(path[i][valid[i]] == 2)) for i, mth in enumerate(ds["method"].values)
-        }
-        out["first_convex_step_dual"] = None
-        if "dual" in ds["method"].values:
+        out["nonconvex_fraction"] = {mth: float(np.mean(path[i][valid[i]] == 2)) for i, mth in enumerate(methods)}
+        if "dual" in methods:
             pd_ = ds["qp_path_dual"].sel({"method": "dual"}).values
-            steps = [int(np.argmax(row != 2)) if np.any(row[row >= 0] != 2) else None for row in pd_]
-            out["first_convex_step_dual"] = steps
+            out["first_convex_step_dual"] = [
+                int(np.argmax(row != 2)) if np.any(row[row >= 0] != 2) else None for row in pd_
+            ]
+    elif summary and "nonconvex_dual" in ds:
+        share = ds["nonconvex_dual"].sel(stat="mean").isel(time=slice(0, -1))
+        out["nonconvex_fraction"] = {mth: float(share.sel({"method": mth}).mean()) for mth in methods}
     if "kkt_max" in ds:
-        out["kkt_max"] = float(np.nanmax(ds["kkt_max"].values))
+        k = ds["kkt_max"].sel(stat="max") if summary else ds["kkt_max"]
+        out["kkt_max"] = float(np.nanmax(k.values))
     if "lambda_min_L" in ds:
-        out["lambda_min_L_t0"] = float(ds["lambda_min_L"].isel(time=0).values.min())
+        lam = ds["lambda_min_L"].sel(stat="min") if summary else ds["lambda_min_L"]
+        out["lambda_min_L_t0"] = float(lam.isel(time=0).values.min())
     return out
 
 
@@ -356,10 +344,10 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
     for mth in ds["method"].values:
         d = ds.sel({"method": mth})
         lines.append(
-            f"| {mth} | {_fmt(float(d['J_reg'].isel(time=T - 1).mean()))} | {_fmt(float(d['tr_Sigma'].isel(time=T).mean()))} | "
-            f"{_fmt(float(d['E_par'].isel(time=T).mean()))} | {_fmt(float(d['M_orc'].isel(time=slice(0, T)).mean()))} |"
+            f"| {mth} | {_fmt(float(d['ep_J_final'].mean()))} | {_fmt(float(d['ep_trSigma_T'].mean()))} | "
+            f"{_fmt(float(d['ep_E_par_T'].mean()))} | {_fmt(float(d['ep_M_orc_mean'].mean()))} |"
         )
-    if "post_J_reg" in ds:
+    if "ep_post_J_final" in ds:
         lines += [
             "",
             "## Post-learning evaluation (alpha = 0, frozen models)",
@@ -368,7 +356,7 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             "|---|---|---|---|",
         ]
         for mdl in ds["model"].values:
-            pj = ds["post_J_reg"].sel(model=mdl).isel(time=T - 1)
+            pj = ds["ep_post_J_final"].sel(model=mdl)
             lines.append(
                 f"| {mdl} | {_fmt(float(pj.mean()))} | {_fmt(float(pj.std(ddof=1)) if E > 1 else float('nan'))} | "
                 f"{_fmt(float(ds['post_E_par'].sel(model=mdl).mean()))} |"

@@ -26,6 +26,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from .exceptions import ConfigError, DualMPCError
+from .summary import EPISODE_VARIABLES, STATS
 
 __all__ = ["SCHEMA_VERSION", "VARIABLES", "ResultsError", "build_dataset", "read_results", "write_results"]
 
@@ -87,7 +88,33 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
     "post_stage_cost": (("model", "episode", "time"), "post-learning stage cost", "eq:ell_reg"),
     "post_J_reg": (("model", "episode", "time"), "post-learning cumulative regulation cost", "design 3.9"),
     "post_E_par": (("model", "episode"), "model error of the frozen model", "eq:Ecr"),
+    "ep_post_J_final": (("model", "episode"), "post-learning J_reg at the final step t = T-1", "design 3.9"),
 }
+VARIABLES.update({name: (("method", "episode"), desc, "report") for name, desc in EPISODE_VARIABLES.items()})
+
+SUMMARY_VARIABLES: dict[str, tuple[tuple[str, ...], str]] = {
+    "x": (("stat", "method", "time", "state"), "state"),
+    "u": (("stat", "method", "time", "input"), "applied input"),
+    "S": (("stat", "method", "time"), "separation gap"),
+    "G": (("stat", "method", "time"), "covariance sensitivity"),
+    "E_par": (("stat", "method", "time"), "model error (also at t = T)"),
+    "M_orc": (("stat", "method", "time"), "oracle mismatch"),
+    "stage_cost": (("stat", "method", "time"), "stage cost"),
+    "J_reg": (("stat", "method", "time"), "cumulative regulation cost"),
+    "tr_Sigma": (("stat", "method", "time"), "trace of Sigma (also at t = T)"),
+    "info_gain": (("stat", "method", "time"), "exact information gain"),
+    "info_gain_approx": (("stat", "method", "time"), "trace approximation of the information gain"),
+    "lambda_min_L": (("stat", "method", "time"), "lambda_min of L(Sigma_t)"),
+    "lambda_min_H": (("stat", "method", "time"), "lambda_min of the dual condensed Hessian"),
+    "lambda_min_H_eps": (("stat", "method", "time"), "the same at (1 + eps) Sigma_t"),
+    "kkt_max": (("stat", "method", "time"), "largest relative KKT residual of the step's QPs"),
+    "nonconvex_dual": (("stat", "method", "time"), "1 where the dual shadow QP was non-convex (its mean: the share)"),
+    "post_x": (("stat", "model", "time", "state"), "post-learning state"),
+    "post_u": (("stat", "model", "time", "input"), "post-learning input"),
+    "post_stage_cost": (("stat", "model", "time"), "post-learning stage cost"),
+    "post_J_reg": (("stat", "model", "time"), "post-learning cumulative cost"),
+}
+"""Variables of the summary form: statistics over episodes (``stat`` = mean, std, min, max, q05 .. q95)."""
 
 
 class ResultsError(DualMPCError, ValueError):
@@ -113,8 +140,9 @@ def build_dataset(
     Ts: float,
     attrs: dict[str, Any],
     post_E_par: NDArray[np.float64] | None = None,
+    episode_stats: dict[str, NDArray[np.float64]] | None = None,
 ) -> xr.Dataset:
-    """Assemble the Dataset of section 4 from the closed-loop traces."""
+    """Assemble the Dataset of section 4 (the full form) from the closed-loop traces."""
     E = noise.shape[0]
     T = noise.shape[1]
     p = n * (n + m)
@@ -164,6 +192,9 @@ def build_dataset(
         put("post_J_reg", _pad(np.cumsum(post["stage_cost"], axis=2), 2, np.nan))
         if post_E_par is not None:
             put("post_E_par", post_E_par)
+        put("ep_post_J_final", np.cumsum(post["stage_cost"], axis=2)[:, :, T - 1])
+    for name, arr in (episode_stats or {}).items():
+        put(name, arr)
     assert data["theta_hat"].shape[-1] == p
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(attrs)
@@ -171,6 +202,65 @@ def build_dataset(
     ds.attrs.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
     ds.attrs.setdefault("python", sys.version.split()[0])
     ds.attrs.setdefault("numpy", np.__version__)
+    return ds
+
+
+def build_summary_dataset(
+    *,
+    stats: dict[str, NDArray[np.float64]],
+    episode_stats: dict[str, NDArray[np.float64]],
+    post_E_par: NDArray[np.float64] | None,
+    post_J_final: NDArray[np.float64] | None,
+    methods: list[str],
+    models: list[str],
+    n: int,
+    m: int,
+    episodes: int,
+    Ts: float,
+    attrs: dict[str, Any],
+) -> xr.Dataset:
+    """Assemble the summary form: statistics over episodes per time plus per-episode claim statistics."""
+    T = stats["S"].shape[-1]
+    data: dict[str, Any] = {}
+    for name, arr in stats.items():
+        dims, desc = SUMMARY_VARIABLES[name]
+        if arr.shape[2] == T:  # per-step statistics: pad t = T with NaN
+            pad = np.full((*arr.shape[:2], 1, *arr.shape[3:]), np.nan)
+            arr = np.concatenate([arr, pad], axis=2)
+        data[name] = xr.Variable(
+            dims, arr, attrs={"long_name": name, "description": desc + " (statistics over episodes)"}
+        )
+    for name, arr in episode_stats.items():
+        dims, desc, eq = VARIABLES[name]
+        data[name] = xr.Variable(dims, arr, attrs={"long_name": name, "description": desc, "equation": eq})
+    if post_E_par is not None:
+        dims, desc, eq = VARIABLES["post_E_par"]
+        data["post_E_par"] = xr.Variable(
+            dims, post_E_par, attrs={"long_name": "post_E_par", "description": desc, "equation": eq}
+        )
+    if post_J_final is not None:
+        dims, desc, eq = VARIABLES["ep_post_J_final"]
+        data["ep_post_J_final"] = xr.Variable(
+            dims, post_J_final, attrs={"long_name": "ep_post_J_final", "description": desc, "equation": eq}
+        )
+    coords: dict[str, Any] = {
+        "stat": list(STATS),
+        "method": methods,
+        "episode": np.arange(episodes),
+        "time": np.arange(T + 1),
+        "t_seconds": ("time", Ts * np.arange(T + 1), {"long_name": "time", "units": "s"}),
+        "state": [f"x{i + 1}" for i in range(n)],
+        "input": [f"u{i + 1}" for i in range(m)],
+    }
+    if "post_J_reg" in stats:
+        coords["model"] = models
+    ds = xr.Dataset(data, coords=coords)
+    ds.attrs.update(attrs)
+    ds.attrs.setdefault("schema_version", SCHEMA_VERSION)
+    ds.attrs.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
+    ds.attrs.setdefault("python", sys.version.split()[0])
+    ds.attrs.setdefault("numpy", np.__version__)
+    ds.attrs["quantiles"] = "histogram estimates, 40 log bins per decade (relative error within one bin, ~6%)"
     return ds
 
 

@@ -1,12 +1,27 @@
-"""The paper's study: learning phase (Algorithm 1, Monte Carlo) and post-learning evaluation."""
+"""The paper's study: learning phase (Algorithm 1, Monte Carlo) and post-learning evaluation.
+
+Two result forms (design note section 4):
+
+* **full** (default): every trace of every episode (:func:`dualmpc.results.build_dataset`);
+* **summary** (large studies): episodes are computed in chunks and reduced on the fly to
+  per-time statistics over episodes (mean, std, min, max, quantiles; :mod:`dualmpc.summary`)
+  plus one number per episode for each claim of the report, so memory does not grow with the
+  number of episodes' traces.
+
+Both give the same numbers for the same seed whatever the chunk size or thread count: every
+episode draws its own noise stream and is computed independently.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import xarray as xr
+from numpy.typing import NDArray
 
+from . import _validate as v
 from .belief import mat
 from .closed_loop import (
     EVAL_PHASE,
@@ -20,58 +35,23 @@ from .closed_loop import (
 )
 from .config import StudyConfig, paper_config
 from .exceptions import InvalidTypeError
-from .results import build_dataset
+from .results import build_dataset, build_summary_dataset
+from .summary import RunningSummary, episode_statistics
 
-__all__ = ["run_study"]
+__all__ = ["run_study", "SUMMARY_THRESHOLD"]
+
+SUMMARY_THRESHOLD = 2000
+"""``dualmpc paper`` switches to the summary form above this many episodes (unless told otherwise)."""
+
+_SUMMARISED = ("S", "G", "M_orc", "stage_cost", "info_gain", "info_gain_approx", "lambda_min_L", "lambda_min_H",
+               "lambda_min_H_eps", "kkt_max")  # fmt: skip
 
 
-def run_study(
-    config: StudyConfig | None = None,
-    *,
-    progress: Callable[[int, int], None] | None = None,
-    backend: Backend = "auto",
-    threads: int | None = None,
-) -> xr.Dataset:
-    """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
-
-    Learning phase: every applied method of ``config.study.methods`` in closed loop over
-    ``episodes`` episodes of ``steps`` steps with shared noise (Algorithm 1). Post-learning
-    (design decision 9): each method's final posterior mean, and the true model, drive CE MPC
-    (``alpha = 0``) from ``x0`` for ``steps`` steps with fresh noise shared across models.
-
-    Parameters
-    ----------
-    config : StudyConfig, optional
-    progress : callable, optional
-        ``progress(done, total)`` over the time steps of both phases.
-    backend : {"auto", "numba", "numpy"}
-        Compiled kernels (default when numba is importable) or the numpy reference path; they
-        agree to rounding (about 1e-12, checked by the tests).
-    threads : int, optional
-        Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).
-
-    Returns
-    -------
-    xarray.Dataset
-        See :mod:`dualmpc.results` for the variables.
-    """
-    cfg = paper_config() if config is None else config
-    if not isinstance(cfg, StudyConfig):
-        raise InvalidTypeError(f"config: expected a StudyConfig, found {type(cfg).__name__}")
-    cfg.validate()
+def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
     system = cfg.system.build()
     cost = cfg.cost.build()
     theta0, Sigma0 = cfg.prior.build(system)
     s = cfg.study
-    n, m = system.n, system.m
-    episodes = np.arange(s.episodes)
-    total = s.steps * (2 if s.post_learning else 1)
-
-    def prog(offset: int) -> Callable[[int, int], None] | None:
-        if progress is None:
-            return None
-        return lambda done, _t: progress(offset + done, total)
-
     spec = LearningSpec(
         system=system,
         cost=cost,
@@ -84,28 +64,91 @@ def run_study(
         belief_form=s.belief_form,
         nonconvex=s.nonconvex,
     )
-    noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=LEARN_PHASE)
-    used = resolve_backend(backend, belief_form=s.belief_form)
-    learn = simulate_learning(spec, noise, progress=prog(0), backend=used, threads=threads)
+    return system, cost, spec
 
-    post = None
-    post_E = None
-    models = [*s.methods, "true"]
+
+def _run_episodes(
+    cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.int64], *, backend: Backend, threads: int | None,
+    store_belief: bool,
+) -> tuple[dict[str, Any], NDArray[np.float64], dict[str, Any] | None, NDArray[np.float64] | None]:  # fmt: skip
+    """Learning and post-learning for the given episode indices."""
+    system, cost, s = spec.system, spec.cost, cfg.study
+    n = system.n
+    noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=LEARN_PHASE)
+    learn = simulate_learning(spec, noise, backend=backend, threads=threads, store_belief=store_belief)
+    post = post_E = None
     if s.post_learning:
-        theta_final = learn["theta_final"]  # (M, E, p)
-        thetas = np.concatenate([theta_final, np.broadcast_to(system.theta, (1, s.episodes, system.p))], axis=0)
+        E = episodes.size
+        thetas = np.concatenate([learn["theta_final"], np.broadcast_to(system.theta, (1, E, system.p))], axis=0)
         Theta = mat(thetas, n)
         eval_noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=EVAL_PHASE)
         post = simulate_post_learning(
-            system, cost, Theta[..., :n], Theta[..., n:], spec.x0, eval_noise, backend=used, threads=threads
+            system,
+            cost,
+            Theta[..., :n],
+            Theta[..., n:],
+            spec.x0,
+            eval_noise,
+            backend=backend,
+            threads=threads,
         )
         post_E = np.linalg.norm(thetas - system.theta, axis=-1)
-        if progress is not None:
-            progress(total, total)
+    return learn, noise, post, post_E
+
+
+def run_study(
+    config: StudyConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    backend: Backend = "auto",
+    threads: int | None = None,
+    summary: bool = False,
+    chunk_episodes: int = 4096,
+) -> xr.Dataset:
+    """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
+
+    Learning phase: every applied method of ``config.study.methods`` in closed loop over
+    ``episodes`` episodes of ``steps`` steps with shared noise (Algorithm 1). Post-learning
+    (design decision 9): each method's final posterior mean, and the true model, drive CE MPC
+    (``alpha = 0``) from ``x0`` for ``steps`` steps with fresh noise shared across models.
+
+    Parameters
+    ----------
+    config : StudyConfig, optional
+    progress : callable, optional
+        ``progress(done, total)`` over episodes.
+    backend : {"auto", "numba", "numpy"}
+        Compiled kernels (default when numba is importable) or the numpy reference path; they
+        agree to rounding (about 1e-12, checked by the tests).
+    threads : int, optional
+        Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).
+    summary : bool
+        Return the summary form (statistics over episodes per time, computed chunk by chunk)
+        instead of every trace.
+    chunk_episodes : int
+        Episodes per chunk in the summary form (memory ~ chunk size, not total episodes).
+
+    Returns
+    -------
+    xarray.Dataset
+        See :mod:`dualmpc.results` for the variables of both forms.
+    """
+    cfg = paper_config() if config is None else config
+    if not isinstance(cfg, StudyConfig):
+        raise InvalidTypeError(f"config: expected a StudyConfig, found {type(cfg).__name__}")
+    cfg.validate()
+    chunk = v.integer("chunk_episodes", chunk_episodes, low=1)
+    system, _cost, spec = _setup(cfg)
+    s = cfg.study
+    n, m = system.n, system.m
+    used: Backend = resolve_backend(backend, belief_form=s.belief_form)
+    t_seconds = np.asarray(cfg.system.Ts * np.arange(s.steps + 1), dtype=np.float64)
+    methods = list(s.methods)
+    models = [*methods, "true"]
 
     from . import __version__
 
-    attrs = {
+    attrs: dict[str, Any] = {
         "title": "dualmpc study: dual vs certainty-equivalent MPC (Baltussen et al.)",
         "config_toml": cfg.to_toml(),
         "seed": int(s.seed),
@@ -116,15 +159,92 @@ def run_study(
         "theta_star": system.theta.tolist(),
         "backend": used,
     }
-    return build_dataset(
-        learn=learn,
-        post=post,
-        noise=noise,
-        methods=list(s.methods),
+
+    if not summary:
+        episodes = np.arange(s.episodes)
+        learn, noise, post, post_E = _run_episodes(
+            cfg, spec, episodes, backend=used, threads=threads, store_belief=True
+        )
+        if progress is not None:
+            progress(s.episodes, s.episodes)
+        attrs["form"] = "full"
+        return build_dataset(
+            learn=learn,
+            post=post,
+            noise=noise,
+            methods=methods,
+            models=models,
+            n=n,
+            m=m,
+            Ts=cfg.system.Ts,
+            attrs=attrs,
+            post_E_par=post_E,
+            episode_stats=episode_statistics(learn, t_seconds),
+        )
+
+    M, T = len(methods), s.steps
+    acc: dict[str, RunningSummary] = {
+        "x": RunningSummary((M, T + 1, n)),
+        "u": RunningSummary((M, T, m)),
+        "E_par": RunningSummary((M, T + 1)),
+        "tr_Sigma": RunningSummary((M, T + 1)),
+        "J_reg": RunningSummary((M, T)),
+        "nonconvex_dual": RunningSummary((M, T)),
+    }
+    for name in _SUMMARISED:
+        acc[name] = RunningSummary((M, T))
+    if s.post_learning:
+        K = len(models)
+        acc["post_x"] = RunningSummary((K, T + 1, n))
+        acc["post_u"] = RunningSummary((K, T, m))
+        acc["post_stage_cost"] = RunningSummary((K, T))
+        acc["post_J_reg"] = RunningSummary((K, T))
+    ep_stats: dict[str, list[NDArray[np.float64]]] = {}
+    post_E_all: list[NDArray[np.float64]] = []
+    post_J_all: list[NDArray[np.float64]] = []
+    done = 0
+    for start in range(0, s.episodes, chunk):
+        idx = np.arange(start, min(s.episodes, start + chunk))
+        learn, _noise, post, post_E = _run_episodes(cfg, spec, idx, backend=used, threads=threads, store_belief=False)
+        E_par = np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=-1)
+        per_step = {
+            "x": learn["x"],
+            "u": learn["u"],
+            "E_par": E_par,
+            "tr_Sigma": learn["tr_Sigma"],
+            "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
+            "nonconvex_dual": (learn["qp_path_dual"] == 2).astype(np.float64),
+        }
+        for name in _SUMMARISED:
+            per_step[name] = learn[name]
+        if post is not None:
+            per_step["post_x"] = post["x"]
+            per_step["post_u"] = post["u"]
+            per_step["post_stage_cost"] = post["stage_cost"]
+            post_J = np.cumsum(post["stage_cost"], axis=-1)
+            per_step["post_J_reg"] = post_J
+            post_J_all.append(post_J[..., T - 1])
+            assert post_E is not None
+            post_E_all.append(post_E)
+        for name, arr in per_step.items():
+            acc[name].update(np.moveaxis(arr, 1, 0))  # episodes first
+        for key, val in episode_statistics(learn, t_seconds).items():
+            ep_stats.setdefault(key, []).append(val)
+        done += idx.size
+        if progress is not None:
+            progress(done, s.episodes)
+    attrs["form"] = "summary"
+    attrs["chunk_episodes"] = chunk
+    return build_summary_dataset(
+        stats={name: a.result() for name, a in acc.items()},
+        episode_stats={k: np.concatenate(vals, axis=-1) for k, vals in ep_stats.items()},
+        post_E_par=np.concatenate(post_E_all, axis=-1) if post_E_all else None,
+        post_J_final=np.concatenate(post_J_all, axis=-1) if post_J_all else None,
+        methods=methods,
         models=models,
         n=n,
         m=m,
+        episodes=s.episodes,
         Ts=cfg.system.Ts,
         attrs=attrs,
-        post_E_par=post_E,
     )
