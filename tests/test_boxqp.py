@@ -102,17 +102,30 @@ def _brute_force(H, f, lb, ub):
     return best, best_u
 
 
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request):
+    """Both backends must have the solver's properties (tests/test_kernels.py checks that they agree).
+
+    The compiled one takes finite bounds only: given an infinite bound, solve_box_qp runs the numpy path, so the
+    tests with infinite bounds or an empty batch are not parametrized.
+    """
+    return request.param
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # convex path
 
 
-def test_convex_random_problems_match_daqp_and_are_kkt_certified():
+def test_convex_random_problems_match_daqp_and_are_kkt_certified(backend):
     """10^4 seeded convex problems, sizes 1..50 (200 per size, one batched call per size)."""
     rng = np.random.default_rng(600)
     n_active = n_total = 0
     for k in range(1, 51):
         H, f, lb, ub = _convex_batch(rng, 200, k)
-        sol = dm.solve_box_qp(H, f, lb, ub)
+        if backend == "numba":
+            # the compiled kernel takes finite bounds only (it would hand the batch to numpy): far-away ones instead
+            lb, ub = np.maximum(lb, -1e3), np.minimum(ub, 1e3)
+        sol = dm.solve_box_qp(H, f, lb, ub, backend=backend)
         assert sol.u.shape == (200, k)
         assert np.all(sol.status == dm.STATUS_OPTIMAL) and sol.certified
         assert np.all(sol.convex)
@@ -134,11 +147,11 @@ def test_convex_random_problems_match_daqp_and_are_kkt_certified():
     assert n_active / n_total > 0.5
 
 
-def test_fallback_path_still_certified_and_matches_daqp():
+def test_fallback_path_still_certified_and_matches_daqp(backend):
     """max_iter = 1 stops the batched active-set iteration early, so the primal active-set fallback must finish."""
     rng = np.random.default_rng(601)
     H, f, lb, ub = _convex_batch(rng, 100, 12, special_bounds=False)
-    sol = dm.solve_box_qp(H, f, lb, ub, max_iter=1)
+    sol = dm.solve_box_qp(H, f, lb, ub, max_iter=1, backend=backend)
     assert np.any(sol.path == dm.PATH_FALLBACK)
     assert np.all(sol.status == dm.STATUS_OPTIMAL)
     assert np.all(sol.kkt <= 1e-10)  # the certification threshold
@@ -157,23 +170,23 @@ def test_unbounded_convex_problem_is_the_newton_step():
     assert np.all(sol.active == 0)
 
 
-def test_equal_bounds_fix_the_variable():
+def test_equal_bounds_fix_the_variable(backend):
     H = np.array([[2.0, 1.0], [1.0, 2.0]])
-    sol = dm.solve_box_qp(H, [1.0, -5.0], [0.3, -1.0], [0.3, 1.0])
+    sol = dm.solve_box_qp(H, [1.0, -5.0], [0.3, -1.0], [0.3, 1.0], backend=backend)
     assert sol.u[0] == 0.3  # lb = ub pins the value exactly
     # the other variable minimises 1/2 * 2 u^2 + (1 * 0.3 - 5) u on [-1, 1]: u = 4.7 / 2 -> clipped to 1
     assert sol.u[1] == 1.0
     assert sol.status == dm.STATUS_OPTIMAL
 
 
-def test_shared_hessian_broadcasts_against_batched_data():
+def test_shared_hessian_broadcasts_against_batched_data(backend):
     rng = np.random.default_rng(603)
     H, _, lb, ub = _convex_batch(rng, 1, 4, special_bounds=False)
     fb = rng.standard_normal((3, 5, 4))
-    sol = dm.solve_box_qp(H[0], fb, lb[0], ub[0])
+    sol = dm.solve_box_qp(H[0], fb, lb[0], ub[0], backend=backend)
     assert sol.u.shape == (3, 5, 4) and sol.status.shape == (3, 5)
     for i, j in itertools.product(range(3), range(5)):
-        one = dm.solve_box_qp(H[0], fb[i, j], lb[0], ub[0])
+        one = dm.solve_box_qp(H[0], fb[i, j], lb[0], ub[0], backend=backend)
         np.testing.assert_allclose(sol.u[i, j], one.u, rtol=0, atol=1e-13)  # same face solves, another batch layout
 
 
@@ -181,12 +194,12 @@ def test_shared_hessian_broadcasts_against_batched_data():
 # non-convex path
 
 
-def test_indefinite_problems_match_brute_force_enumeration():
+def test_indefinite_problems_match_brute_force_enumeration(backend):
     rng = np.random.default_rng(610)
     n_nonconvex = 0
     for k in range(1, 7):
         H, f, lb, ub = _indefinite_batch(rng, 150, k)
-        sol = dm.solve_box_qp(H, f, lb, ub)
+        sol = dm.solve_box_qp(H, f, lb, ub, backend=backend)
         J_ref, _ = _brute_force(H, f, lb, ub)
         nonconvex = np.linalg.eigvalsh(H)[:, 0] <= 0
         n_nonconvex += int(np.sum(nonconvex))
@@ -205,10 +218,10 @@ def test_indefinite_problems_match_brute_force_enumeration():
 
 
 @pytest.mark.parametrize("k", [1, 2])
-def test_small_indefinite_problems_match_dense_grid(k):
+def test_small_indefinite_problems_match_dense_grid(k, backend):
     rng = np.random.default_rng(611 + k)
     H, f, lb, ub = _indefinite_batch(rng, 6, k)
-    sol = dm.solve_box_qp(H, f, lb, ub)
+    sol = dm.solve_box_qp(H, f, lb, ub, backend=backend)
     npts = 20001 if k == 1 else 501
     for i in range(6):
         axes = [np.linspace(lb[i, j], ub[i, j], npts) for j in range(k)]
@@ -222,69 +235,71 @@ def test_small_indefinite_problems_match_dense_grid(k):
         assert J.min() - sol.objective[i] <= gmax * h * np.sqrt(k) + 1e-12
 
 
-def test_batch_equals_each_problem_alone():
+def test_batch_equals_each_problem_alone(backend):
     rng = np.random.default_rng(612)
     H1, f1, lb1, ub1 = _indefinite_batch(rng, 30, 4)
     H2, f2, lb2, ub2 = _convex_batch(rng, 30, 4, special_bounds=False)
     H, f, lb, ub = (np.concatenate(pair) for pair in ((H1, H2), (f1, f2), (lb1, lb2), (ub1, ub2)))
     perm = rng.permutation(60)
     H, f, lb, ub = H[perm], f[perm], lb[perm], ub[perm]
-    sol = dm.solve_box_qp(H.reshape(6, 10, 4, 4), f.reshape(6, 10, 4), lb.reshape(6, 10, 4), ub.reshape(6, 10, 4))
+    sol = dm.solve_box_qp(
+        H.reshape(6, 10, 4, 4), f.reshape(6, 10, 4), lb.reshape(6, 10, 4), ub.reshape(6, 10, 4), backend=backend
+    )
     assert sol.u.shape == (6, 10, 4)
     u = sol.u.reshape(60, 4)
     for i in range(60):
-        one = dm.solve_box_qp(H[i], f[i], lb[i], ub[i])
+        one = dm.solve_box_qp(H[i], f[i], lb[i], ub[i], backend=backend)
         # the same per-problem arithmetic; batched kernels may only reorder sums
         np.testing.assert_allclose(u[i], one.u, rtol=0, atol=1e-13)
         assert one.status == sol.status.reshape(60)[i] and one.path == sol.path.reshape(60)[i]
 
 
-def test_warm_start_from_solution_active_set_converges_at_once():
+def test_warm_start_from_solution_active_set_converges_at_once(backend):
     rng = np.random.default_rng(613)
     H, f, lb, ub = _convex_batch(rng, 200, 10, special_bounds=False)
-    cold = dm.solve_box_qp(H, f, lb, ub)
-    warm = dm.solve_box_qp(H, f, lb, ub, warm_start=cold.active)
+    cold = dm.solve_box_qp(H, f, lb, ub, backend=backend)
+    warm = dm.solve_box_qp(H, f, lb, ub, warm_start=cold.active, backend=backend)
     # the same final face solve: identical up to rounding
     np.testing.assert_allclose(warm.u, cold.u, rtol=0, atol=1e-13)
     assert np.all(warm.iterations <= 2)  # the issue's bound; one face solve plus the check that it is stable
     assert np.mean(cold.iterations) > np.mean(warm.iterations)
 
 
-def test_enumerate_method_matches_convex_path():
+def test_enumerate_method_matches_convex_path(backend):
     rng = np.random.default_rng(614)
     for k in range(1, 9):
         H, f, lb, ub = _convex_batch(rng, 40, k, special_bounds=False)
-        conv = dm.solve_box_qp(H, f, lb, ub)
-        enum = dm.solve_box_qp(H, f, lb, ub, method="enumerate")
+        conv = dm.solve_box_qp(H, f, lb, ub, backend=backend)
+        enum = dm.solve_box_qp(H, f, lb, ub, method="enumerate", backend=backend)
         assert np.all(enum.path == dm.PATH_ENUMERATION) and np.all(conv.path != dm.PATH_ENUMERATION)
         assert np.all(enum.status == dm.STATUS_OPTIMAL)  # convex problems solved by enumeration stay "optimal"
         # two exact solves of the same face (one with a refinement step): cond(H) * eps, cond <= ~1e6
         np.testing.assert_allclose(enum.u, conv.u, rtol=0, atol=1e-8)
 
 
-def test_nonconvex_raise_raises():
+def test_nonconvex_raise_raises(backend):
     rng = np.random.default_rng(615)
     H, f, lb, ub = _convex_batch(rng, 5, 3, special_bounds=False)
     H[3] = -H[3]
     with pytest.raises(dm.NonConvexError, match=r"H: expected a positive definite Hessian.*lambda_min"):
-        dm.solve_box_qp(H, f, lb, ub, nonconvex="raise")
+        dm.solve_box_qp(H, f, lb, ub, nonconvex="raise", backend=backend)
     # the convex ones alone solve fine with the same option
-    sol = dm.solve_box_qp(H[:3], f[:3], lb[:3], ub[:3], nonconvex="raise")
+    sol = dm.solve_box_qp(H[:3], f[:3], lb[:3], ub[:3], nonconvex="raise", backend=backend)
     assert sol.certified
     assert issubclass(dm.NonConvexError, dm.DualMPCError) and issubclass(dm.NonConvexError, ValueError)
 
 
-def test_too_large_nonconvex_problem_raises():
+def test_too_large_nonconvex_problem_raises(backend):
     rng = np.random.default_rng(616)
     H, f, lb, ub = _indefinite_batch(rng, 1, 13)
     with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 12.*k = 13"):
-        dm.solve_box_qp(H, f, lb, ub)
+        dm.solve_box_qp(H, f, lb, ub, backend=backend)
     H4, f4, lb4, ub4 = _indefinite_batch(rng, 1, 4)
     with pytest.raises(dm.ProblemTooLargeError, match="max_enum_size = 3"):
-        dm.solve_box_qp(H4, f4, lb4, ub4, max_enum_size=3)
+        dm.solve_box_qp(H4, f4, lb4, ub4, max_enum_size=3, backend=backend)
     # a convex problem of any size does not need enumeration
     Hc, fc, lbc, ubc = _convex_batch(rng, 2, 20, special_bounds=False)
-    assert dm.solve_box_qp(Hc, fc, lbc, ubc).certified
+    assert dm.solve_box_qp(Hc, fc, lbc, ubc, backend=backend).certified
 
 
 def test_nonconvex_with_infinite_bounds_raises():
@@ -297,36 +312,37 @@ def test_nonconvex_with_infinite_bounds_raises():
 # certification and on_failure
 
 
-def test_on_failure_never_returns_an_uncertified_solution_silently():
+def test_on_failure_never_returns_an_uncertified_solution_silently(backend):
     rng = np.random.default_rng(620)
     H, f, _, _ = _convex_batch(rng, 10, 5, special_bounds=False)
     lb, ub = np.full(5, -100.0), np.full(5, 100.0)  # interior solutions: rounding leaves |g| ~ 1e-16 > tol
     Hn, fn, lbn, ubn = _indefinite_batch(rng, 10, 4)
     tiny = 1e-300  # an unreachable certificate threshold
     with pytest.raises(dm.UncertifiedSolutionError, match=r"expected a certified solution.*residual"):
-        dm.solve_box_qp(H, f, lb, ub, tol=tiny)
+        dm.solve_box_qp(H, f, lb, ub, tol=tiny, backend=backend)
     with pytest.raises(dm.UncertifiedSolutionError, match=r"expected a certified solution.*residual"):
-        dm.solve_box_qp(Hn, fn, lbn, ubn, tol=tiny)
+        dm.solve_box_qp(Hn, fn, lbn, ubn, tol=tiny, backend=backend)
     for args in ((H, f, lb, ub), (Hn, fn, lbn, ubn)):
-        sol = dm.solve_box_qp(*args, tol=tiny, on_failure="flag")
+        sol = dm.solve_box_qp(*args, tol=tiny, on_failure="flag", backend=backend)
         assert not sol.certified
         assert np.any(sol.status == dm.STATUS_FAILED)
         # whatever is not flagged as failed really meets the requested threshold
         ok = sol.status != dm.STATUS_FAILED
         assert np.all(sol.kkt[ok] <= tiny)
     # with the default tolerance the same problems are all certified
-    assert dm.solve_box_qp(H, f, lb, ub).certified and dm.solve_box_qp(Hn, fn, lbn, ubn).certified
+    assert dm.solve_box_qp(H, f, lb, ub, backend=backend).certified
+    assert dm.solve_box_qp(Hn, fn, lbn, ubn, backend=backend).certified
     assert issubclass(dm.UncertifiedSolutionError, dm.DualMPCError)
 
 
-def test_status_is_consistent_with_kkt_for_every_tolerance():
+def test_status_is_consistent_with_kkt_for_every_tolerance(backend):
     """No solution is labelled optimal/global with a KKT residual above the tol it was asked for."""
     rng = np.random.default_rng(621)
     H1, f1, lb1, ub1 = _indefinite_batch(rng, 200, 3)
     H2, f2, lb2, ub2 = _convex_batch(rng, 200, 3, special_bounds=False)
     for tol in (1e-10, 1e-15, 1e-17):
         for args in ((H1, f1, lb1, ub1), (H2, f2, lb2, ub2)):
-            sol = dm.solve_box_qp(*args, tol=tol, on_failure="flag")
+            sol = dm.solve_box_qp(*args, tol=tol, on_failure="flag", backend=backend)
             ok = sol.status != dm.STATUS_FAILED
             assert np.all(sol.kkt[ok] <= tol), tol
 

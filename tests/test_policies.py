@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import numpy as np
 import pytest
 
 import dualmpc as dm
+import dualmpc.policies
 
 
 def _riccati_plan(A, B, Q, R, P, N, x0):
@@ -33,6 +35,16 @@ def _riccati_plan(A, B, Q, R, P, N, x0):
 
 def _belief_from_model(A, B, Sigma):
     return dm.Belief(dm.vec(np.concatenate([A, B], axis=-1)), Sigma, A.shape[-1])
+
+
+@pytest.fixture(params=["numpy", "numba"])
+def backend(request, monkeypatch):
+    """The policies' QPs on the given solve_box_qp backend (the policies themselves call it with backend="auto").
+
+    For the tests of the QP's path, status and iterations, which both backends must satisfy.
+    """
+    monkeypatch.setattr(dualmpc.policies, "solve_box_qp", functools.partial(dm.solve_box_qp, backend=request.param))
+    return request.param
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -86,7 +98,7 @@ def test_ce_ignores_the_covariance(paper, random_spd):
 # dual
 
 
-def test_paper_dual_solution_is_the_global_minimiser(paper):
+def test_paper_dual_solution_is_the_global_minimiser(paper, backend):
     """At Sigma_0 = I_6, alpha = 1: L and H are negative definite and the dual MPC picks the best vertex."""
     W = dm.info_weight(paper.Sigma0, sigma_w2=paper.sigma_w2, n=2)
     L = dm.stage_matrix(paper.Q, paper.R, W, paper.alpha)
@@ -139,7 +151,7 @@ def test_paper_first_step_has_a_positive_separation_gap(paper):
     assert dm.separation_gap(u_dual, u_ce) > 1.0  # u_dual = +-10 on the bound, u_CE is interior and O(1)
 
 
-def test_covariance_sensitivity_converges_as_eps_goes_to_zero(paper):
+def test_covariance_sensitivity_converges_as_eps_goes_to_zero(paper, backend):
     """Proposition (dependence on covariance): with a stable active set G_t(eps) converges to the derivative."""
     Sigma = 1e-4 * np.eye(6)  # small: L(Sigma) > 0, the dual QP is convex and its solution interior
     belief = dm.Belief(paper.theta0, Sigma, 2)
@@ -168,7 +180,7 @@ def test_covariance_sensitivity_converges_as_eps_goes_to_zero(paper):
     assert err[2] <= 1e-3 * G_exact  # eps = 1e-4: relative error ~ eps, far below 1e-3
 
 
-def test_dual_nonconvex_raise_names_alpha(paper):
+def test_dual_nonconvex_raise_names_alpha(paper, backend):
     pol = dm.DualPolicy(cost=paper.cost, alpha=paper.alpha, sigma_w2=paper.sigma_w2, nonconvex="raise")
     with pytest.raises(dm.NonConvexError, match=r"alpha: expected alpha below .*alpha = 1 .*largest safe alpha"):
         pol(paper.x0, paper.belief0)
@@ -177,7 +189,7 @@ def test_dual_nonconvex_raise_names_alpha(paper):
     assert ok(paper.x0, paper.belief0).qp.lambda_min > 0
 
 
-def test_dual_clip_gives_a_convex_qp(paper):
+def test_dual_clip_gives_a_convex_qp(paper, backend):
     pol = dm.DualPolicy(cost=paper.cost, alpha=paper.alpha, sigma_w2=paper.sigma_w2, nonconvex="clip")
     res = pol(paper.x0, paper.belief0)
     assert res.qp.lambda_min > 0 and res.qp.path != dm.PATH_ENUMERATION and res.qp.status == dm.STATUS_OPTIMAL
@@ -215,7 +227,7 @@ def test_oracle_mismatch_is_zero_for_oracle_and_for_ce_with_the_true_model(paper
 # batching
 
 
-def test_batched_policy_calls_equal_loops_of_single_calls(paper, random_spd):
+def test_batched_policy_calls_equal_loops_of_single_calls(paper, backend, random_spd):
     rng = np.random.default_rng(730)
     E = 8
     # covariances from tiny (convex dual QP) to the prior (non-convex): both dual paths in one batch
@@ -242,7 +254,7 @@ def test_batched_policy_calls_equal_loops_of_single_calls(paper, random_spd):
             np.testing.assert_allclose(batched.U[e], one.U, rtol=0, atol=1e-11, err_msg=name)
 
 
-def test_warm_start_through_the_policy(paper):
+def test_warm_start_through_the_policy(paper, backend):
     rng = np.random.default_rng(731)
     x = rng.standard_normal((10, 2)) * 5
     ce = dm.CEPolicy(paper.cost)

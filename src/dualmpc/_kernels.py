@@ -248,23 +248,86 @@ def _solve_face(H, f, lb, ub, state, k, u, M, Lw, rhs, sol, fidx):  # pragma: no
 
 @njit(cache=True)
 def _pdas(H, f, lb, ub, state, k, max_iter, u, new, M, Lw, rhs, sol, fidx):  # pragma: no cover - compiled
-    """Primal-dual active-set iteration from `state`; returns (iterations, converged)."""
+    """Primal-dual active-set iteration from `state`; returns (iterations, converged).
+
+    The face solve (Cholesky of H_FF, one step of iterative refinement) is written out here
+    rather than called: in numba, passing arrays to a helper per iteration costs more than the
+    arithmetic of a small problem.
+    """
     for it in range(max_iter):
-        if not _solve_face(H, f, lb, ub, state, k, u, M, Lw, rhs, sol, fidx):
-            return it + 1, False
+        nf = 0
+        for i in range(k):
+            if state[i] < 0:
+                u[i] = lb[i]
+            elif state[i] > 0:
+                u[i] = ub[i]
+            else:
+                fidx[nf] = i
+                nf += 1
+        for a in range(nf):
+            i = fidx[a]
+            r = -f[i]
+            for j in range(k):
+                if state[j] != 0:
+                    r -= H[i, j] * u[j]
+            rhs[a] = r
+            for b in range(nf):
+                M[a, b] = H[i, fidx[b]]
+        for jj in range(nf):
+            sd = M[jj, jj]
+            for q in range(jj):
+                sd -= Lw[jj, q] * Lw[jj, q]
+            if not sd > 0.0:
+                return it + 1, False
+            dg = math.sqrt(sd)
+            Lw[jj, jj] = dg
+            for i in range(jj + 1, nf):
+                s2 = M[i, jj]
+                for q in range(jj):
+                    s2 -= Lw[i, q] * Lw[jj, q]
+                Lw[i, jj] = s2 / dg
+        # solve, then one step of iterative refinement
+        for i in range(nf):
+            sv = rhs[i]
+            for q in range(i):
+                sv -= Lw[i, q] * sol[q]
+            sol[i] = sv / Lw[i, i]
+        for i in range(nf - 1, -1, -1):
+            sv = sol[i]
+            for q in range(i + 1, nf):
+                sv -= Lw[q, i] * sol[q]
+            sol[i] = sv / Lw[i, i]
+        # residual of the reduced system, then its correction (stored in rhs)
+        for a in range(nf):
+            r = rhs[a]
+            for b in range(nf):
+                r -= M[a, b] * sol[b]
+            rhs[a] = r
+        for i in range(nf):
+            sv = rhs[i]
+            for q in range(i):
+                sv -= Lw[i, q] * rhs[q]
+            rhs[i] = sv / Lw[i, i]
+        for i in range(nf - 1, -1, -1):
+            sv = rhs[i]
+            for q in range(i + 1, nf):
+                sv -= Lw[q, i] * rhs[q]
+            rhs[i] = sv / Lw[i, i]
+        for a in range(nf):
+            u[fidx[a]] = sol[a] + rhs[a]
         same = True
         for i in range(k):
             g = f[i]
             for j in range(k):
                 g += H[i, j] * u[j]
             w = u[i] - g / H[i, i]
-            s = 0
+            sc = 0
             if w < lb[i]:
-                s = -1
+                sc = -1
             elif w > ub[i]:
-                s = 1
-            new[i] = s
-            if s != state[i]:
+                sc = 1
+            new[i] = sc
+            if sc != state[i]:
                 same = False
         for i in range(k):
             state[i] = new[i]
@@ -373,14 +436,32 @@ def _enumerate(H, f, lb, ub, k, pd_tol, feas_tol, best, cand, state, M, Lw, rhs,
                         if not (mask >> (k - 1 - j)) & 1:
                             r -= H[i, j] * cand[j]
                     rhs[a] = r
-                _chol_solve(Lw, nfree, rhs, sol)
-                # one step of iterative refinement, as in _solve_face
+                # solve and one step of iterative refinement, written out (see _pdas)
+                for i2 in range(nfree):
+                    sv = rhs[i2]
+                    for q in range(i2):
+                        sv -= Lw[i2, q] * sol[q]
+                    sol[i2] = sv / Lw[i2, i2]
+                for i2 in range(nfree - 1, -1, -1):
+                    sv = sol[i2]
+                    for q in range(i2 + 1, nfree):
+                        sv -= Lw[q, i2] * sol[q]
+                    sol[i2] = sv / Lw[i2, i2]
                 for a in range(nfree):
                     r = rhs[a]
                     for b in range(nfree):
                         r -= M[a, b] * sol[b]
                     rhs[a] = r
-                _chol_solve(Lw, nfree, rhs, rhs)
+                for i2 in range(nfree):
+                    sv = rhs[i2]
+                    for q in range(i2):
+                        sv -= Lw[i2, q] * rhs[q]
+                    rhs[i2] = sv / Lw[i2, i2]
+                for i2 in range(nfree - 1, -1, -1):
+                    sv = rhs[i2]
+                    for q in range(i2 + 1, nfree):
+                        sv -= Lw[q, i2] * rhs[q]
+                    rhs[i2] = sv / Lw[i2, i2]
                 ok = True
                 for a in range(nfree):
                     i = fidx[a]

@@ -564,6 +564,11 @@ def _solve_numba(
     code = np.empty(nb, dtype=np.int8)
     mi = max(10, 2 * k) if max_iter is None else int(max_iter)
     want_lam = bool(compute_lambda_min) or method == "enumerate"
+    if method == "enumerate" and k > max_enum_size:  # as the numpy path: never enumerate beyond the limit
+        raise ProblemTooLargeError(
+            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
+            f"(3^k faces), found k = {k}"
+        )
 
     def work(a: int, b: int) -> None:
         res = K.boxqp_batch(
@@ -584,9 +589,6 @@ def _solve_numba(
             f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
             f"(3^k faces), found k = {k}"
         )
-    if method == "enumerate":
-        convex = lam > pd_tol * np.maximum(1.0, np.abs(lam))
-        status = np.where((status == STATUS_GLOBAL) & convex, STATUS_OPTIMAL, status).astype(np.int8)
     if on_failure == "raise" and np.any(status == STATUS_FAILED):
         i = int(np.flatnonzero(status == STATUS_FAILED)[0])
         raise UncertifiedSolutionError(
@@ -603,5 +605,6 @@ def _solve_numba(
         kkt=kkt.reshape(batch),
         lambda_min=lam.reshape(batch),
         iterations=iters.reshape(batch),
-        active=state.reshape(*batch, k),
+        # as the numpy path (the kernel's own active set may say +1 where lb = ub)
+        active=_state_from_u(u, lc, uc).reshape(*batch, k),
     )

@@ -1,0 +1,79 @@
+"""Benchmark: the paper's whole study (learning + post-learning, every metric), dualmpc vs cvxpy+OSQP.
+
+Runs the plain cvxpy+OSQP implementation (``bench/baseline_cvxpy.py``: one cvxpy problem per
+MPC solve, tight tolerances) and ``dualmpc.study.run_study`` on the same configuration and
+seed in the same process, and prints both wall times, their ratio, and the largest
+``|u difference|`` along the trajectories on the steps where both solved convex QPs (on the
+non-convex steps the baseline calls our exact solver, so agreement there is not a check).
+
+    python bench/paper.py                      # the paper's study: E = 20, T = 100 (about 5 min)
+    python bench/paper.py --episodes 2 --steps 20
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def _load_baseline():
+    path = Path(__file__).with_name("baseline_cvxpy.py")
+    spec = importlib.util.spec_from_file_location("baseline_cvxpy", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=5, help="repeats of the dualmpc run (best is reported)")
+    args = ap.parse_args()
+
+    import dualmpc
+    from dualmpc.config import paper_config
+    from dualmpc.study import run_study
+
+    print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}, "
+          f"dualmpc {dualmpc.__version__}")  # fmt: skip
+    cfg = paper_config().replace(episodes=args.episodes, steps=args.steps, seed=args.seed)
+    run_study(cfg.replace(episodes=1, steps=2))  # compile / load the kernels before timing
+    times = []
+    for _ in range(args.repeats):
+        t0 = time.perf_counter()
+        ds = run_study(cfg)
+        times.append(time.perf_counter() - t0)
+    t_ours = min(times)
+    print(f"dualmpc run_study: {t_ours:.4f} s (best of {args.repeats}; all: {', '.join(f'{t:.4f}' for t in times)})")
+
+    base = _load_baseline()
+    t0 = time.perf_counter()
+    ref = base.run_baseline(episodes=args.episodes, steps=args.steps, seed=args.seed)
+    t_base = time.perf_counter() - t0
+    print(
+        f"cvxpy+OSQP baseline: {t_base:.2f} s ({ref['n_nonconvex_steps']} non-convex dual steps sent to our exact solver)"
+    )
+    print(f"ratio baseline / dualmpc: {t_base / t_ours:.0f}x")
+
+    T = args.steps
+    convex = ~ref["exact_dual"]  # (M, E, T): steps whose dual QPs the baseline solved with cvxpy
+    for name in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
+        ours = ds[name].values[:, :, :T]
+        d = np.abs(ours - ref[name])[..., 0]
+        print(f"max |{name} difference|: convex steps {d[convex].max():.2e}, all steps {d.max():.2e}")
+    for name in ("J_reg", "E_par", "tr_Sigma"):
+        a = ds[name].values[:, :, : ref[name].shape[-1]]
+        print(f"max |{name} difference| (relative): {np.nanmax(np.abs(a - ref[name]) / (1 + np.abs(ref[name]))):.2e}")
+
+
+if __name__ == "__main__":
+    main()

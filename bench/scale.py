@@ -1,0 +1,61 @@
+"""Benchmark: wall time and peak memory of the paper's study from 10^2 to 10^5 episodes (summary form).
+
+Each size runs in a fresh subprocess (so that peak resident memory is that run's own) with
+the paper's system, 100 steps, the 3 applied methods, every shadow solve and the
+post-learning evaluation, in the summary form (per-time statistics over episodes, computed
+chunk by chunk). The kernels are compiled (or loaded from numba's cache) before timing.
+Printed per size: wall time of ``run_study``, time per episode, peak RSS of the process.
+Linear growth shows as a constant time per episode and a flat peak memory.
+
+    python bench/scale.py                    # 1e2, 1e3, 1e4, 1e5 episodes
+    python bench/scale.py --sizes 100 1000   # quick
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+
+CHILD = r"""
+import json, resource, sys, time
+from dualmpc.config import paper_config
+from dualmpc.study import run_study
+E, T, chunk = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+cfg = paper_config().replace(episodes=E, steps=T)
+run_study(paper_config().replace(episodes=2, steps=3), summary=True)  # compile / load kernels
+t0 = time.perf_counter()
+ds = run_study(cfg, summary=True, chunk_episodes=chunk)
+wall = time.perf_counter() - t0
+rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(json.dumps({"episodes": E, "wall_s": wall, "peak_rss_bytes": rss,
+                  "J_dual_mean": float(ds["ep_J_final"].sel({"method": "dual"}).mean())}))
+"""
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10_000, 100_000])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--chunk", type=int, default=4096, help="episodes per chunk")
+    args = ap.parse_args()
+    print(f"machine: {os.cpu_count()} cores; threads: {os.environ.get('DUALMPC_THREADS', 'all cores')}")
+    print(f"{'episodes':>9} {'wall [s]':>9} {'us/episode':>11} {'peak RSS [MiB]':>15}")
+    for E in args.sizes:
+        out = subprocess.run(
+            [sys.executable, "-c", CHILD, str(E), str(args.steps), str(args.chunk)],
+            check=True,
+            capture_output=True,
+            text=True,
+        )
+        r = json.loads(out.stdout.strip().splitlines()[-1])
+        print(
+            f"{E:>9} {r['wall_s']:>9.2f} {1e6 * r['wall_s'] / E:>11.1f} {r['peak_rss_bytes'] / 2**20:>15.0f}",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
