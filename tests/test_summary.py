@@ -1,0 +1,150 @@
+"""Summary form: statistics over episodes merged chunk by chunk; per-episode claim statistics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dualmpc.cli import main
+from dualmpc.config import paper_config
+from dualmpc.report import evaluate_claims
+from dualmpc.results import read_results
+from dualmpc.study import run_study
+from dualmpc.summary import STATS, RunningSummary, episode_statistics
+
+
+def test_running_summary_matches_numpy_over_chunks():
+    rng = np.random.default_rng(5)
+    data = np.concatenate([rng.lognormal(0, 2, (3000, 4)), -rng.lognormal(-3, 1, (2000, 4)), np.zeros((400, 4))])
+    rng.shuffle(data)
+    data[7, 1] = np.nan  # skipped, not counted
+    rs = RunningSummary((4,))
+    for chunk in np.array_split(data, 9):
+        rs.update(chunk)
+    out = dict(zip(STATS, rs.result(), strict=True))
+    ok = ~np.isnan(data)
+    ref = np.where(ok, data, np.nan)
+    # exact statistics: rounding only
+    np.testing.assert_allclose(out["mean"], np.nanmean(ref, 0), rtol=1e-12)
+    np.testing.assert_allclose(out["std"], np.nanstd(ref, 0, ddof=1), rtol=1e-12)
+    np.testing.assert_array_equal(out["min"], np.nanmin(ref, 0))
+    np.testing.assert_array_equal(out["max"], np.nanmax(ref, 0))
+    for q in (5, 25, 50, 75, 95):
+        exact = np.nanquantile(ref, q / 100, axis=0)
+        # histogram estimate: within one bin (40 per decade, a factor 10**(1/40) = 1.06) of the empirical quantile
+        np.testing.assert_allclose(out[f"q{q:02d}"], exact, rtol=0.06)
+
+
+def test_running_summary_zero_bin_and_single_episode():
+    rs = RunningSummary((2,))
+    rs.update(np.array([[0.0, 3.0]]))
+    out = dict(zip(STATS, rs.result(), strict=True))
+    assert out["q50"][0] == 0.0 and out["std"][0] == 0.0 and out["mean"][1] == 3.0
+    assert out["q50"][1] == 3.0  # clipped to the exact min/max
+
+
+@pytest.fixture(scope="module")
+def runs():
+    cfg = paper_config().replace(episodes=24, steps=40)
+    return (
+        cfg,
+        run_study(cfg),
+        run_study(cfg, summary=True, chunk_episodes=5),
+        run_study(cfg, summary=True, chunk_episodes=24),
+    )
+
+
+def test_summary_agrees_with_full_traces(runs):
+    _cfg, full, s5, _s24 = runs
+    T = 40
+    for name in ("J_reg", "S", "G", "M_orc", "stage_cost"):
+        np.testing.assert_allclose(
+            s5[name].sel(stat="mean").values[:, :T], full[name].mean("episode").values[:, :T], rtol=1e-11, atol=1e-14
+        )
+        np.testing.assert_allclose(
+            s5[name].sel(stat="std").values[:, :T],
+            full[name].std("episode", ddof=1).values[:, :T],
+            rtol=1e-9,
+            atol=1e-12,
+        )
+        np.testing.assert_array_equal(s5[name].sel(stat="max").values[:, :T], full[name].max("episode").values[:, :T])
+    np.testing.assert_allclose(
+        s5["x"].sel(stat="mean").values, full["x"].mean("episode").values, rtol=1e-11, atol=1e-14
+    )
+    share = (full["qp_path_dual"].values[:, :, :T] == 2).mean(axis=1)
+    np.testing.assert_allclose(s5["nonconvex_dual"].sel(stat="mean").values[:, :T], share, rtol=1e-12)
+    np.testing.assert_allclose(
+        s5["post_J_reg"].sel(stat="mean").values[:, :T], full["post_J_reg"].mean("episode").values[:, :T], rtol=1e-11
+    )
+    # per-episode claim statistics are computed from the same numbers: identical
+    for name in [v for v in full.data_vars if str(v).startswith("ep_")] + ["post_E_par"]:
+        np.testing.assert_array_equal(s5[name].values, full[name].values)
+
+
+def test_chunk_size_does_not_change_results(runs):
+    _cfg, _full, s5, s24 = runs
+    for name in s5.data_vars:
+        if "stat" in s5[name].dims:
+            # mean/std merge in a different order: rounding. Compare variances, not standard deviations:
+            # a zero variance (every episode equal, e.g. J_reg at t = 0) comes out as ~1e-28 * mean^2 in
+            # one order and 0 in another, and the square root turns that into 1e-14 * |mean|.
+            a, b = s5[name], s24[name]
+            ma, mb = a.sel(stat="mean").values, b.sel(stat="mean").values
+            np.testing.assert_allclose(ma, mb, rtol=1e-11, atol=1e-14)
+            va, vb = a.sel(stat="std").values ** 2, b.sel(stat="std").values ** 2
+            np.testing.assert_allclose(va, vb, rtol=1e-9, atol=1e-12 * np.nanmax(ma**2 + 1e-300))
+            # min, max and the histogram quantiles do not depend on the merge order: exact
+            np.testing.assert_array_equal(
+                a.drop_sel(stat=["mean", "std"]).values, b.drop_sel(stat=["mean", "std"]).values
+            )
+        else:
+            np.testing.assert_array_equal(s5[name].values, s24[name].values)
+
+
+def test_report_is_the_same_from_either_form(runs):
+    _cfg, full, s5, _ = runs
+    a, b = evaluate_claims(full), evaluate_claims(s5)
+    assert [c.key for c in a] == [c.key for c in b]
+    for ca, cb in zip(a, b, strict=True):
+        assert ca.verdict == cb.verdict and ca.wins == cb.wins
+        np.testing.assert_allclose([ca.mean, ca.ci_low, ca.ci_high], [cb.mean, cb.ci_low, cb.ci_high], rtol=1e-12)
+
+
+def test_episode_statistics_by_hand(runs):
+    _cfg, full, _, _ = runs
+    T = 40
+    e = full.sel({"method": "dual"}).isel(episode=3)
+    S = e["S"].values[:T]
+    assert float(e["ep_S_early_late"]) == pytest.approx(S[:4].mean() - S[20:40].mean(), rel=1e-12)
+    assert float(e["ep_J_final"]) == pytest.approx(float(e["J_reg"].values[T - 1]), rel=1e-15)
+    import scipy.stats
+
+    rho = scipy.stats.spearmanr(S, e["tr_Sigma"].values[:T]).statistic
+    assert float(e["ep_corr_S_trSigma"]) == pytest.approx(rho, rel=1e-12)
+    stats = episode_statistics({"S": np.ones((1, 1, 5)), "G": np.ones((1, 1, 5)), "M_orc": np.ones((1, 1, 5)),
+                                "stage_cost": np.ones((1, 1, 5)), "tr_Sigma": np.ones((1, 1, 6)),
+                                "E_par_final": np.ones((1, 1))}, np.arange(6) * 0.1)  # fmt: skip
+    assert np.isnan(stats["ep_corr_S_trSigma"][0, 0])  # constant series: no rank correlation
+
+
+def test_cli_summary_flag_and_auto_switch(tmp_path, capsys):
+    out = tmp_path / "s"
+    assert main(["paper", "--episodes", "6", "--steps", "12", "--summary", "--out", str(out)]) == 0
+    ds = read_results(out / "results.nc")
+    assert ds.attrs["form"] == "summary" and "stat" in ds.dims and ds.sizes["episode"] == 6
+    assert (out / "fig_mc.png").stat().st_size > 0 and (out / "report.md").exists()
+    import dualmpc.study
+
+    monkey = dualmpc.study.SUMMARY_THRESHOLD
+    try:
+        dualmpc.study.SUMMARY_THRESHOLD = 4
+        assert main(["paper", "--episodes", "5", "--steps", "8", "--no-figures", "--out", str(tmp_path / "a")]) == 0
+        assert "summary form" in capsys.readouterr().err
+        assert read_results(tmp_path / "a" / "results.nc").attrs["form"] == "summary"
+        assert (
+            main(["paper", "--episodes", "5", "--steps", "8", "--full", "--no-figures", "--out", str(tmp_path / "b")])
+            == 0
+        )
+        assert read_results(tmp_path / "b" / "results.nc").attrs["form"] == "full"
+    finally:
+        dualmpc.study.SUMMARY_THRESHOLD = monkey
