@@ -144,6 +144,15 @@ def kkt_residual(H: F64, f: F64, lb: F64, ub: F64, u: F64) -> F64:
     return res / scale
 
 
+def _flat(a: F64, shape: tuple[int, ...], ntail: int) -> F64:
+    """``a`` broadcast to ``shape``, flattened over the batch (the leading dims before the last ``ntail``).
+
+    No broadcast (hence no read-only view, which the compiled path would copy) when ``a`` already has ``shape``.
+    """
+    full = a if a.shape == shape else np.broadcast_to(a, shape)
+    return full.reshape(-1, *shape[len(shape) - ntail :])
+
+
 def _objective(H: F64, f: F64, u: F64) -> F64:
     return 0.5 * np.einsum("...i,...ij,...j->...", u, H, u) + np.einsum("...i,...i->...", f, u)
 
@@ -351,9 +360,11 @@ def solve_box_qp(
     validate : bool
         Check the inputs (shapes, finiteness, symmetry, ``lb <= ub``).
     backend : {"auto", "numba", "numpy"}
-        The compiled kernel (default when numba is importable and every bound is finite) or the
-        numpy reference path. They take the same decisions and agree to rounding; the compiled
-        kernel solves the small systems by Cholesky and finds ``lambda_min`` by Jacobi rotations.
+        The compiled kernel or the numpy reference path; ``"auto"`` takes the compiled kernel
+        for batches of 20,000 problems or more when numba is importable and every bound is
+        finite (its first compilation takes seconds; it is cached on disk afterwards). Both take
+        the same decisions and agree to rounding; the compiled kernel solves the small systems
+        by Cholesky and finds ``lambda_min`` in closed form (k <= 3) or by Jacobi rotations.
     compute_lambda_min : bool
         Compiled backend only: with ``False`` convexity is decided by a Cholesky factorisation
         (pivots > ``pd_tol * max(1, max|H|)``) and ``lambda_min`` is returned as NaN, which is faster
@@ -402,16 +413,16 @@ def solve_box_qp(
     if max_iter is None:
         max_iter = max(10, 2 * k)
     batch = np.broadcast_shapes(Ha.shape[:-2], fa.shape[:-1], lba.shape[:-1], uba.shape[:-1])
-    Hf = np.broadcast_to(Ha, (*batch, k, k)).reshape(-1, k, k)
-    ff = np.broadcast_to(fa, (*batch, k)).reshape(-1, k)
-    lbf = np.broadcast_to(lba, (*batch, k)).reshape(-1, k)
-    ubf = np.broadcast_to(uba, (*batch, k)).reshape(-1, k)
+    Hf = _flat(Ha, (*batch, k, k), 2)
+    ff = _flat(fa, (*batch, k), 1)
+    lbf = _flat(lba, (*batch, k), 1)
+    ubf = _flat(uba, (*batch, k), 1)
     nb = ff.shape[0]
 
     from .closed_loop import resolve_backend
 
     if (
-        resolve_backend(backend) == "numba"
+        resolve_backend(backend, work=nb, small=20_000) == "numba"
         and nb
         and k
         and np.all(np.isfinite(lbf))

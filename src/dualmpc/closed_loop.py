@@ -65,11 +65,27 @@ def numba_available() -> bool:
     return True
 
 
-def resolve_backend(backend: str, *, belief_form: str = "covariance") -> Literal["numba", "numpy"]:
-    """``"numba"`` or ``"numpy"`` for a requested backend (``"auto"``: numba when importable).
+SMALL_WORK = 50_000
+"""With ``backend="auto"``, jobs below this size run on the numpy reference path.
 
-    The compiled kernels implement the covariance and Joseph forms of the belief update; the
-    information form always runs on the numpy reference path.
+Size is item-steps for a study (applied methods x episodes x steps of the whole study, not
+of a chunk) and problems for :func:`~dualmpc.boxqp.solve_box_qp`. The compiled kernels take
+10-20 s to compile the first time (then they are cached on disk); below this size the numpy
+path finishes sooner than that. The choice depends on the job's size only, never on the
+state of a cache, so the same configuration always runs the same arithmetic.
+"""
+
+
+def resolve_backend(
+    backend: str, *, belief_form: str = "covariance", work: int | None = None, small: int = SMALL_WORK
+) -> Literal["numba", "numpy"]:
+    """``"numba"`` or ``"numpy"`` for a requested backend.
+
+    ``"auto"`` picks the compiled kernels when numba is importable, except for small jobs
+    (``work`` below ``small``, default :data:`SMALL_WORK`), which run on numpy. The two paths
+    agree to rounding (about 1e-12). The compiled kernels implement the
+    covariance and Joseph forms of the belief update; the information form always runs on
+    the numpy reference path.
     """
     from .exceptions import OutOfRangeError
 
@@ -80,6 +96,8 @@ def resolve_backend(backend: str, *, belief_form: str = "covariance") -> Literal
     if not numba_available():
         if backend == "numba":
             raise OutOfRangeError("backend: expected numba to be importable for backend='numba', found it missing")
+        return "numpy"
+    if backend == "auto" and work is not None and work < small:
         return "numpy"
     return "numba"
 
@@ -110,8 +128,11 @@ def _run_split(fn: Callable[[int, int], None], total: int, threads: int, *, bloc
     """
     threads = max(1, min(threads, total))
     starts = list(range(0, total, max(1, block)))
-    if threads == 1 and len(starts) <= 1:
-        fn(0, total)
+    if threads == 1 or len(starts) <= 1:
+        # no pool for a single block or thread (a pool costs ~0.2 ms to start); Ctrl-C is
+        # handled between blocks
+        for a in starts:
+            fn(a, min(total, a + block))
         return
     pool = ThreadPoolExecutor(max_workers=threads)
     futures = [pool.submit(fn, a, min(total, a + block)) for a in starts]

@@ -104,6 +104,7 @@ def run_study(
     threads: int | None = None,
     summary: bool = False,
     chunk_episodes: int = 4096,
+    episode_range: tuple[int, int] | None = None,
 ) -> xr.Dataset:
     """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
 
@@ -118,8 +119,10 @@ def run_study(
     progress : callable, optional
         ``progress(done, total)`` over episodes.
     backend : {"auto", "numba", "numpy"}
-        Compiled kernels (default when numba is importable) or the numpy reference path; they
-        agree to rounding (about 1e-12, checked by the tests).
+        Compiled kernels or the numpy reference path; they agree to rounding (about 1e-12,
+        checked by the tests). ``"auto"`` uses numpy for studies of fewer than
+        :data:`dualmpc.closed_loop.SMALL_WORK` item-steps (methods x episodes x steps; the paper's
+        study is 6,000) and the compiled kernels above.
     threads : int, optional
         Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).
     summary : bool
@@ -127,6 +130,11 @@ def run_study(
         instead of every trace.
     chunk_episodes : int
         Episodes per chunk in the summary form (memory ~ chunk size, not total episodes).
+    episode_range : (int, int), optional
+        Compute only episodes ``a .. b-1`` of the study (``0 <= a < b <= episodes``; default all).
+        Episode ``e`` has the same numbers whatever range it is computed in (its own noise
+        stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep`).
+        The result's ``episode`` dimension then has ``b - a`` entries.
 
     Returns
     -------
@@ -138,10 +146,14 @@ def run_study(
         raise InvalidTypeError(f"config: expected a StudyConfig, found {type(cfg).__name__}")
     cfg.validate()
     chunk = v.integer("chunk_episodes", chunk_episodes, low=1)
+    ep_lo, ep_hi = (0, cfg.study.episodes) if episode_range is None else episode_range
+    ep_lo = v.integer("episode_range[0]", ep_lo, low=0)
+    ep_hi = v.integer("episode_range[1]", ep_hi, low=ep_lo + 1, high=cfg.study.episodes)
     system, _cost, spec = _setup(cfg)
     s = cfg.study
     n, m = system.n, system.m
-    used: Backend = resolve_backend(backend, belief_form=s.belief_form)
+    work = len(s.methods) * s.episodes * s.steps
+    used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work)
     t_seconds = np.asarray(cfg.system.Ts * np.arange(s.steps + 1), dtype=np.float64)
     methods = list(s.methods)
     models = [*methods, "true"]
@@ -161,12 +173,12 @@ def run_study(
     }
 
     if not summary:
-        episodes = np.arange(s.episodes)
+        episodes = np.arange(ep_lo, ep_hi)
         learn, noise, post, post_E = _run_episodes(
             cfg, spec, episodes, backend=used, threads=threads, store_belief=True
         )
         if progress is not None:
-            progress(s.episodes, s.episodes)
+            progress(episodes.size, episodes.size)
         attrs["form"] = "full"
         return build_dataset(
             learn=learn,
@@ -203,8 +215,8 @@ def run_study(
     post_E_all: list[NDArray[np.float64]] = []
     post_J_all: list[NDArray[np.float64]] = []
     done = 0
-    for start in range(0, s.episodes, chunk):
-        idx = np.arange(start, min(s.episodes, start + chunk))
+    for start in range(ep_lo, ep_hi, chunk):
+        idx = np.arange(start, min(ep_hi, start + chunk))
         learn, _noise, post, post_E = _run_episodes(cfg, spec, idx, backend=used, threads=threads, store_belief=False)
         E_par = np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=-1)
         per_step = {
@@ -232,7 +244,7 @@ def run_study(
             ep_stats.setdefault(key, []).append(val)
         done += idx.size
         if progress is not None:
-            progress(done, s.episodes)
+            progress(done, ep_hi - ep_lo)
     attrs["form"] = "summary"
     attrs["chunk_episodes"] = chunk
     return build_summary_dataset(
@@ -244,7 +256,7 @@ def run_study(
         models=models,
         n=n,
         m=m,
-        episodes=s.episodes,
+        episodes=ep_hi - ep_lo,
         Ts=cfg.system.Ts,
         attrs=attrs,
     )
