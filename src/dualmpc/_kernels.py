@@ -630,26 +630,16 @@ def _prediction(A, B, n, m, N, Om, Ga):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
-def _condense_full(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox, T1):  # pragma: no cover - compiled
-    """Like _condense, but fills the full symmetric H (upper-triangle state part mirrored)."""
-    k = N * m
-    _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox)
-    for a in range(k):
-        for b in range(k):
-            T1[a, b] = H[a, b]
-    for a in range(k):
-        for b in range(k):
-            H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
+def _condense_full(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox, T1, Y):  # pragma: no cover - compiled
+    """H (symmetric), f of sum_{k<N} z_k' L z_k (+ x_N' P x_N) with X = Om x0 + Ga U (see dualmpc.condense).
 
-
-@njit(cache=True)
-def _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox):  # pragma: no cover - compiled
-    """H (not yet symmetric: state part on both triangles), f of the condensed MPC cost."""
+    ``Ox`` (N+1, n), ``T1`` (k, k) and ``Y`` (n + 1, k) are scratch.
+    """
     k = N * m
     for i in range(k):
         f[i] = 0.0
         for j in range(k):
-            H[i, j] = 0.0
+            T1[i, j] = 0.0
     for kk in range(N + 1):
         for i in range(n):
             s = 0.0
@@ -659,24 +649,35 @@ def _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox):  # prag
     for kk in range(N + 1):
         if kk == N and not with_terminal:
             break
+        # Y[:n] = Wk Ga[kk], Y[n, :n] = Wk Ox[kk], with Wk = Lxx (kk < N) or P (kk = N)
+        for i in range(n):
+            for b in range(k):
+                s = 0.0
+                if kk < N:
+                    for j in range(n):
+                        s += L[i, j] * Ga[kk, j, b]
+                else:
+                    for j in range(n):
+                        s += P[i, j] * Ga[kk, j, b]
+                Y[i, b] = s
+            s = 0.0
+            if kk < N:
+                for j in range(n):
+                    s += L[i, j] * Ox[kk, j]
+            else:
+                for j in range(n):
+                    s += P[i, j] * Ox[kk, j]
+            Y[n, i] = s
         for a in range(k):
             for b in range(k):
                 s = 0.0
                 for i in range(n):
-                    gi = Ga[kk, i, a]
-                    if gi == 0.0:
-                        continue
-                    for j in range(n):
-                        w = L[i, j] if kk < N else P[i, j]
-                        s += gi * w * Ga[kk, j, b]
-                H[a, b] += 2.0 * s
-            lin = 0.0
+                    s += Ga[kk, i, a] * Y[i, b]
+                T1[a, b] += 2.0 * s
+            s = 0.0
             for i in range(n):
-                gi = Ga[kk, i, a]
-                for j in range(n):
-                    w = L[i, j] if kk < N else P[i, j]
-                    lin += gi * w * Ox[kk, j]
-            f[a] += 2.0 * lin
+                s += Ga[kk, i, a] * Y[n, i]
+            f[a] += 2.0 * s
     for kk in range(N):
         for a in range(k):
             for c in range(m):
@@ -684,8 +685,8 @@ def _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox):  # prag
                 s = 0.0
                 for i in range(n):
                     s += Ga[kk, i, a] * L[i, n + c]
-                H[a, col] += 2.0 * s
-                H[col, a] += 2.0 * s
+                T1[a, col] += 2.0 * s
+                T1[col, a] += 2.0 * s
         for c in range(m):
             col = kk * m + c
             s = 0.0
@@ -693,7 +694,10 @@ def _condense_upper(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox):  # prag
                 s += Ox[kk, i] * L[i, n + c]
             f[col] += 2.0 * s
             for c2 in range(m):
-                H[col, kk * m + c2] += 2.0 * L[n + c, n + c2]
+                T1[col, kk * m + c2] += 2.0 * L[n + c, n + c2]
+    for a in range(k):
+        for b in range(k):
+            H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
 
 
 @njit(nogil=True, cache=True)
@@ -788,6 +792,7 @@ def learn_kernel(
         Hq = np.empty((k, k))
         fq = np.empty(k)
         T1 = np.empty((k, k))
+        Yc = np.empty((n + 1, max(k, n)))
         Wm = np.empty((d, d))
         Lm = np.empty((d, d))
         Wd = np.empty((d, d))
@@ -841,8 +846,8 @@ def learn_kernel(
                     for i in range(n):
                         s += Sig[a * n + i, b * n + i]
                     Wm[a, b] = s / s2
-            _condense_full(Om, Ga, x, Mst, P, n, m, N, Hce, fce, True, Ox, T1)
-            _condense_full(Om, Ga, x, Wm, Zp, n, m, N, Hw, fw, False, Ox, T1)
+            _condense_full(Om, Ga, x, Mst, P, n, m, N, Hce, fce, True, Ox, T1, Yc)
+            _condense_full(Om, Ga, x, Wm, Zp, n, m, N, Hw, fw, False, Ox, T1, Yc)
             a_eff = alpha
             a_eps = alpha  # the (clipped) alpha of the policy at (1 + eps) Sigma
             if nonconvex_code == 2 and alpha > 0.0:
@@ -919,7 +924,7 @@ def learn_kernel(
             elif st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
             # oracle
-            _condense_full(Om_o, Ga_o, x, Mst, P, n, m, N, Hq, fq, True, Ox, T1)
+            _condense_full(Om_o, Ga_o, x, Mst, P, n, m, N, Hq, fq, True, Ox, T1, Yc)
             st, pa, r4, lv, it, c = _boxqp_one(
                 Hq, fq, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
             )
@@ -1104,6 +1109,7 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
         H = np.empty((k, k))
         f = np.empty(k)
         T1 = np.empty((k, k))
+        Yc = np.empty((n + 1, max(k, n)))
         u = np.empty(k)
         st = np.zeros(k, dtype=np.int8)
         x = np.empty(n)
@@ -1115,7 +1121,7 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
         for t in range(T):
             for i in range(n):
                 xs[pr, t, i] = x[i]
-            _condense_full(Om, Ga, x, Mst, P, n, m, N, H, f, True, Ox, T1)
+            _condense_full(Om, Ga, x, Mst, P, n, m, N, H, f, True, Ox, T1, Yc)
             status, pa, r, lv, it, c = _boxqp_one(
                 H, f, lb, ub, k, st, u, 1e-12, 1e-10, max(10, 2 * k), 12, False, False, S
             )
