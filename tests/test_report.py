@@ -9,6 +9,7 @@ import scipy.stats
 from dualmpc.config import paper_config
 from dualmpc.report import (
     INCONCLUSIVE,
+    MIXED,
     OPPOSITE,
     REPRODUCED,
     SKIPPED,
@@ -37,6 +38,8 @@ def test_interval_matches_scipy():
         (np.array([0.9, 0.8, 0.95, 0.85]), ">", 0.5, REPRODUCED),
         (np.array([0.6, 0.4, 0.7, 0.3]), ">", 0.5, INCONCLUSIVE),
         (np.array([-3.0]), "<", 0.0, INCONCLUSIVE),  # one episode: no interval
+        # a heavy tail: the mean is clearly negative (interval below 0) but 5 of 9 episodes are positive
+        (np.array([-1000.0] * 4 + [1.0] * 5), "<", 0.0, MIXED),
     ],
 )
 def test_verdict_rules(d, direction, threshold, verdict):

@@ -7,7 +7,11 @@ a 95% Student-t interval and the number of episodes in which the claimed directi
 
 * **reproduced**: the 95% interval lies entirely on the claimed side;
 * **not reproduced (opposite)**: the interval lies entirely on the other side;
-* **inconclusive**: the interval contains the threshold (or fewer than 2 episodes).
+* **inconclusive**: the interval contains the threshold (or fewer than 2 episodes);
+* **mixed**: the interval lies on one side but the majority of episodes on the other (a
+  heavy tail drives the mean; the median is shown beside it).
+
+"wins" counts the episodes (with a finite statistic) on the claimed side.
 
 Correlation claims use the per-episode Spearman rank correlation ``r_e`` of two time series
 and the threshold 0 ("a correlation") or 0.5 ("a strong correlation").
@@ -28,6 +32,7 @@ REPRODUCED = "reproduced"
 OPPOSITE = "not reproduced (opposite)"
 INCONCLUSIVE = "inconclusive"
 SKIPPED = "not evaluated"
+MIXED = "mixed (mean and majority of episodes disagree)"
 
 
 @dataclass(frozen=True)
@@ -46,6 +51,7 @@ class Claim:
     episodes: int
     verdict: str
     unit: str = ""
+    median: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         """Plain mapping (for JSON or tables)."""
@@ -64,17 +70,22 @@ def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
 def _claim(
     key: str, quote: str, statistic: str, d: np.ndarray, direction: str, threshold: float = 0.0, unit: str = ""
 ) -> Claim:
-    mean, lo, hi = _t_interval(np.asarray(d, dtype=float))
-    wins = int(np.sum(d < threshold)) if direction == "<" else int(np.sum(d > threshold))
+    d = np.asarray(d, dtype=float)
+    mean, lo, hi = _t_interval(d)
+    finite = d[np.isfinite(d)]
+    wins = int(np.sum(finite < threshold)) if direction == "<" else int(np.sum(finite > threshold))
+    median = float(np.median(finite)) if finite.size else float("nan")
     if not np.isfinite(lo):
         verdict = INCONCLUSIVE
     elif (direction == "<" and hi < threshold) or (direction == ">" and lo > threshold):
-        verdict = REPRODUCED
+        verdict = REPRODUCED if 2 * wins > finite.size else MIXED
     elif (direction == "<" and lo > threshold) or (direction == ">" and hi < threshold):
-        verdict = OPPOSITE
+        verdict = OPPOSITE if 2 * wins < finite.size else MIXED
     else:
         verdict = INCONCLUSIVE
-    return Claim(key, quote, statistic, direction, threshold, mean, lo, hi, wins, int(np.size(d)), verdict, unit)
+    return Claim(
+        key, quote, statistic, direction, threshold, mean, lo, hi, wins, int(finite.size), verdict, unit, median
+    )
 
 
 def _skipped(key: str, quote: str, why: str) -> Claim:
@@ -305,16 +316,16 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
         "Each statistic is paired over episodes (common noise). Interval: 95% Student-t. "
         "Verdict 'reproduced' needs the whole interval on the claimed side of the threshold.",
         "",
-        "| claim | statistic | claimed | mean | 95% CI | wins | verdict |",
-        "|---|---|---|---|---|---|---|",
+        "| claim | statistic | claimed | mean | 95% CI | median | wins | verdict |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in claims:
         if c.verdict == SKIPPED:
-            lines.append(f"| {c.quote} | {c.statistic} | | | | | {c.verdict} |")
+            lines.append(f"| {c.quote} | {c.statistic} | | | | | | {c.verdict} |")
             continue
         lines.append(
             f"| {c.quote} | {c.statistic} | {c.direction} {c.threshold:g} | {_fmt(c.mean)} | "
-            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {c.wins}/{c.episodes} | **{c.verdict}** |"
+            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.median)} | {c.wins}/{c.episodes} | **{c.verdict}** |"
         )
     diag = diagnostics(ds)
     lines += ["", "## Convexity and certificates", ""]
