@@ -884,8 +884,12 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
         if stem == "fig_alpha" and "post_J_reg" not in ds.variables:
             continue
         fig = make(ds)
-        for fmt in fmts:
+        for i, fmt in enumerate(fmts):
             target = folder / f"{stem}.{fmt}"
             _save_atomic(fig, target, fmt)
             written.append(target)
+            if i == 0:
+                # the constrained layout has been solved by the first draw; keep it for the other
+                # formats instead of solving it again (same positions, a fraction of the time)
+                fig.set_layout_engine("none")
     return written
