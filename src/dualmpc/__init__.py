@@ -67,7 +67,7 @@ from .policies import (
     as_policy,
     make_policy,
 )
-from .systems import LinearSystem, double_integrator
+from .systems import SYSTEMS, Benchmark, LinearSystem, double_integrator, mass_spring_damper, scalar_unstable, two_input
 
 try:
     __version__ = version("dualmpc")
@@ -79,6 +79,11 @@ __all__ = [
     # systems
     "LinearSystem",
     "double_integrator",
+    "scalar_unstable",
+    "two_input",
+    "mass_spring_damper",
+    "Benchmark",
+    "SYSTEMS",
     # belief
     "Belief",
     "blr_update",

@@ -72,6 +72,9 @@ def _parser() -> argparse.ArgumentParser:
     pp.add_argument("--seed", type=_nonneg_int("--seed"), help="root seed of the noise (default 0)")
     pp.add_argument("--alpha", type=_nonneg_float("--alpha"), help="exploration weight alpha (paper: 1)")
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
+    pp.add_argument(
+        "--system", help="start from a registered benchmark's preset (dualmpc.systems.SYSTEMS) instead of the paper's"
+    )
     pp.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     pp.add_argument("--no-figures", action="store_true", help="skip the figures")
     form = pp.add_mutually_exclusive_group()
@@ -90,6 +93,31 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("file", type=Path)
     pr.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
     sub.add_parser("config", help="print the paper preset as TOML, to start a config from")
+    sw = sub.add_parser(
+        "sweep",
+        help="run (or resume) a parameter sweep: a grid or list over config fields, each point a study",
+        description="Run or resume a parameter sweep (see the README, 'Parameter sweeps'). Finished units are kept "
+        "in the output folder; the same command again computes only what is missing.",
+    )
+    what = sw.add_mutually_exclusive_group(required=True)
+    what.add_argument("--config", type=Path, help="sweep TOML: study tables plus a [sweep] table")
+    what.add_argument("--preset", choices=("alpha",), help="built-in sweep: alpha = 1e-6 .. 1 (13 log-spaced values)")
+    sw.add_argument("--episodes", type=_positive_int("--episodes"), help="episodes E of every point's study")
+    sw.add_argument("--steps", type=_positive_int("--steps"), help="time steps T of every point's study")
+    sw.add_argument("--chunk-episodes", type=_positive_int("--chunk-episodes"), help="episodes per work unit")
+    sw.add_argument("--out", type=Path, help="output folder (default: [sweep] out, else ./results/sweep)")
+    sw.add_argument(
+        "--scheduler",
+        default="processes",
+        help="'processes' (local pool, default), 'serial', 'local' (Dask LocalCluster) or 'tcp://HOST:8786' (Dask)",
+    )
+    sw.add_argument("--workers", type=_positive_int("--workers"), help="worker processes (default: usable cores)")
+    sw.add_argument("--no-figures", action="store_true", help="skip the alpha figure")
+    sw.add_argument(
+        "--partial",
+        action="store_true",
+        help="compute nothing: merge the finished units into sweep_partial.nc, labelled partial",
+    )
     return p
 
 
@@ -120,10 +148,14 @@ def _write_text_atomic(path: Path, text: str) -> None:
 
 
 def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from .config import load_config, paper_config
+    from .config import load_config, paper_config, preset_config
 
     t_start = time.perf_counter()
-    cfg = load_config(args.config) if args.config is not None else paper_config()
+    base = preset_config(args.system) if args.system is not None else None
+    if args.config is not None:
+        cfg = load_config(args.config, base=base)
+    else:
+        cfg = paper_config() if base is None else base
     changes = {k: getattr(args, k) for k in ("episodes", "steps", "seed", "alpha") if getattr(args, k) is not None}
     if changes:
         cfg = cfg.replace(**changes)
@@ -165,6 +197,84 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     written.append(_write_report(ds, out, command))
     t_end = time.perf_counter()
     _print_summary(ds, written, timings={"study": t_study - t_start, "total": t_end - t_start})
+    return 0
+
+
+def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
+    from .sweep import (
+        RESULT_FILE,
+        SweepProgress,
+        _check_scheduler,
+        alpha_preset,
+        collect_sweep,
+        load_sweep_config,
+        render_sweep_report,
+        run_sweep,
+    )
+    from .sweep_plots import is_alpha_sweep, save_alpha_figure
+
+    t_start = time.perf_counter()
+    sweep = load_sweep_config(args.config) if args.config is not None else alpha_preset()
+    changes = {k: getattr(args, k) for k in ("episodes", "steps") if getattr(args, k) is not None}
+    if changes or args.chunk_episodes is not None:
+        sweep = sweep.replace(chunk_episodes=args.chunk_episodes, **changes)
+    _check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made
+    out: Path = args.out if args.out is not None else Path(sweep.out or Path("results") / "sweep")
+    _check_out_dir(out)
+    command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
+    units = len(sweep.units())
+    print(f"sweep: {len(sweep.points)} points x {sweep.base.study.episodes} episodes, {units} units -> {out}",
+          file=sys.stderr)  # fmt: skip
+    if args.partial:
+        ds = collect_sweep(out, allow_partial=True, command=command, sweep=sweep)
+    else:
+        bar = None
+        if sys.stderr.isatty():
+            from tqdm import tqdm
+
+            bar = tqdm(total=units, desc="sweep units", unit="unit", file=sys.stderr, dynamic_ncols=True)
+
+        def progress(p: SweepProgress) -> None:
+            if bar is not None:
+                bar.n = p.units_done
+                bar.set_postfix_str(f"points {p.points_done}/{p.points_total}", refresh=False)
+                bar.refresh()
+
+        def log(line: str) -> None:
+            (bar.write if bar is not None else print)(f"sweep: {line}", file=sys.stderr)
+
+        try:
+            ds = run_sweep(
+                sweep, out=out, scheduler=args.scheduler, workers=args.workers, progress=progress, log=log,
+                command=command,
+            )  # fmt: skip
+        except KeyboardInterrupt:
+            if bar is not None:
+                bar.close()
+            print(
+                f"dualmpc: interrupted; finished units are kept in {out}; run the same command again to resume",
+                file=sys.stderr,
+            )
+            return 130
+        finally:
+            if bar is not None:
+                bar.close()
+    t_sweep = time.perf_counter()
+    written = [out / (RESULT_FILE if ds.attrs["complete"] else "sweep_partial.nc")]
+    report = out / "sweep_report.md"
+    _write_text_atomic(report, render_sweep_report(ds, command=command))
+    written.append(report)
+    if not args.no_figures and is_alpha_sweep(ds):
+        written += save_alpha_figure(ds, out)
+    if not ds.attrs["complete"]:
+        print(f"PARTIAL: {ds.attrs['units_done']} of {ds.attrs['units_total']} units merged", file=sys.stderr)
+    methods = [str(m) for m in ds["method"].values]
+    if "dual" in methods and "ce" in methods:
+        print("Where dual beats CE:")
+        print(render_sweep_report(ds).split("## Where dual beats CE", 1)[-1].strip())
+    for path in written:
+        print(f"wrote {path}")
+    print(f"sweep {t_sweep - t_start:.2f} s, total {time.perf_counter() - t_start:.2f} s")
     return 0
 
 
@@ -234,6 +344,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _cmd_plot(args)
         if args.command == "report":
             return _cmd_report(args)
+        if args.command == "sweep":
+            return _cmd_sweep(args, args_list)
         if args.command == "config":
             from .config import paper_config
 

@@ -2,7 +2,9 @@
 
 A configuration has four tables::
 
-    [system]   name, Ts, sigma_w2, and A, B for name = "custom"
+    [system]   name, Ts, sigma_w2, and A, B for name = "custom"; or a registered benchmark name
+               (:data:`dualmpc.systems.SYSTEMS`), whose preset (:func:`preset_config`) gives the
+               defaults of every key the file leaves out
     [cost]     Q, R, P (empty = Q), N, u_min, u_max
     [prior]    A_offset, B_offset (prior mean = true matrices + offsets), Sigma0_scale
                (Sigma_0 = scale * I), or an explicit theta0 / Sigma0
@@ -29,7 +31,7 @@ from . import _validate as v
 from .belief import vec
 from .exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
 from .policies import MPCCost
-from .systems import LinearSystem, double_integrator
+from .systems import SYSTEMS, LinearSystem, double_integrator
 
 __all__ = [
     "METHODS",
@@ -40,6 +42,7 @@ __all__ = [
     "SystemConfig",
     "load_config",
     "paper_config",
+    "preset_config",
 ]
 
 METHODS = ("dual", "ce", "oracle")
@@ -60,8 +63,9 @@ def _listify(value: Any) -> Any:
 class SystemConfig:
     """The true system (eq:true_sys).
 
-    ``name`` is ``"double_integrator"`` (the paper's, with sampling time ``Ts``) or ``"custom"``
-    (give ``A`` and ``B``). ``Ts`` also labels the time axis in seconds.
+    ``name`` is ``"double_integrator"`` (the paper's, with sampling time ``Ts``), ``"custom"``
+    (give ``A`` and ``B``) or another name registered in :data:`dualmpc.systems.SYSTEMS` (built with
+    this ``Ts`` and ``sigma_w2``). ``Ts`` also labels the time axis in seconds.
     """
 
     name: str = "double_integrator"
@@ -82,7 +86,14 @@ class SystemConfig:
             return LinearSystem(
                 A=np.array(self.A, dtype=float), B=np.array(self.B, dtype=float), sigma_w2=self.sigma_w2, name="custom"
             )
-        raise ConfigError(f"system.name: expected 'double_integrator' or 'custom', found {self.name!r}")
+        if self.name in SYSTEMS:
+            if self.A is not None or self.B is not None:
+                raise ConfigError(f"system.A, system.B: expected none for name = {self.name!r}, found matrices")
+            return SYSTEMS[self.name].system(self.Ts, self.sigma_w2)
+        raise ConfigError(
+            f"system.name: expected 'double_integrator' or 'custom' or a registered system among "
+            f"{sorted(SYSTEMS)}, found {self.name!r}"
+        )
 
 
 @dataclass(frozen=True)
@@ -182,10 +193,17 @@ class StudyConfig:
 
     # ---- construction -------------------------------------------------------------------
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> StudyConfig:
-        """Build and validate from a nested mapping (as read from TOML); unknown keys raise."""
+    def from_dict(cls, data: dict[str, Any], *, base: StudyConfig | None = None) -> StudyConfig:
+        """Build and validate from a nested mapping (as read from TOML); unknown keys raise.
+
+        Keys the mapping leaves out take the paper's defaults; or, when ``[system] name`` is a
+        registered benchmark other than the double integrator, that benchmark's preset
+        (:func:`preset_config`); or, given ``base``, the values of ``base`` (whose system the
+        mapping may then name only if it is the same).
+        """
         if not isinstance(data, dict):
             raise InvalidTypeError(f"config: expected a table, found {type(data).__name__}")
+        data = _over_preset(data, base)
         unknown = sorted(set(data) - set(_SECTIONS))
         if unknown:
             raise UnknownKeywordError(f"config: expected tables among {sorted(_SECTIONS)}, found unknown {unknown}")
@@ -267,7 +285,8 @@ class StudyConfig:
 
 
 _SECTION_DOC = {
-    "system": "true system x+ = A x + B u + w, w ~ N(0, sigma_w2 I); name = 'double_integrator' or 'custom' (give A, B)",
+    "system": "true system x+ = A x + B u + w, w ~ N(0, sigma_w2 I); name = 'double_integrator', 'custom' (give A, B) "
+    "or a registered benchmark (dualmpc.systems.SYSTEMS)",
     "cost": "MPC weights Q, R, terminal P (omit for P = Q), horizon N, input box u_min <= u <= u_max",
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
     "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps",
@@ -330,8 +349,12 @@ def _coerce(key: str, value: Any, annotation: Any) -> Any:
     return arr.tolist()
 
 
-def load_config(path: str | Path) -> StudyConfig:
-    """Read and validate a TOML configuration file; keys missing from it take the paper's defaults."""
+def load_config(path: str | Path, *, base: StudyConfig | None = None) -> StudyConfig:
+    """Read and validate a TOML configuration file; keys missing from it take the paper's defaults.
+
+    Or those of a registered benchmark named by its ``[system] name``, or those of ``base``
+    (see :meth:`StudyConfig.from_dict`).
+    """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -341,9 +364,64 @@ def load_config(path: str | Path) -> StudyConfig:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"config file {p}: expected valid TOML, found a syntax error: {exc}") from None
-    return StudyConfig.from_dict(data)
+    return StudyConfig.from_dict(data, base=base)
 
 
 def paper_config() -> StudyConfig:
     """The paper's preset (every default)."""
     return StudyConfig()
+
+
+def preset_config(name: str) -> StudyConfig:
+    """The study preset of a registered benchmark system (:data:`dualmpc.systems.SYSTEMS`).
+
+    The benchmark's system, prior (mean offsets and ``Sigma0_scale``), cost (``Q``, ``R``,
+    ``P = Q``, ``N``, input box), ``x0`` and ``alpha``; every other setting (steps, episodes,
+    seed, eps, methods, ...) is the paper's. ``preset_config("double_integrator")`` equals
+    :func:`paper_config`.
+
+    Raises
+    ------
+    ConfigError
+        ``name`` is not registered (the message lists the registered names).
+    """
+    if not isinstance(name, str) or name not in SYSTEMS:
+        raise ConfigError(f"system: expected a registered system name among {sorted(SYSTEMS)}, found {name!r}")
+    b = SYSTEMS[name]
+
+    def rows(mat: tuple[tuple[float, ...], ...]) -> Matrix:
+        return [list(map(float, r)) for r in mat]
+
+    return StudyConfig(
+        system=SystemConfig(name=b.name, Ts=b.Ts, sigma_w2=b.sigma_w2),
+        cost=CostConfig(Q=rows(b.Q), R=rows(b.R), N=b.N, u_min=list(b.u_min), u_max=list(b.u_max)),
+        prior=PriorConfig(A_offset=rows(b.A_offset), B_offset=rows(b.B_offset), Sigma0_scale=b.Sigma0_scale),
+        study=dataclasses.replace(RunConfig(), x0=list(b.x0), alpha=b.alpha),
+    )
+
+
+def _over_preset(data: dict[str, Any], base: StudyConfig | None) -> dict[str, Any]:
+    """``data`` laid over the tables of ``base``, or of the preset its ``[system] name`` registers.
+
+    Without ``base`` and with no registered name (or the double integrator, whose preset is the
+    paper's defaults) ``data`` is returned as is.
+    """
+    section = data.get("system")
+    named = section.get("name") if isinstance(section, dict) else None
+    if base is not None:
+        if named is not None and named != base.system.name:
+            raise ConfigError(
+                f"system.name: expected {base.system.name!r} (the preset the configuration is applied to) "
+                f"or no name, found {named!r}"
+            )
+    elif isinstance(named, str) and named in SYSTEMS and named != "double_integrator":
+        base = preset_config(named)
+    if base is None:
+        return data
+    merged: dict[str, Any] = base.to_dict()
+    for key, table in data.items():
+        if isinstance(table, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **table}
+        else:
+            merged[key] = table  # not a table, or an unknown one: from_dict reports it
+    return merged
