@@ -183,6 +183,10 @@ def paper_set(n: int, seed: int) -> ProblemSet:
     )
 
 
+BACKEND = ["numba"]
+"""Backend of the ``default`` and ``lean`` rows (``--backend``); ``auto`` would send batches below 20,000 to numpy."""
+
+
 def active_fraction(u: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> float:
     return float(np.mean((u <= lb + 1e-12) | (u >= ub - 1e-12)))
 
@@ -227,7 +231,7 @@ class Runner:
 
 def sbqp_runner(ps: ProblemSet, n: int, b: int, threads: int | None, lean: bool) -> Runner:
     chunks = _chunks(ps, n, b)
-    kw: dict[str, Any] = {"threads": threads}
+    kw: dict[str, Any] = {"threads": threads, "backend": BACKEND[0]}
     if lean:
         kw.update(validate=False, compute_lambda_min=False)
 
@@ -570,7 +574,7 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     nthreads = default_threads() if threads is None else threads
     print(f"\nbatch-size-1 overhead, {ps.name} (one problem, H of shape ({k}, {k})), best of 5 x 5000 calls:")
     totals = {
-        "solve_box_qp default": lambda: solve_box_qp(H1, f1, l1, u1, threads=threads),
+        "solve_box_qp default": lambda: solve_box_qp(H1, f1, l1, u1, backend=BACKEND[0], threads=threads),
         "solve_box_qp lean": lambda: solve_box_qp(
             H1, f1, l1, u1, validate=False, compute_lambda_min=False, threads=threads
         ),
@@ -723,7 +727,7 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     nprof = 3000
     prof.enable()
     for _ in range(nprof):
-        solve_box_qp(H1, f1, l1, u1, validate=False, compute_lambda_min=False, threads=threads)
+        solve_box_qp(H1, f1, l1, u1, backend=BACKEND[0], validate=False, compute_lambda_min=False, threads=threads)
     prof.disable()
     s = io.StringIO()
     st_ = pstats.Stats(prof, stream=s)
@@ -750,6 +754,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="small subset for a smoke run (< 20 s)")
     p.add_argument("--threads", type=int, default=None, help="threads of solve_box_qp (default: usable cores)")
     p.add_argument("--budget", type=float, default=None, help="seconds per row (default 20, 2 with --quick)")
+    p.add_argument(
+        "--backend", choices=("numba", "numpy", "auto"), default="numba", help="backend of the default and lean rows"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
     p.add_argument("--overhead", action="store_true", help="break down the batch-size-1 time of solve_box_qp")
@@ -758,6 +765,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     args = p.parse_args(argv)
     DAQP_KW["primal_tol"] = args.daqp_primal_tol
+    BACKEND[0] = args.backend
     if args.quick:
         sizes = [k for k in args.sizes if k <= 12] or [3]
         batches = [b for b in args.batches if b <= 10_000] or [1, 100]

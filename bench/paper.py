@@ -46,15 +46,18 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}, "
           f"dualmpc {dualmpc.__version__}")  # fmt: skip
     cfg = paper_config().replace(episodes=args.episodes, steps=args.steps, seed=args.seed)
-    run_study(cfg.replace(episodes=1, steps=2))  # compile / load the kernels before timing
-    times = []
-    for _ in range(args.repeats):
-        t0 = time.perf_counter()
-        ds = run_study(cfg)
-        times.append(time.perf_counter() - t0)
-    t_ours = min(times)
-    print(f"dualmpc run_study: {t_ours:.4f} s (best of {args.repeats}; all: {', '.join(f'{t:.4f}' for t in times)})")
-
+    results = {}
+    for backend in ("numba", "numpy", "auto"):
+        run_study(cfg.replace(episodes=1, steps=2), backend=backend)  # compile / load the kernels before timing
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            ds = run_study(cfg, backend=backend)
+            times.append(time.perf_counter() - t0)
+        results[backend] = (min(times), ds)
+        print(f"dualmpc run_study(backend={backend!r}) [ran on {ds.attrs['backend']}]: {min(times):.4f} s "
+              f"(best of {args.repeats}; all: {', '.join(f'{t:.4f}' for t in times)})")  # fmt: skip
+    ds = results["numba"][1]  # compared with the baseline below
     base = _load_baseline()
     t0 = time.perf_counter()
     ref = base.run_baseline(episodes=args.episodes, steps=args.steps, seed=args.seed)
@@ -62,7 +65,8 @@ def main() -> None:
     print(
         f"cvxpy+OSQP baseline: {t_base:.2f} s ({ref['n_nonconvex_steps']} non-convex dual steps sent to our exact solver)"
     )
-    print(f"ratio baseline / dualmpc: {t_base / t_ours:.0f}x")
+    for backend, (t, _) in results.items():
+        print(f"ratio baseline / dualmpc (backend={backend!r}): {t_base / t:.0f}x")
 
     T = args.steps
     convex = ~ref["exact_dual"]  # (M, E, T): steps whose dual QPs the baseline solved with cvxpy
