@@ -58,11 +58,10 @@ _NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}
 
 def numba_available() -> bool:
     """Whether the compiled kernels (numba) can be used."""
-    try:
-        import numba  # noqa: F401
-    except ImportError:  # pragma: no cover - numba is a dependency
-        return False
-    return True
+    import importlib.util
+
+    # looked up, not imported: importing numba costs about 0.3 s, paid only when a kernel runs
+    return importlib.util.find_spec("numba") is not None
 
 
 SMALL_WORK = 50_000

@@ -879,17 +879,61 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
         raise ConfigError(f"out_dir: expected a writable folder, found {exc.strerror}: {folder}") from None
     if not os.access(folder, os.W_OK):
         raise ConfigError(f"out_dir: expected a writable folder, found no write permission: {folder}")
-    written: list[Path] = []
-    for stem, make in _FIGURES.items():
-        if stem == "fig_alpha" and "post_J_reg" not in ds.variables:
-            continue
-        fig = make(ds)
-        for i, fmt in enumerate(fmts):
-            target = folder / f"{stem}.{fmt}"
-            _save_atomic(fig, target, fmt)
-            written.append(target)
-            if i == 0:
-                # the constrained layout has been solved by the first draw; keep it for the other
-                # formats instead of solving it again (same positions, a fraction of the time)
-                fig.set_layout_engine("none")
-    return written
+    stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
+    workers = min(len(stems), _render_workers())
+    if workers > 1:
+        # one forked process per group of figures (rendering is CPU-bound and holds the GIL); the
+        # children inherit ``ds`` and write their files atomically; the output is byte-identical
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        global _FORK_STATE
+        _FORK_STATE = (ds, folder, tuple(fmts))
+        try:
+            ctx = multiprocessing.get_context("fork")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+                groups = [stems[i::workers] for i in range(workers)]
+                for fut in [pool.submit(_render_group, g) for g in groups]:
+                    fut.result()
+        finally:
+            _FORK_STATE = None
+    else:
+        for stem in stems:
+            _render_one(ds, stem, folder, fmts)
+    return [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
+
+
+_FORK_STATE: tuple[xr.Dataset, Path, tuple[str, ...]] | None = None
+
+
+def _render_workers() -> int:
+    """Processes for :func:`save_figures`: ``DUALMPC_PLOT_WORKERS``, else 2 where fork exists and 2 cores are usable."""
+    env = os.environ.get("DUALMPC_PLOT_WORKERS")
+    if env:
+        return max(1, int(env))
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        return 1
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        cores = os.cpu_count() or 1
+    return 2 if cores >= 2 else 1
+
+
+def _render_group(stems: Sequence[str]) -> None:
+    assert _FORK_STATE is not None
+    ds, folder, fmts = _FORK_STATE
+    for stem in stems:
+        _render_one(ds, stem, folder, fmts)
+
+
+def _render_one(ds: xr.Dataset, stem: str, folder: Path, fmts: Sequence[str]) -> None:
+    fig = _FIGURES[stem](ds)
+    for i, fmt in enumerate(fmts):
+        _save_atomic(fig, folder / f"{stem}.{fmt}", fmt)
+        if i == 0:
+            # the constrained layout has been solved by the first draw; keep it for the other
+            # formats instead of solving it again (same positions, a fraction of the time)
+            fig.set_layout_engine("none")
