@@ -513,24 +513,8 @@ def solve_box_qp(
         status[eidx[good]] = np.where(convex[eidx[good]], STATUS_OPTIMAL, STATUS_GLOBAL)
 
     kkt = kkt_residual(Hf, ff, lbf, ubf, u)
-    if on_failure == "raise" and np.any(status == STATUS_FAILED):
-        i = int(np.flatnonzero(status == STATUS_FAILED)[0])
-        raise UncertifiedSolutionError(
-            f"solve_box_qp: expected a certified solution (relative KKT residual <= {tol:g}), "
-            f"found residual {kkt[i]:.3g} for problem {np.unravel_index(i, batch) if batch else ()} "
-            f"(lambda_min(H) = {lam_min[i]:.3g}, path {PATH_NAMES[int(path[i])]})"
-        )
-    obj = _objective(Hf, ff, u)
-    return BoxQPSolution(
-        u=u.reshape(*batch, k),
-        objective=obj.reshape(batch),
-        status=status.reshape(batch),
-        path=path.reshape(batch),
-        kkt=kkt.reshape(batch),
-        lambda_min=np.asarray(lam_min, dtype=np.float64).reshape(batch),
-        iterations=iters.reshape(batch),
-        active=_state_from_u(u, lbf, ubf).reshape(*batch, k),
-    )
+    lam_f = np.asarray(lam_min, dtype=np.float64)
+    return _finish(Hf, ff, u, status, path, kkt, lam_f, iters, _state_from_u(u, lbf, ubf), batch, tol, on_failure)
 
 
 def _solve_numba(
@@ -600,6 +584,27 @@ def _solve_numba(
             f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
             f"(3^k faces), found k = {k}"
         )
+    # the active set as the numpy path computes it (the kernel's own may say +1 where lb = ub)
+    active = _state_from_u(u, lc, uc)
+    return _finish(Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure)
+
+
+def _finish(
+    H: F64,
+    f: F64,
+    u: F64,
+    status: NDArray[np.int8],
+    path: NDArray[np.int8],
+    kkt: F64,
+    lam: F64,
+    iters: NDArray[np.int32],
+    active: NDArray[np.int8],
+    batch: tuple[int, ...],
+    tol: float,
+    on_failure: str,
+) -> BoxQPSolution:
+    """Raise for an uncertified solution (unless ``on_failure="flag"``), else shape the flat results."""
+    k = u.shape[-1]
     if on_failure == "raise" and np.any(status == STATUS_FAILED):
         i = int(np.flatnonzero(status == STATUS_FAILED)[0])
         raise UncertifiedSolutionError(
@@ -607,15 +612,13 @@ def _solve_numba(
             f"found residual {kkt[i]:.3g} for problem {np.unravel_index(i, batch) if batch else ()} "
             f"(lambda_min(H) = {lam[i]:.3g}, path {PATH_NAMES[int(path[i])]})"
         )
-    obj = _objective(Hc, fc, u)
     return BoxQPSolution(
         u=u.reshape(*batch, k),
-        objective=obj.reshape(batch),
+        objective=_objective(H, f, u).reshape(batch),
         status=status.reshape(batch),
         path=path.reshape(batch),
         kkt=kkt.reshape(batch),
-        lambda_min=lam.reshape(batch),
+        lambda_min=np.asarray(lam, dtype=np.float64).reshape(batch),
         iterations=iters.reshape(batch),
-        # as the numpy path (the kernel's own active set may say +1 where lb = ub)
-        active=_state_from_u(u, lc, uc).reshape(*batch, k),
+        active=active.reshape(*batch, k),
     )

@@ -128,6 +128,14 @@ def _pad(a: NDArray[Any], axis: int, fill: float) -> NDArray[Any]:
     return np.concatenate([a, np.full(shape, fill, dtype=a.dtype)], axis=axis)
 
 
+def _provenance(ds: xr.Dataset) -> None:
+    """Schema version, creation time and the Python and numpy versions, unless already set."""
+    ds.attrs.setdefault("schema_version", SCHEMA_VERSION)
+    ds.attrs.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
+    ds.attrs.setdefault("python", sys.version.split()[0])
+    ds.attrs.setdefault("numpy", np.__version__)
+
+
 def build_dataset(
     *,
     learn: dict[str, NDArray[Any]],
@@ -198,10 +206,7 @@ def build_dataset(
     assert data["theta_hat"].shape[-1] == p
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(attrs)
-    ds.attrs.setdefault("schema_version", SCHEMA_VERSION)
-    ds.attrs.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
-    ds.attrs.setdefault("python", sys.version.split()[0])
-    ds.attrs.setdefault("numpy", np.__version__)
+    _provenance(ds)
     return ds
 
 
@@ -256,10 +261,7 @@ def build_summary_dataset(
         coords["model"] = models
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(attrs)
-    ds.attrs.setdefault("schema_version", SCHEMA_VERSION)
-    ds.attrs.setdefault("created", datetime.now(UTC).isoformat(timespec="seconds"))
-    ds.attrs.setdefault("python", sys.version.split()[0])
-    ds.attrs.setdefault("numpy", np.__version__)
+    _provenance(ds)
     ds.attrs["quantiles"] = "histogram estimates, 40 log bins per decade (relative error within one bin, ~6%)"
     return ds
 
