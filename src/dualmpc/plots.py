@@ -669,12 +669,13 @@ def fig_alpha(ds: xr.Dataset) -> Figure:
         keep = _valid_steps(J).any(axis=0)  # (T+1,): steps with a finite value for some model
         last = int(np.flatnonzero(keep)[-1]) if keep.any() else J.shape[-1] - 1
         final = J[:, :, last]
-    _paired_strip(ax, final, models, log=False)
+    note_b = _paired_strip(ax, final, models, log=False)
     _finish(
         ax,
         title=f"(b) final post-learning cost (t = {t[last]:g} s), per episode",
         xlabel=r"model used by CE MPC ($\alpha = 0$)",
         ylabel=r"post-learning $J^{\mathrm{reg}}_{T-1}$ [-]",
+        note=note_b,
     )
     if has_epar:
         ax = axes[2]
