@@ -117,6 +117,20 @@ def _c(a: Any, dtype: Any = np.float64) -> NDArray[Any]:
     return np.array(a, dtype=dtype, order="C")
 
 
+def _model_constants(system: LinearSystem, cost: MPCCost) -> tuple[Any, ...]:
+    """The true model and the MPC data in the argument order of the compiled kernels."""
+    return (
+        _c(system.A),
+        _c(system.B),
+        _c(cost.Q),
+        _c(cost.R),
+        _c(cost.P),
+        int(cost.N),
+        _c(cost.u_min),
+        _c(cost.u_max),
+    )
+
+
 def _run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block: int = 1024) -> None:
     """Call ``fn(start, stop)`` on contiguous blocks of ``range(total)`` on ``threads`` threads.
 
@@ -382,14 +396,7 @@ def _simulate_learning_numba(
     err = np.zeros(npairs, dtype=np.int8)
     noise_c = _c(noise, dtype=np.float64)
     consts = (
-        _c(sysm.A),
-        _c(sysm.B),
-        _c(cost.Q),
-        _c(cost.R),
-        _c(cost.P),
-        int(cost.N),
-        _c(cost.u_min),
-        _c(cost.u_max),
+        *_model_constants(sysm, cost),
         float(sysm.sigma_w2),
         float(spec.alpha),
         float(spec.eps),
@@ -403,7 +410,7 @@ def _simulate_learning_numba(
     )
 
     def work(a: int, b: int) -> None:
-        K.learn_kernel(
+        K.learn_kernel(  # type: ignore[call-arg]
             method_code[a:b], episode_idx[a:b], noise_c, *consts,
             xs[a:b], us[a:b], uce[a:b], udu[a:b], ude[a:b], uor[a:b], ths[a:b], Sigs[a:b], trS[a:b],
             scal[a:b], fe[a:b], ft[a:b], err[a:b],
@@ -508,19 +515,10 @@ def _post_numba(
     stage = np.empty((npairs, T))
     err = np.zeros(npairs, dtype=np.int8)
     noise_c = _c(noise, dtype=np.float64)
-    consts = (
-        _c(system.A),
-        _c(system.B),
-        _c(cost.Q),
-        _c(cost.R),
-        _c(cost.P),
-        int(cost.N),
-        _c(cost.u_min),
-        _c(cost.u_max),
-    )
+    consts = (*_model_constants(system, cost),)
 
     def work(a: int, b: int) -> None:
-        K.post_kernel(Am[a:b], Bm[a:b], episode_idx[a:b], noise_c, *consts, xs[a:b], us[a:b], stage[a:b], err[a:b])
+        K.post_kernel(Am[a:b], Bm[a:b], episode_idx[a:b], noise_c, *consts, xs[a:b], us[a:b], stage[a:b], err[a:b])  # type: ignore[call-arg]
 
     _run_split(work, npairs, default_threads() if threads is None else threads)
     if np.any(err != K.ERR_NONE):

@@ -302,7 +302,9 @@ def _toml_value(val: Any) -> str:
         return json.dumps(val)
     if isinstance(val, list):
         return "[" + ", ".join(_toml_value(x) for x in val) + "]"
-    raise InvalidTypeError(f"config value: expected a number, string, bool or list, found {type(val).__name__}")
+    if isinstance(val, dict):  # an inline table (sweep grids)
+        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in val.items()) + " }"
+    raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
 
 
 def _coerce(key: str, value: Any, annotation: Any) -> Any:

@@ -130,7 +130,7 @@ from numpy.typing import NDArray
 
 from . import _validate as v
 from .closed_loop import Backend
-from .config import _SECTIONS, StudyConfig, paper_config
+from .config import _SECTIONS, StudyConfig, _toml_value, paper_config
 from .exceptions import (
     ConfigError,
     DualMPCError,
@@ -609,20 +609,6 @@ class SweepConfig:
     def config_hash(self) -> str:
         """sha256 of the canonical TOML (:meth:`to_toml`)."""
         return hashlib.sha256(self.to_toml().encode("utf-8")).hexdigest()
-
-
-def _toml_value(val: Any) -> str:
-    if isinstance(val, bool):
-        return "true" if val else "false"
-    if isinstance(val, (int, float)):
-        return repr(val)
-    if isinstance(val, str):
-        return json.dumps(val)
-    if isinstance(val, list):
-        return "[" + ", ".join(_toml_value(x) for x in val) + "]"
-    if isinstance(val, dict):
-        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in val.items()) + " }"
-    raise InvalidTypeError(f"sweep value: expected a number, string, bool, list or table, found {val!r}")
 
 
 def load_sweep_config(path: str | Path) -> SweepConfig:
