@@ -80,3 +80,13 @@ def _random_spd(rng: np.random.Generator, p: int, *, batch: tuple[int, ...] = ()
 def random_spd():
     """``random_spd(rng, p, batch=(), scale=1.0)``: random SPD matrices (eigenvalues in [0.1, 2] * scale)."""
     return _random_spd
+
+
+def _indefinite_box_qps(rng: np.random.Generator, nb: int, k: int) -> tuple[F64, F64, F64, F64]:
+    """nb random symmetric (mostly indefinite) box QPs of size k with finite bounds."""
+    G = rng.standard_normal((nb, k, k))
+    H = 0.5 * (G + np.swapaxes(G, -1, -2)) + rng.uniform(-1.0, 1.0, (nb, 1, 1)) * np.eye(k)
+    f = rng.standard_normal((nb, k))
+    lb = -rng.uniform(0.1, 1.0, (nb, k))
+    ub = rng.uniform(0.1, 1.0, (nb, k))
+    return H, f, lb, ub

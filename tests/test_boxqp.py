@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
+from conftest import _indefinite_box_qps as _indefinite_batch  # one generator for both modules
 
 
 def _natural_residual(H, f, lb, ub, u):
@@ -49,16 +50,6 @@ def _convex_batch(rng, nb, k, *, special_bounds=True):
         ub = np.where(eq, lb, ub)
         ub = np.where((rng.random((nb, k)) < 0.05) & ~eq, np.inf, ub)
         lb = np.where((rng.random((nb, k)) < 0.05) & ~eq, -np.inf, lb)
-    return H, f, lb, ub
-
-
-def _indefinite_batch(rng, nb, k):
-    """nb random symmetric (mostly indefinite) box QPs of size k with finite bounds."""
-    G = rng.standard_normal((nb, k, k))
-    H = 0.5 * (G + np.swapaxes(G, -1, -2)) + rng.uniform(-1.0, 1.0, (nb, 1, 1)) * np.eye(k)
-    f = rng.standard_normal((nb, k))
-    lb = -rng.uniform(0.1, 1.0, (nb, k))
-    ub = rng.uniform(0.1, 1.0, (nb, k))
     return H, f, lb, ub
 
 

@@ -14,6 +14,7 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
+from conftest import _indefinite_box_qps as _indefinite  # one generator for both modules
 from dualmpc.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
 from dualmpc.config import StudyConfig, paper_config
 from dualmpc.study import run_study
@@ -41,16 +42,6 @@ def _convex(rng, nb, k):
     lb = -rng.uniform(0.0, 1.0, (nb, k)) * width
     ub = rng.uniform(0.0, 1.0, (nb, k)) * width
     ub = np.where(rng.random((nb, k)) < 0.02, lb, ub)
-    return H, f, lb, ub
-
-
-def _indefinite(rng, nb, k):
-    """nb random symmetric (mostly indefinite) box QPs of size k."""
-    G = rng.standard_normal((nb, k, k))
-    H = 0.5 * (G + np.swapaxes(G, -1, -2)) + rng.uniform(-1.0, 1.0, (nb, 1, 1)) * np.eye(k)
-    f = rng.standard_normal((nb, k))
-    lb = -rng.uniform(0.1, 1.0, (nb, k))
-    ub = rng.uniform(0.1, 1.0, (nb, k))
     return H, f, lb, ub
 
 

@@ -27,7 +27,6 @@ Full-form Datasets only (cumulative sums need every trace).
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -38,11 +37,9 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
-from .exceptions import ConfigError, InvalidTypeError, OutOfRangeError
 from .plots import (
     _BAND_ALPHA,
     _METHOD_LABELS,
-    FORMATS,
     _check_dataset,
     _color,
     _episode_stats,
@@ -53,6 +50,7 @@ from .plots import (
     _log_floor,
     _names,
     _new_figure,
+    _output_target,
     _save_atomic,
     _time_axis,
     _time_series,
@@ -234,19 +232,7 @@ def save_information_figure(
         As :func:`dualmpc.plots.save_figures`; ``ResultsError`` also for a summary-form Dataset.
     """
     ds = _check_full(ds, "save_information_figure")
-    if isinstance(formats, str):
-        raise InvalidTypeError(f"formats: expected a sequence of format names, found the string {formats!r}")
-    fmts = [str(f).lower() for f in formats]
-    bad = [f for f in fmts if f not in FORMATS]
-    if not fmts or bad or len(set(fmts)) != len(fmts):
-        raise OutOfRangeError(f"formats: expected distinct names among {sorted(FORMATS)}, found {list(formats)!r}")
-    folder = Path(out_dir)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"out_dir: expected a writable folder, found {exc.strerror}: {folder}") from None
-    if not os.access(folder, os.W_OK):
-        raise ConfigError(f"out_dir: expected a writable folder, found no write permission: {folder}")
+    folder, fmts = _output_target(out_dir, formats)
     fig = fig_information(ds)
     written = []
     for i, fmt in enumerate(fmts):

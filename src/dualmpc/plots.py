@@ -835,6 +835,24 @@ def _save_atomic(fig: Figure, target: Path, fmt: str) -> None:
             tmp.unlink()
 
 
+def _output_target(out_dir: str | Path, formats: Sequence[str]) -> tuple[Path, list[str]]:
+    """Check ``formats`` and create the writable folder ``out_dir``; shared by every figure writer."""
+    if isinstance(formats, str):
+        raise InvalidTypeError(f"formats: expected a sequence of format names, found the string {formats!r}")
+    fmts = [str(f).lower() for f in formats]
+    bad = [f for f in fmts if f not in FORMATS]
+    if not fmts or bad or len(set(fmts)) != len(fmts):
+        raise OutOfRangeError(f"formats: expected distinct names among {sorted(FORMATS)}, found {list(formats)!r}")
+    folder = Path(out_dir)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"out_dir: expected a writable folder, found {exc.strerror}: {folder}") from None
+    if not os.access(folder, os.W_OK):
+        raise ConfigError(f"out_dir: expected a writable folder, found no write permission: {folder}")
+    return folder, fmts
+
+
 def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
     """Write every figure of this module in every format into ``out_dir``.
 
@@ -867,19 +885,7 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
         ``out_dir`` cannot be created or written.
     """
     _check_dataset(ds, (), "save_figures")
-    if isinstance(formats, str):
-        raise InvalidTypeError(f"formats: expected a sequence of format names, found the string {formats!r}")
-    fmts = [str(f).lower() for f in formats]
-    bad = [f for f in fmts if f not in FORMATS]
-    if not fmts or bad or len(set(fmts)) != len(fmts):
-        raise OutOfRangeError(f"formats: expected distinct names among {sorted(FORMATS)}, found {list(formats)!r}")
-    folder = Path(out_dir)
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"out_dir: expected a writable folder, found {exc.strerror}: {folder}") from None
-    if not os.access(folder, os.W_OK):
-        raise ConfigError(f"out_dir: expected a writable folder, found no write permission: {folder}")
+    folder, fmts = _output_target(out_dir, formats)
     stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
     workers = min(len(stems), _render_workers())
     if workers > 1:
