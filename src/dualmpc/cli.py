@@ -58,6 +58,13 @@ def _nonneg_float(name: str) -> Any:
     return parse
 
 
+def _method_list(text: str) -> list[str]:
+    names = [t.strip() for t in text.split(",")]
+    if not all(names):
+        raise argparse.ArgumentTypeError(f"--methods: expected comma-separated method names or 'all', found {text!r}")
+    return names
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="dualmpc",
@@ -71,6 +78,12 @@ def _parser() -> argparse.ArgumentParser:
     pp.add_argument("--steps", type=_positive_int("--steps"), help="time steps T per episode (paper: 100)")
     pp.add_argument("--seed", type=_nonneg_int("--seed"), help="root seed of the noise (default 0)")
     pp.add_argument("--alpha", type=_nonneg_float("--alpha"), help="exploration weight alpha (paper: 1)")
+    pp.add_argument(
+        "--methods",
+        type=_method_list,
+        help="applied methods, comma-separated, or 'all' (paper: dual,ce,oracle; also ce_excite, thompson, "
+        "dual_horizon)",
+    )
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
     pp.add_argument(
         "--system", help="start from a registered benchmark's preset (dualmpc.systems.SYSTEMS) instead of the paper's"
@@ -157,6 +170,10 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     else:
         cfg = paper_config() if base is None else base
     changes = {k: getattr(args, k) for k in ("episodes", "steps", "seed", "alpha") if getattr(args, k) is not None}
+    if args.methods is not None:
+        from .config import ALL_METHODS
+
+        changes["methods"] = list(ALL_METHODS) if args.methods == ["all"] else args.methods
     if changes:
         cfg = cfg.replace(**changes)
     out: Path = args.out
@@ -296,10 +313,19 @@ def _write_report(ds: Any, out: Path, command: str | None) -> Path:
     return path
 
 
-def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | None = None) -> None:
-    from .report import evaluate_claims, render_table
+def _print_tables(ds: Any) -> None:
+    """The claims table and, where baselines beyond the paper ran, their comparisons."""
+    from .report import compare_methods, evaluate_claims, render_comparisons, render_table
 
     print(render_table(evaluate_claims(ds)))
+    rows = compare_methods(ds)
+    if rows:
+        print()
+        print(render_comparisons(rows))
+
+
+def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | None = None) -> None:
+    _print_tables(ds)
     print()
     for path in written:
         print(f"wrote {path}")
@@ -320,14 +346,13 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .report import evaluate_claims, render_table
     from .results import read_results
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
     _check_out_dir(out)
     path = _write_report(ds, out, ds.attrs.get("command"))
-    print(render_table(evaluate_claims(ds)))
+    _print_tables(ds)
     print(f"wrote {path}")
     return 0
 

@@ -17,10 +17,30 @@ Noise: episode ``e`` of phase ``k`` (0 learning, 1 post-learning) draws from
 ``numpy.random.default_rng(SeedSequence(seed, spawn_key=(k, e)))`` the array
 ``sqrt(sigma_w2) * standard_normal((T, n))``, so episode ``e`` has the same noise whatever
 the number of episodes, the batch or the chunk it is computed in.
+
+Applied methods (:data:`ALL_METHODS`): the paper's ``dual``, ``ce`` and ``oracle`` apply their
+own shadow input; the baselines beyond the paper apply
+
+* ``ce_excite``: the CE input plus Gaussian excitation, clipped to the box
+  (:class:`~dualmpc.exploration.ExcitedCEPolicy`);
+* ``thompson``: CE MPC with a model drawn from the method's posterior each step
+  (:class:`~dualmpc.exploration.ThompsonPolicy`);
+* ``dual_horizon``: the dual MPC with the covariance propagated over the horizon, solved by
+  SQP from the step's fixed-covariance dual plan (:class:`~dualmpc.horizon.HorizonDualPolicy`).
+
+Their shadow metrics (``S``, ``G``, ``M_orc``, ...) are computed exactly as for the paper's
+methods, at each method's own belief. The random draws of ``ce_excite`` and ``thompson`` come
+from streams of their own, ``SeedSequence(seed, spawn_key=(2, e))`` (excitation,
+``standard_normal((T, m))``) and ``SeedSequence(seed, spawn_key=(3, e))`` (posterior samples,
+``standard_normal((T, p))``), so adding a method changes no other method's numbers. The
+compiled kernels implement the paper's three methods; the baselines run on the numpy path
+(with ``backend="numba"`` a study runs the paper's methods compiled and the baselines on
+numpy, and merges them).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -31,16 +51,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .belief import _phi_m, _sigma_phi_t, _update, mat
+from .exceptions import OutOfRangeError, ShapeError
 from .information import _info_weight
 from .policies import CEPolicy, DualPolicy, MPCCost, OraclePolicy
 from .systems import LinearSystem
 
 __all__ = [
+    "ALL_METHODS",
     "EVAL_PHASE",
+    "EXCITE_STREAM",
+    "KERNEL_METHODS",
+    "THOMPSON_STREAM",
     "LEARN_PHASE",
     "LearningSpec",
     "default_threads",
     "episode_noise",
+    "method_draws",
     "numba_available",
     "resolve_backend",
     "simulate_learning",
@@ -50,6 +76,15 @@ __all__ = [
 F64 = NDArray[np.float64]
 LEARN_PHASE = 0
 EVAL_PHASE = 1
+EXCITE_STREAM = 2
+"""``spawn_key`` prefix of the excitation draws of ``ce_excite``."""
+THOMPSON_STREAM = 3
+"""``spawn_key`` prefix of the posterior-sample draws of ``thompson``."""
+
+KERNEL_METHODS = ("dual", "ce", "oracle")
+"""The paper's applied methods (Algorithm 1); the compiled kernels implement these."""
+ALL_METHODS = (*KERNEL_METHODS, "ce_excite", "thompson", "dual_horizon")
+"""Every applied method a study can run (module docstring)."""
 
 Backend = Literal["auto", "numba", "numpy"]
 _METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2}
@@ -86,8 +121,6 @@ def resolve_backend(
     covariance and Joseph forms of the belief update; the information form always runs on
     the numpy reference path.
     """
-    from .exceptions import OutOfRangeError
-
     if backend not in ("auto", "numba", "numpy"):
         raise OutOfRangeError(f"backend: expected 'auto', 'numba' or 'numpy', found {backend!r}")
     if backend == "numpy" or belief_form == "information":
@@ -177,6 +210,28 @@ def episode_noise(
     return out
 
 
+def method_draws(
+    seed: int, episodes: Sequence[int] | NDArray[np.integer], steps: int, m: int, p: int, methods: Sequence[str]
+) -> dict[str, F64]:
+    """The standard-normal draws of the randomised methods among ``methods`` (module docstring).
+
+    Returns ``{"excite": (E, T, m)}`` when ``ce_excite`` is among them and
+    ``{"thompson": (E, T, p)}`` when ``thompson`` is.
+    """
+    out: dict[str, F64] = {}
+    for name, method, stream, width in (
+        ("excite", "ce_excite", EXCITE_STREAM, m),
+        ("thompson", "thompson", THOMPSON_STREAM, p),
+    ):
+        if method in methods:
+            arr = np.empty((len(episodes), steps, width))
+            for i, e in enumerate(episodes):
+                rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, int(e))))
+                arr[i] = rng.standard_normal((steps, width))
+            out[name] = arr
+    return out
+
+
 @dataclass(frozen=True, eq=False)
 class LearningSpec:
     """Everything the learning closed loop needs besides the noise."""
@@ -191,12 +246,17 @@ class LearningSpec:
     methods: tuple[str, ...] = ("dual", "ce", "oracle")
     belief_form: str = "covariance"
     nonconvex: str = "global"
+    excitation_var: float = 0.25
+    excitation_decay: float = 0.0
+    horizon_max_iter: int = 50
+    horizon_tol: float = 1e-8
 
 
 def simulate_learning(
     spec: LearningSpec,
     noise: F64,
     *,
+    draws: dict[str, F64] | None = None,
     progress: Callable[[int, int], None] | None = None,
     backend: Backend = "auto",
     store_belief: bool = True,
@@ -209,6 +269,9 @@ def simulate_learning(
     spec : LearningSpec
     noise : ndarray, shape (E, T, n)
         The episodes' noise (see :func:`episode_noise`).
+    draws : dict of ndarray, optional
+        The draws of the randomised methods (:func:`method_draws`); required when
+        ``spec.methods`` holds ``ce_excite`` or ``thompson``.
     progress : callable, optional
         Called as ``progress(t + 1, T)`` after each step.
 
@@ -219,7 +282,9 @@ def simulate_learning(
         ``theta_hat`` (M, E, T+1, p); ``Sigma`` (M, E, T+1, p, p); ``S``, ``G``, ``E_par``, ``M_orc``,
         ``stage_cost``, ``info_gain``, ``info_gain_approx``, ``lambda_min_L``, ``lambda_min_H``,
         ``lambda_min_H_eps``, ``kkt_max`` (M, E, T); ``qp_path_dual``, ``qp_path_dual_eps`` (M, E, T) int8;
-        ``E_par_final`` (M, E), ``theta_final`` (M, E, p) and ``tr_Sigma`` (M, E, T+1).
+        ``E_par_final`` (M, E), ``theta_final`` (M, E, p) and ``tr_Sigma`` (M, E, T+1);
+        ``sqp_iterations`` (int32), ``sqp_status`` (int8) and ``sqp_residual`` (M, E, T), the
+        SQP diagnostics of ``dual_horizon`` (-1, -1 and NaN for the other methods).
         With ``store_belief=False`` (compiled backend only) ``theta_hat`` and ``Sigma`` are omitted.
 
     Other Parameters
@@ -232,8 +297,59 @@ def simulate_learning(
     threads : int, optional
         Threads for the compiled kernels (default :func:`default_threads`).
     """
+    unknown = [mth for mth in spec.methods if mth not in ALL_METHODS]
+    if unknown or len(set(spec.methods)) != len(spec.methods) or not spec.methods:
+        raise OutOfRangeError(f"methods: expected distinct names among {list(ALL_METHODS)}, found {list(spec.methods)}")
+    needed = {"ce_excite": "excite", "thompson": "thompson"}
+    draws = {} if draws is None else draws
+    for mth, key in needed.items():
+        if mth in spec.methods:
+            want = (noise.shape[0], noise.shape[1], spec.system.m if key == "excite" else spec.system.p)
+            got = None if key not in draws else np.shape(draws[key])
+            if got != want:
+                raise ShapeError(f"draws[{key!r}]: expected shape {want} for method {mth!r}, found {got}")
     if resolve_backend(backend, belief_form=spec.belief_form) == "numba":
-        return _simulate_learning_numba(spec, noise, store_belief=store_belief, threads=threads, progress=progress)
+        kern = [mth for mth in spec.methods if mth in KERNEL_METHODS]
+        extra = [mth for mth in spec.methods if mth not in KERNEL_METHODS]
+        if not extra:
+            return _with_sqp_defaults(
+                _simulate_learning_numba(spec, noise, store_belief=store_belief, threads=threads, progress=progress)
+            )
+        parts = []
+        if kern:
+            sub = dataclasses.replace(spec, methods=tuple(kern))
+            parts.append(
+                _with_sqp_defaults(
+                    _simulate_learning_numba(sub, noise, store_belief=store_belief, threads=threads, progress=None)
+                )
+            )
+        sub = dataclasses.replace(spec, methods=tuple(extra))
+        parts.append(_simulate_learning_numpy(sub, noise, draws, progress=progress))
+        order = [(kern + extra).index(mth) for mth in spec.methods]
+        merged = {key: np.concatenate([p_[key] for p_ in parts], axis=0)[order] for key in parts[-1] if key in parts[0]}
+        if not store_belief:
+            merged.pop("theta_hat", None)
+            merged.pop("Sigma", None)
+        return merged
+    return _simulate_learning_numpy(spec, noise, draws, progress=progress)
+
+
+def _with_sqp_defaults(out: dict[str, F64]) -> dict[str, F64]:
+    """The SQP diagnostics of the methods that have none: -1 iterations, -1 status, NaN residual."""
+    shape = out["S"].shape
+    out.setdefault("sqp_iterations", np.full(shape, -1, dtype=np.int32))
+    out.setdefault("sqp_status", np.full(shape, -1, dtype=np.int8))
+    out.setdefault("sqp_residual", np.full(shape, np.nan))
+    return out
+
+
+def _simulate_learning_numpy(
+    spec: LearningSpec, noise: F64, draws: dict[str, F64], *, progress: Callable[[int, int], None] | None
+) -> dict[str, F64]:
+    """The numpy reference path of :func:`simulate_learning` (every method)."""
+    from .exploration import ExcitedCEPolicy, ThompsonPolicy
+    from .horizon import HorizonDualPolicy
+
     sysm, cost = spec.system, spec.cost
     n, m, p = sysm.n, sysm.m, sysm.p
     E, T = noise.shape[0], noise.shape[1]
@@ -242,6 +358,16 @@ def simulate_learning(
     ce = CEPolicy(cost)
     dual = DualPolicy(cost, alpha=spec.alpha, sigma_w2=s2, nonconvex=spec.nonconvex)  # type: ignore[arg-type]
     oracle = OraclePolicy(cost, sysm)
+    excite = ExcitedCEPolicy(cost, variance=spec.excitation_var, decay=spec.excitation_decay)
+    thompson = ThompsonPolicy(cost)
+    horizon = HorizonDualPolicy(
+        cost,
+        alpha=spec.alpha,
+        sigma_w2=s2,
+        max_iter=spec.horizon_max_iter,
+        tol=spec.horizon_tol,
+        nonconvex="raise" if spec.nonconvex == "raise" else "global",
+    )
     theta_star = sysm.theta
 
     x = np.broadcast_to(spec.x0, (M, E, n)).copy()
@@ -271,8 +397,9 @@ def simulate_learning(
         out[key] = np.empty((M, E, T))
     out["qp_path_dual"] = np.empty((M, E, T), dtype=np.int8)
     out["qp_path_dual_eps"] = np.empty((M, E, T), dtype=np.int8)
+    _with_sqp_defaults(out)
 
-    ws_ce = ws_du = ws_de = ws_or = None
+    ws_ce = ws_du = ws_de = ws_or = ws_ts = None
     for t in range(T):
         out["x"][:, :, t] = x
         out["theta_hat"][:, :, t] = theta
@@ -286,7 +413,26 @@ def simulate_learning(
         assert r_ce.qp is not None and r_du.qp is not None and r_de.qp is not None and r_or.qp is not None
         ws_ce, ws_du, ws_de, ws_or = r_ce.qp.active, r_du.qp.active, r_de.qp.active, r_or.qp.active
         shadows = {"dual": r_du.u, "ce": r_ce.u, "oracle": r_or.u}
-        u = np.stack([shadows[mth][i] for i, mth in enumerate(spec.methods)], axis=0)
+        u = np.empty((M, E, m))
+        kkt = np.maximum.reduce([r_ce.qp.kkt, r_du.qp.kkt, r_de.qp.kkt, r_or.qp.kkt])
+        for i, mth in enumerate(spec.methods):
+            if mth in shadows:
+                u[i] = shadows[mth][i]
+            elif mth == "ce_excite":
+                u[i] = excite.excite(r_ce.u[i], draws["excite"][:, t], t)
+            elif mth == "thompson":
+                r_ts = thompson.solve_sample(x[i], theta[i], Sigma[i], draws["thompson"][:, t], warm_start=ws_ts)
+                assert r_ts.qp is not None
+                ws_ts = r_ts.qp.active
+                u[i] = r_ts.u
+                kkt[i] = np.maximum(kkt[i], r_ts.qp.kkt)
+            else:  # dual_horizon, from the step's fixed-covariance dual plan
+                assert r_du.U is not None
+                r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])
+                u[i] = r_hz.u
+                out["sqp_iterations"][i, :, t] = r_hz.iterations
+                out["sqp_status"][i, :, t] = r_hz.status
+                out["sqp_residual"][i, :, t] = r_hz.residual
         w = noise[:, t][None, :, :]
         x_next = x @ sysm.A.T + u @ sysm.B.T + w
 
@@ -310,7 +456,7 @@ def simulate_learning(
         out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
         out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
         out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
-        out["kkt_max"][:, :, t] = np.maximum.reduce([r_ce.qp.kkt, r_du.qp.kkt, r_de.qp.kkt, r_or.qp.kkt])
+        out["kkt_max"][:, :, t] = kkt
         out["qp_path_dual"][:, :, t] = r_du.qp.path
         out["qp_path_dual_eps"][:, :, t] = r_de.qp.path
 

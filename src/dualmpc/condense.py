@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["CondensedQP", "condense", "mpc_cost", "predict_states", "prediction_matrices"]
+__all__ = ["CondensedQP", "condense", "condense_stages", "mpc_cost", "predict_states", "prediction_matrices"]
 
 F64 = NDArray[np.float64]
 
@@ -124,6 +124,49 @@ def condense(A: F64, B: F64, x0: F64, L: F64, P: F64, N: int) -> CondensedQP:
     return CondensedQP(H=H, f=f, c=np.asarray(c))
 
 
+def condense_stages(A: F64, B: F64, x0: F64, Ls: F64, P: F64, N: int) -> CondensedQP:
+    """Condensed cost of ``sum_{k<N} z_k' L_k z_k + x_N' P x_N`` with a stage matrix per prediction step.
+
+    The time-varying form of :func:`condense`, used by the dual MPC with the covariance
+    propagated over the horizon (:mod:`dualmpc.horizon`). Written as ``z_k = S_k x0 + T_k U``
+    with ``S_k = [O_k; 0]`` and ``T_k = [G_k; E_k]`` (``E_k`` selects ``u_k``), so that
+    ``H = 2 (sum_k T_k' L_k T_k + G_N' P G_N)``, ``f = 2 (sum_k T_k' L_k S_k x0 + G_N' P O_N x0)``.
+
+    Parameters
+    ----------
+    A : ndarray, shape (..., n, n)
+    B : ndarray, shape (..., n, m)
+    x0 : ndarray, shape (..., n)
+    Ls : ndarray, shape (..., N, n + m, n + m)
+        Stage matrix of each prediction step ``k = 0..N-1`` (symmetric; need not be definite).
+    P : ndarray, shape (..., n, n)
+    N : int
+
+    Returns
+    -------
+    CondensedQP
+    """
+    n, m = B.shape[-2], B.shape[-1]
+    Omega, Gamma = prediction_matrices(A, B, N)
+    G = Gamma.reshape(*Gamma.shape[:-2], N + 1, n, N * m)
+    O = Omega.reshape(*Omega.shape[:-2], N + 1, n, n)
+    sel = np.zeros((N, m, N * m))
+    for k in range(N):
+        sel[k, :, k * m : (k + 1) * m] = np.eye(m)
+    Gs = G[..., :N, :, :]
+    Tk = np.concatenate([Gs, np.broadcast_to(sel, (*Gs.shape[:-3], N, m, N * m))], axis=-2)  # (..., N, n+m, Nm)
+    Sx = np.einsum("...kij,...j->...ki", O[..., :N, :, :], x0)  # x-part of S_k x0: (..., N, n)
+    Sk = np.concatenate([Sx, np.zeros((*Sx.shape[:-1], m))], axis=-1)  # (..., N, n+m)
+    TkT = np.swapaxes(Tk, -1, -2)
+    GN = G[..., N, :, :]
+    xN0 = np.einsum("...ij,...j->...i", O[..., N, :, :], x0)
+    H = 2.0 * (np.sum(TkT @ Ls @ Tk, axis=-3) + np.swapaxes(GN, -1, -2) @ P @ GN)
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    f = 2.0 * (np.einsum("...kai,...kab,...kb->...i", Tk, Ls, Sk) + np.einsum("...ai,...ab,...b->...i", GN, P, xN0))
+    c = np.einsum("...ka,...kab,...kb->...", Sk, Ls, Sk) + np.einsum("...a,...ab,...b->...", xN0, P, xN0)
+    return CondensedQP(H=H, f=f, c=np.asarray(c))
+
+
 def predict_states(A: F64, B: F64, x0: F64, U: F64) -> F64:
     """Roll the model forward: U (..., N, m) -> X (..., N + 1, n), by direct simulation."""
     N = U.shape[-2]
@@ -137,10 +180,17 @@ def predict_states(A: F64, B: F64, x0: F64, U: F64) -> F64:
     return X
 
 
-def mpc_cost(A: F64, B: F64, x0: F64, U: F64, L: F64, P: F64) -> F64:
-    """The MPC cost ``sum_{k<N} z_k' L z_k + x_N' P x_N`` by direct simulation (an independent check of :func:`condense`)."""
+def mpc_cost(A: F64, B: F64, x0: F64, U: F64, L: F64, P: F64, *, per_stage: bool = False) -> F64:
+    """The MPC cost ``sum_{k<N} z_k' L z_k + x_N' P x_N`` by direct simulation (an independent check of :func:`condense`).
+
+    With ``per_stage=True``, ``L`` has shape (..., N, n + m, n + m): one stage matrix per step
+    (the check of :func:`condense_stages`).
+    """
     X = predict_states(A, B, x0, U)
     N = U.shape[-2]
     Z = np.concatenate([X[..., :N, :], np.broadcast_to(U, (*X.shape[:-2], N, U.shape[-1]))], axis=-1)
-    stage = np.einsum("...ki,...ij,...kj->...", Z, L, Z)
+    if per_stage:
+        stage = np.einsum("...ki,...kij,...kj->...", Z, L, Z)
+    else:
+        stage = np.einsum("...ki,...ij,...kj->...", Z, L, Z)
     return stage + np.einsum("...i,...ij,...j->...", X[..., N, :], P, X[..., N, :])

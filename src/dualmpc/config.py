@@ -9,7 +9,7 @@ A configuration has four tables::
     [prior]    A_offset, B_offset (prior mean = true matrices + offsets), Sigma0_scale
                (Sigma_0 = scale * I), or an explicit theta0 / Sigma0
     [study]    x0, steps, episodes, seed, alpha, eps, methods, belief_form, nonconvex,
-               post_learning
+               post_learning, excitation_var, excitation_decay, horizon_max_iter, horizon_tol
 
 Unknown keys, wrong types and out-of-range values raise :class:`~dualmpc.exceptions.ConfigError`
 (or its siblings) naming the key, what was expected and what was found.
@@ -29,11 +29,13 @@ import numpy as np
 
 from . import _validate as v
 from .belief import vec
+from .closed_loop import ALL_METHODS
 from .exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
 from .policies import MPCCost
 from .systems import SYSTEMS, LinearSystem, double_integrator
 
 __all__ = [
+    "ALL_METHODS",
     "METHODS",
     "CostConfig",
     "PriorConfig",
@@ -46,7 +48,12 @@ __all__ = [
 ]
 
 METHODS = ("dual", "ce", "oracle")
-"""The applied methods of the paper's study (Algorithm 1)."""
+"""The applied methods of the paper's study (Algorithm 1), the default of ``study.methods``.
+
+:data:`ALL_METHODS` adds the baselines beyond the paper: ``ce_excite`` (CE with excitation
+noise), ``thompson`` (Thompson-sampling MPC) and ``dual_horizon`` (dual MPC with the covariance
+propagated over the horizon); see :mod:`dualmpc.closed_loop`.
+"""
 
 Matrix = list[list[float]]
 
@@ -165,7 +172,13 @@ class PriorConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Closed-loop and Monte Carlo settings (Algorithm 1, design decisions 5-9)."""
+    """Closed-loop and Monte Carlo settings (Algorithm 1, design decisions 5-9).
+
+    ``excitation_var`` and ``excitation_decay`` set the excitation of ``ce_excite``
+    (variance ``excitation_var * (t + 1)^(-excitation_decay)``); ``horizon_max_iter`` and
+    ``horizon_tol`` the SQP of ``dual_horizon`` (:mod:`dualmpc.horizon`). They are unused
+    unless those methods are in ``methods``.
+    """
 
     x0: list[float] = field(default_factory=lambda: [0.4, 0.1])
     steps: int = 100
@@ -177,6 +190,10 @@ class RunConfig:
     belief_form: str = "covariance"
     nonconvex: str = "global"
     post_learning: bool = True
+    excitation_var: float = 0.25
+    excitation_decay: float = 0.0
+    horizon_max_iter: int = 50
+    horizon_tol: float = 1e-8
 
 
 _SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
@@ -273,14 +290,25 @@ class StudyConfig:
         v.integer("study.seed", s.seed, low=0)
         v.scalar("study.alpha", s.alpha, low=0.0)
         v.scalar("study.eps", s.eps, low=0.0, low_open=True)
-        if not s.methods or any(mth not in METHODS for mth in s.methods) or len(set(s.methods)) != len(s.methods):
-            raise OutOfRangeError(f"study.methods: expected distinct names among {list(METHODS)}, found {s.methods!r}")
+        if not s.methods or any(mth not in ALL_METHODS for mth in s.methods) or len(set(s.methods)) != len(s.methods):
+            raise OutOfRangeError(
+                f"study.methods: expected distinct names among {list(ALL_METHODS)}, found {s.methods!r}"
+            )
         if s.belief_form not in ("covariance", "joseph", "information"):
             raise OutOfRangeError(
                 f"study.belief_form: expected 'covariance', 'joseph' or 'information', found {s.belief_form!r}"
             )
         if s.nonconvex not in ("global", "raise", "clip"):
             raise OutOfRangeError(f"study.nonconvex: expected 'global', 'raise' or 'clip', found {s.nonconvex!r}")
+        if "dual_horizon" in s.methods and s.nonconvex == "clip":
+            raise OutOfRangeError(
+                "study.nonconvex: expected 'global' or 'raise' with method 'dual_horizon' (its SQP solves the "
+                "propagated-covariance problem at the requested alpha), found 'clip'"
+            )
+        v.scalar("study.excitation_var", s.excitation_var, low=0.0)
+        v.scalar("study.excitation_decay", s.excitation_decay, low=0.0)
+        v.integer("study.horizon_max_iter", s.horizon_max_iter, low=1)
+        v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
 
 

@@ -76,8 +76,23 @@ METHOD_COLORS: dict[str, str] = {
 
 _EXTRA_COLORS = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray", "tab:red")
 
-_METHOD_LABELS = {"dual": "dual MPC", "ce": "CE-MPC", "oracle": "oracle MPC"}
-_MODEL_LABELS = {"dual": "dual-learned", "ce": "CE-learned", "oracle": "oracle-run-learned", "true": "true model"}
+_METHOD_LABELS = {
+    "dual": "dual MPC",
+    "ce": "CE-MPC",
+    "oracle": "oracle MPC",
+    "ce_excite": "CE + excitation",
+    "thompson": "Thompson-sampling MPC",
+    "dual_horizon": r"dual MPC, $\Sigma$ propagated",
+}
+_MODEL_LABELS = {
+    "dual": "dual-learned",
+    "ce": "CE-learned",
+    "oracle": "oracle-run-learned",
+    "ce_excite": "CE+exc.-learned",
+    "thompson": "Thompson-learned",
+    "dual_horizon": r"dual-$\Sigma$-prop.-learned",
+    "true": "true model",
+}
 
 FORMATS: dict[str, dict[str, Any]] = {
     "png": {"Software": None},

@@ -26,7 +26,16 @@ import numpy as np
 import scipy.stats
 import xarray as xr
 
-__all__ = ["Claim", "evaluate_claims", "render_markdown", "render_table"]
+__all__ = [
+    "BASELINES",
+    "Claim",
+    "Comparison",
+    "compare_methods",
+    "evaluate_claims",
+    "render_comparisons",
+    "render_markdown",
+    "render_table",
+]
 
 REPRODUCED = "reproduced"
 OPPOSITE = "not reproduced (opposite)"
@@ -56,6 +65,122 @@ class Claim:
     def as_dict(self) -> dict[str, Any]:
         """Plain mapping (for JSON or tables)."""
         return dict(self.__dict__)
+
+
+BASELINES = ("ce_excite", "thompson", "dual_horizon")
+"""The applied methods beyond the paper, compared in the report with the paper's dual and CE."""
+
+LOWER = "lower"
+HIGHER = "higher"
+NO_DIFFERENCE = "no clear difference"
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A paired comparison of two applied methods over episodes (``d_e`` = method minus against)."""
+
+    method: str
+    against: str
+    statistic: str
+    mean: float
+    ci_low: float
+    ci_high: float
+    median: float
+    lower: int  # episodes in which ``method`` has the lower value
+    episodes: int
+    verdict: str  # "lower", "higher" (95% interval below / above 0), "no clear difference", or mixed
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain mapping (for JSON or tables)."""
+        return dict(self.__dict__)
+
+
+_COMPARED = (
+    ("ep_J_final", "J_reg at t = T-1"),
+    ("ep_trSigma_T", "tr Sigma at t = T"),
+    ("ep_E_par_T", "E_par at t = T"),
+    ("ep_M_orc_mean", "time-mean of M_orc"),
+)
+
+
+def compare_methods(ds: xr.Dataset) -> list[Comparison]:
+    """Paired comparisons of each baseline beyond the paper (:data:`BASELINES`) with dual and CE.
+
+    For every baseline among the applied methods and every reference among ``dual_horizon``'s
+    fixed-covariance counterpart ``dual`` and ``ce`` (those present): the final cumulative
+    cost, ``tr Sigma`` and ``E_par`` at ``t = T``, the time-mean oracle mismatch and, where
+    the post-learning evaluation was run, the post-learning cost of the learned models.
+    Works on both result forms (it reads the ``ep_*`` statistics).
+    """
+    methods = [str(x) for x in ds["method"].values]
+    models = [str(x) for x in ds["model"].values] if "model" in ds.coords else []
+    out: list[Comparison] = []
+    for mth in (b for b in BASELINES if b in methods):
+        for ref in (r for r in ("dual", "ce") if r in methods):
+            rows: list[tuple[str, np.ndarray]] = [
+                (desc, np.asarray(ds[var].sel({"method": mth}) - ds[var].sel({"method": ref}), dtype=float))
+                for var, desc in _COMPARED
+            ]
+            if "ep_post_J_final" in ds and mth in models and ref in models:
+                pj = ds["ep_post_J_final"]
+                rows.append(
+                    (
+                        "post-learning J_reg at t = T-1 (alpha = 0, learned models)",
+                        np.asarray(pj.sel(model=mth) - pj.sel(model=ref), dtype=float),
+                    )
+                )
+            for desc, d in rows:
+                mean, lo, hi = _t_interval(d)
+                finite = d[np.isfinite(d)]
+                lower = int(np.sum(finite < 0))
+                if not np.isfinite(lo) or lo <= 0.0 <= hi:
+                    verdict = NO_DIFFERENCE
+                elif hi < 0.0:
+                    verdict = LOWER if 2 * lower > finite.size else MIXED
+                else:
+                    verdict = HIGHER if 2 * lower < finite.size else MIXED
+                median = float(np.median(finite)) if finite.size else float("nan")
+                out.append(Comparison(mth, ref, desc, mean, lo, hi, median, lower, int(finite.size), verdict))
+    return out
+
+
+def _sqp_lines(ds: xr.Dataset) -> list[str]:
+    if "dual_horizon" not in [str(x) for x in ds["method"].values] or "ep_sqp_iter_mean" not in ds:
+        return []
+    d = ds.sel({"method": "dual_horizon"})
+    steps = (ds.sizes["time"] - 1) * ds.sizes["episode"]
+    unconverged = float(d["ep_sqp_unconverged"].sum())
+    lines = [
+        f"- dual_horizon SQP: {float(d['ep_sqp_iter_mean'].mean()):.3g} iterations per step on average; "
+        f"{unconverged:.0f} of {steps} steps stopped before the first-order residual reached tol "
+        f"(study.horizon_tol); largest residual {float(d['ep_sqp_residual_max'].max()):.3g}",
+    ]
+    if "sqp_iterations" in ds and "stat" not in ds.dims:
+        it = ds["sqp_iterations"].sel({"method": "dual_horizon"}).values
+        lines.append(f"- dual_horizon SQP: most iterations in one step {int(it.max())}")
+    return lines
+
+
+def render_comparisons(rows: list[Comparison]) -> str:
+    """The comparisons as a plain-text table for the terminal."""
+    table = [("method - against", "statistic", "mean [95% CI]", "lower", "verdict")]
+    for c in rows:
+        table.append(
+            (
+                f"{c.method} - {c.against}",
+                c.statistic,
+                f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}]",
+                f"{c.lower}/{c.episodes}",
+                c.verdict,
+            )
+        )
+    widths = [max(len(r[i]) for r in table) for i in range(5)]
+    out = []
+    for j, r in enumerate(table):
+        out.append("  ".join(x.ljust(w) for x, w in zip(r, widths, strict=True)).rstrip())
+        if j == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
 
 
 def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
@@ -358,6 +483,28 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             f"| {mth} | {_fmt(float(d['ep_J_final'].mean()))} | {_fmt(float(d['ep_trSigma_T'].mean()))} | "
             f"{_fmt(float(d['ep_E_par_T'].mean()))} | {_fmt(float(d['ep_M_orc_mean'].mean()))} |"
         )
+    comparisons = compare_methods(ds)
+    if comparisons:
+        lines += [
+            "",
+            "## Baselines beyond the paper",
+            "",
+            "CE with excitation noise (`ce_excite`), Thompson-sampling MPC (`thompson`) and the dual MPC with the "
+            "covariance propagated over the horizon (`dual_horizon`), each against the paper's dual and CE MPC. "
+            "Paired over episodes (d = method minus the other); 'lower' and 'higher' need the whole 95% interval "
+            "on one side of 0; 'lower' in the last column counts the episodes in which the method's value is lower.",
+            "",
+            "| method | against | statistic | mean | 95% CI | median | lower | verdict |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for cmp in comparisons:
+            lines.append(
+                f"| {cmp.method} | {cmp.against} | {cmp.statistic} | {_fmt(cmp.mean)} | [{_fmt(cmp.ci_low)}, {_fmt(cmp.ci_high)}] "
+                f"| {_fmt(cmp.median)} | {cmp.lower}/{cmp.episodes} | **{cmp.verdict}** |"
+            )
+        sqp = _sqp_lines(ds)
+        if sqp:
+            lines += ["", *sqp]
     if "ep_post_J_final" in ds:
         lines += [
             "",

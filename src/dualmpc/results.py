@@ -78,7 +78,22 @@ VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
         "design 3.4",
     ),
     "qp_path_dual_eps": (M_E_T, "solver path of the perturbed dual QP (codes as qp_path_dual)", "design 3.4"),
-    "kkt_max": (M_E_T, "largest relative KKT residual of the four QPs of the step", "certificate"),
+    "kkt_max": (
+        M_E_T,
+        "largest relative KKT residual of the step's QPs (the four shadow QPs, and thompson's own)",
+        "certificate",
+    ),
+    "sqp_iterations": (M_E_T, "dual_horizon: SQP iterations of the step (-1 for the other methods)", "dualmpc.horizon"),
+    "sqp_status": (
+        M_E_T,
+        "dual_horizon: how the step's SQP stopped: 0 converged, 1 max_iter, 2 stalled (-1 for the other methods)",
+        "dualmpc.horizon",
+    ),
+    "sqp_residual": (
+        M_E_T,
+        "dual_horizon: first-order residual max abs(U - P_box(U - grad J)) / max(1, max abs(grad J)) of the answer (NaN for the others)",
+        "dualmpc.horizon",
+    ),
     "post_x": (
         ("model", "episode", "time", "state"),
         "post-learning state: CE MPC (alpha = 0) with the frozen model",
@@ -179,8 +194,10 @@ def build_dataset(
         put(name, _pad(learn[name], 2, np.nan))
     put("E_par", np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=2))
     put("J_reg", _pad(np.cumsum(learn["stage_cost"], axis=2), 2, np.nan))
-    for name in ("qp_path_dual", "qp_path_dual_eps"):
+    for name in ("qp_path_dual", "qp_path_dual_eps", "sqp_status"):
         put(name, _pad(learn[name].astype(np.int8), 2, -1))
+    put("sqp_iterations", _pad(learn["sqp_iterations"].astype(np.int32), 2, -1))
+    put("sqp_residual", _pad(learn["sqp_residual"], 2, np.nan))
     put("w", _pad(noise, 1, np.nan))
     coords: dict[str, Any] = {
         "method": methods,

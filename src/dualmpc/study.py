@@ -29,6 +29,7 @@ from .closed_loop import (
     Backend,
     LearningSpec,
     episode_noise,
+    method_draws,
     resolve_backend,
     simulate_learning,
     simulate_post_learning,
@@ -63,6 +64,10 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         methods=tuple(s.methods),
         belief_form=s.belief_form,
         nonconvex=s.nonconvex,
+        excitation_var=s.excitation_var,
+        excitation_decay=s.excitation_decay,
+        horizon_max_iter=s.horizon_max_iter,
+        horizon_tol=s.horizon_tol,
     )
     return system, cost, spec
 
@@ -75,7 +80,8 @@ def _run_episodes(
     system, cost, s = spec.system, spec.cost, cfg.study
     n = system.n
     noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=LEARN_PHASE)
-    learn = simulate_learning(spec, noise, backend=backend, threads=threads, store_belief=store_belief)
+    draws = method_draws(s.seed, episodes, s.steps, system.m, system.p, spec.methods)
+    learn = simulate_learning(spec, noise, draws=draws, backend=backend, threads=threads, store_belief=store_belief)
     post = post_E = None
     if s.post_learning:
         E = episodes.size
@@ -165,7 +171,8 @@ def run_study(
         "config_toml": cfg.to_toml(),
         "seed": int(s.seed),
         "seed_entropy": str(np.random.SeedSequence(s.seed).entropy),
-        "noise_streams": "SeedSequence(seed, spawn_key=(phase, episode)), phase 0 learning, 1 post-learning",
+        "noise_streams": "SeedSequence(seed, spawn_key=(phase, episode)), phase 0 learning, 1 post-learning; "
+        "2 excitation of ce_excite, 3 posterior samples of thompson",
         "dualmpc_version": __version__,
         "system_name": system.name,
         "theta_star": system.theta.tolist(),

@@ -156,6 +156,9 @@ EPISODE_VARIABLES: dict[str, str] = {
     "ep_S_rise_4s": "mean S over t in [3.5, 4.5) s minus mean S over t in [2, 3) s (NaN if a window is empty)",
     "ep_corr_S_trSigma": "Spearman rank correlation of S_t and tr Sigma_t over t = 0..T-1",
     "ep_corr_S_Morc": "Spearman rank correlation of S_t and M_orc_t over t = 0..T-1",
+    "ep_sqp_iter_mean": "dual_horizon: mean SQP iterations per step (NaN for the other methods)",
+    "ep_sqp_unconverged": "dual_horizon: steps whose SQP stopped before its residual reached tol (NaN for the others)",
+    "ep_sqp_residual_max": "dual_horizon: largest first-order residual of the step's SQP answer (NaN for the others)",
 }
 
 
@@ -213,4 +216,13 @@ def episode_statistics(learn: dict[str, Any], t_seconds: F64) -> dict[str, F64]:
         "ep_corr_S_trSigma": _spearman(S, learn["tr_Sigma"][..., :T]),
         "ep_corr_S_Morc": _spearman(S, learn["M_orc"]),
     }
+    if "sqp_status" in learn:
+        it = learn["sqp_iterations"]
+        has = it[..., 0] >= 0  # the methods that ran the SQP (dual_horizon)
+        with np.errstate(invalid="ignore"):
+            out["ep_sqp_iter_mean"] = np.where(has, it.mean(axis=-1), np.nan)
+            out["ep_sqp_unconverged"] = np.where(has, (learn["sqp_status"] > 0).sum(axis=-1), np.nan)
+            out["ep_sqp_residual_max"] = np.where(
+                has, np.max(np.nan_to_num(learn["sqp_residual"], nan=-1.0), axis=-1), np.nan
+            )
     return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
