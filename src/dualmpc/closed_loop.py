@@ -285,7 +285,8 @@ def simulate_learning(
         ``E_par_final`` (M, E), ``theta_final`` (M, E, p) and ``tr_Sigma`` (M, E, T+1);
         ``sqp_iterations`` (int32), ``sqp_status`` (int8) and ``sqp_residual`` (M, E, T), the
         SQP diagnostics of ``dual_horizon`` (-1, -1 and NaN for the other methods).
-        With ``store_belief=False`` (compiled backend only) ``theta_hat`` and ``Sigma`` are omitted.
+        With ``store_belief=False`` ``theta_hat`` and ``Sigma`` are omitted (memory: ``Sigma`` is
+        ``p^2`` numbers per pair and step).
 
     Other Parameters
     ----------------
@@ -324,14 +325,10 @@ def simulate_learning(
                 )
             )
         sub = dataclasses.replace(spec, methods=tuple(extra))
-        parts.append(_simulate_learning_numpy(sub, noise, draws, progress=progress))
+        parts.append(_simulate_learning_numpy(sub, noise, draws, progress=progress, store_belief=store_belief))
         order = [(kern + extra).index(mth) for mth in spec.methods]
-        merged = {key: np.concatenate([p_[key] for p_ in parts], axis=0)[order] for key in parts[-1] if key in parts[0]}
-        if not store_belief:
-            merged.pop("theta_hat", None)
-            merged.pop("Sigma", None)
-        return merged
-    return _simulate_learning_numpy(spec, noise, draws, progress=progress)
+        return {key: np.concatenate([p_[key] for p_ in parts], axis=0)[order] for key in parts[-1] if key in parts[0]}
+    return _simulate_learning_numpy(spec, noise, draws, progress=progress, store_belief=store_belief)
 
 
 def _with_sqp_defaults(out: dict[str, F64]) -> dict[str, F64]:
@@ -344,7 +341,12 @@ def _with_sqp_defaults(out: dict[str, F64]) -> dict[str, F64]:
 
 
 def _simulate_learning_numpy(
-    spec: LearningSpec, noise: F64, draws: dict[str, F64], *, progress: Callable[[int, int], None] | None
+    spec: LearningSpec,
+    noise: F64,
+    draws: dict[str, F64],
+    *,
+    progress: Callable[[int, int], None] | None,
+    store_belief: bool = True,
 ) -> dict[str, F64]:
     """The numpy reference path of :func:`simulate_learning` (every method)."""
     from .exploration import ExcitedCEPolicy, ThompsonPolicy
@@ -370,15 +372,24 @@ def _simulate_learning_numpy(
     )
     theta_star = sysm.theta
 
+    out: dict[str, F64] = {
+        "x": np.empty((M, E, T + 1, n)),
+        "tr_Sigma": np.empty((M, E, T + 1)),
+    }
+    if store_belief:
+        out["theta_hat"] = np.empty((M, E, T + 1, p))
+        out["Sigma"] = np.empty((M, E, T + 1, p, p))
+
+    def record_belief(t: int) -> None:
+        out["tr_Sigma"][:, :, t] = np.trace(Sigma, axis1=-2, axis2=-1)
+        if store_belief:
+            out["theta_hat"][:, :, t] = theta
+            out["Sigma"][:, :, t] = Sigma
+
     x = np.broadcast_to(spec.x0, (M, E, n)).copy()
     theta = np.broadcast_to(spec.theta0, (M, E, p)).copy()
     Sigma = np.broadcast_to(spec.Sigma0, (M, E, p, p)).copy()
 
-    out: dict[str, F64] = {
-        "x": np.empty((M, E, T + 1, n)),
-        "theta_hat": np.empty((M, E, T + 1, p)),
-        "Sigma": np.empty((M, E, T + 1, p, p)),
-    }
     for key in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
         out[key] = np.empty((M, E, T, m))
     for key in (
@@ -402,8 +413,7 @@ def _simulate_learning_numpy(
     ws_ce = ws_du = ws_de = ws_or = ws_ts = None
     for t in range(T):
         out["x"][:, :, t] = x
-        out["theta_hat"][:, :, t] = theta
-        out["Sigma"][:, :, t] = Sigma
+        record_belief(t)
         Theta = mat(theta, n)
         A_hat, B_hat = Theta[..., :n], Theta[..., n:]
         r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce)
@@ -465,11 +475,9 @@ def _simulate_learning_numpy(
         if progress is not None:
             progress(t + 1, T)
     out["x"][:, :, T] = x
-    out["theta_hat"][:, :, T] = theta
-    out["Sigma"][:, :, T] = Sigma
+    record_belief(T)
     out["E_par_final"] = np.linalg.norm(theta - theta_star, axis=-1)
     out["theta_final"] = theta
-    out["tr_Sigma"] = np.trace(out["Sigma"], axis1=-2, axis2=-1)
     return out
 
 
