@@ -6,6 +6,10 @@ Prints QPs per second and microseconds per QP of
 * ``lean``: ``solve_box_qp(H, f, lb, ub, validate=False, compute_lambda_min=False)`` (same threads);
 * ``kernel``: the compiled kernel ``dualmpc._kernels.boxqp_batch`` called directly, single-threaded, on
   preallocated contiguous arrays, without lambda_min (what the kernel itself costs per QP);
+* ``single`` (batch 1 rows only): ``dualmpc.BoxQPWorkspace(k).solve(H, f, lb, ub, out=...)``, the single-problem
+  entry point, one problem at a time in a Python loop like DAQP's, cold starts, outputs preallocated (one
+  ``(pool, k)`` array, ``out`` a row of it), the workspace built before timing; its defaults (convexity by Cholesky,
+  no lambda_min, KKT certificate, errors on failure, only the checks made in the kernel);
 * ``DAQP``: ``daqp.solve`` on the same problems, one at a time in a Python loop, in the same process;
 
 for random strictly convex problems of 3, 12 and 50 variables and a "paper-like" 3-variable set (the CE
@@ -26,7 +30,10 @@ slices of the first ``pool`` problems (batch 1: 2000 single calls with ``H`` of 
 batches are timed over many calls; 5 repeats. Larger batches: one call per repeat, 3 repeats. Best repeat
 counts; the garbage collector is off while timing (as in timeit). Rows whose estimated time exceeds
 ``--budget`` seconds (default 20) skip their slowest methods (reported below the table); DAQP, whose
-per-QP cost does not depend on the batch, is then timed on the first problems of the batch only.
+per-QP cost does not depend on the batch, is then timed on the first problems of the batch only. With
+``--repeat R`` every row is run R times (interleaving the methods within each run): the table keeps the best
+time of all runs, and the range over the runs (of the times, and of each run's ratio to DAQP) is printed below
+it, since on a shared machine the best of 5 still moves by 5-10 % from run to run.
 
 DAQP runs with ``primal_tol = 1e-10`` (``--daqp-primal-tol``): with its default 1e-6 it returned, on one of
 10^5 random 12-variable problems, a point 9.9e-7 outside the box (a near-degenerate bound with multiplier
@@ -37,7 +44,8 @@ Usage::
     python bench/boxqp.py                      # full run (a few minutes)
     python bench/boxqp.py --quick              # smoke run, < 20 s
     python bench/boxqp.py --markdown           # also print the table as Markdown
-    python bench/boxqp.py --overhead           # also break down the batch-size-1 overhead of solve_box_qp
+    python bench/boxqp.py --overhead           # also break down the batch-size-1 time of solve_box_qp and BoxQPWorkspace
+    python bench/boxqp.py --sizes 3 12 --batches 1 --no-paper --repeat 5   # batch 1 only, 5 runs of the rows
     python bench/boxqp.py --sizes 3 12 --batches 1 10000 --threads 1 --no-paper
 """
 
@@ -62,7 +70,7 @@ import numba
 import numpy as np
 
 from dualmpc import _kernels as K
-from dualmpc.boxqp import BoxQPSolution, solve_box_qp
+from dualmpc.boxqp import BoxQPSolution, BoxQPWorkspace, solve_box_qp
 from dualmpc.closed_loop import default_threads
 from dualmpc.condense import condense
 
@@ -71,8 +79,9 @@ TOL = 1e-10
 MAX_ENUM = 12
 AGREE_TOL = 1e-8  # max |u_ours - u_daqp| accepted
 ACTIVE_TARGET = 0.4  # fraction of active bounds the f scaling aims at
-METHODS = ("default", "lean", "kernel", "daqp")
-PRIORITY = ("daqp", "lean", "kernel", "default")  # order in which a row's time budget is handed out
+METHODS = ("default", "lean", "kernel", "single", "daqp")
+PRIORITY = ("daqp", "single", "lean", "kernel", "default")  # order in which a row's time budget is handed out
+SINGLE_ONLY_AT = 1  # the batch size whose rows time the single-problem workspace (its cost per QP ignores b)
 TARGETS = {3: 5e6, 12: 5e5}  # QPs/s at large batches (from the issue)
 # DAQP's default primal_tol = 1e-6 lets a bound be violated by up to 1e-6 on near-degenerate problems (seen:
 # 9.9e-7 on one of 10^5 random k = 12 problems, where our KKT-certified solution sits on the bound), which fails a
@@ -302,6 +311,24 @@ def daqp_runner(ps: ProblemSet, n: int) -> Runner:
     return Runner(run, solutions, n=n)
 
 
+def single_runner(ps: ProblemSet, n: int) -> Runner:
+    """``BoxQPWorkspace.solve`` in a Python loop, one problem per call, into rows of one preallocated array."""
+    ws = BoxQPWorkspace(ps.k)
+    U = np.empty((n, ps.k))
+    items = [(ps.H[i], ps.f[i], ps.lb[i], ps.ub[i], U[i]) for i in range(n)]  # C-contiguous views: the fast path
+    solve = ws.solve
+
+    def run() -> np.ndarray:
+        for H, f, lb, ub, out in items:
+            solve(H, f, lb, ub, out=out)  # on_failure="raise": an uncertified solution would raise here
+        return U
+
+    def solutions(out: np.ndarray) -> np.ndarray:
+        return out.copy()
+
+    return Runner(run, solutions, n=n)
+
+
 def make_runner(method: str, ps: ProblemSet, n: int, b: int, threads: int | None) -> Runner:
     if method == "default":
         return sbqp_runner(ps, n, b, threads, lean=False)
@@ -309,6 +336,8 @@ def make_runner(method: str, ps: ProblemSet, n: int, b: int, threads: int | None
         return sbqp_runner(ps, n, b, threads, lean=True)
     if method == "kernel":
         return kernel_runner(ps, n, b)
+    if method == "single":
+        return single_runner(ps, n)
     return daqp_runner(ps, n)
 
 
@@ -356,6 +385,37 @@ class Row:
     daqp_failed: int = 0
     maxdiff: float = np.nan
     diffs: dict[str, float] = field(default_factory=dict)
+    runs: list[dict[str, float]] = field(default_factory=list)  # best seconds per QP of each run (--repeat)
+
+
+def merge_runs(runs: Sequence[Row]) -> Row:
+    """One row from ``--repeat`` runs of it: the best time of all runs, the worst agreement, every run's times."""
+    per_run = [dict(r.best) for r in runs]
+    row = runs[0]
+    for r in runs[1:]:
+        for m, t in r.best.items():
+            row.best[m] = min(row.best.get(m, np.inf), t)
+            row.reps[m] = row.reps.get(m, 0) + r.reps.get(m, 0)
+        row.maxdiff = max(row.maxdiff, r.maxdiff)
+        row.mismatch += [x for x in r.mismatch if x not in row.mismatch]
+        row.daqp_failed = max(row.daqp_failed, r.daqp_failed)
+    row.runs = per_run
+    return row
+
+
+def print_repeats(rows: Sequence[Row]) -> None:
+    """Range over the runs of each row: us/QP per method and, run by run, the ratio to DAQP timed in the same run."""
+    print(f"\nrepeats ({len(rows[0].runs)} runs of every row; each run best of its repeats):")
+    for r in rows:
+        for m in METHODS:
+            ts = [run[m] for run in r.runs if m in run]
+            if not ts:
+                continue
+            line = f"  {r.set_name:7s} x {r.batch:>7,} {m:8s} {_us(min(ts)):>8s} .. {_us(max(ts)):>8s} us/QP"
+            if m != "daqp":
+                ratios = [run["daqp"] / run[m] for run in r.runs if m in run and "daqp" in run]
+                line += f"   vs DAQP {min(ratios):.2f}x .. {max(ratios):.2f}x"
+            print(line)
 
 
 def bench_row(
@@ -371,6 +431,8 @@ def bench_row(
     remaining = budget
     plan = []
     for meth in PRIORITY:
+        if meth == "single" and b != SINGLE_ONLY_AT:
+            continue
         e = estimate(est[meth], n_daqp if meth == "daqp" else n, b)
         if e <= remaining or meth == "daqp":
             plan.append(meth)
@@ -447,6 +509,7 @@ HEADER = [
     "default QP/s", "us/QP", "vs DAQP",
     "lean QP/s", "us/QP", "vs DAQP",
     "kernel 1T QP/s", "us/QP", "vs DAQP",
+    "single QP/s", "us/QP", "vs DAQP",
     "DAQP QP/s", "us/QP",
     "max|du|",
 ]  # fmt: skip
@@ -458,10 +521,12 @@ def table_cells(rows: Sequence[Row]) -> tuple[list[list[str]], list[str]]:
     for r in rows:
         c = [r.set_name, f"{r.batch:,}"]
         td = r.best.get("daqp", np.nan)
-        for meth in ("default", "lean", "kernel"):
+        for meth in ("default", "lean", "kernel", "single"):
             if meth in r.best:
                 t = r.best[meth]
                 c += [_rate(1 / t), _us(t), f"{td / t:.2f}x"]
+            elif meth == "single" and r.batch != SINGLE_ONLY_AT:
+                c += ["-", "-", "-"]  # one problem per call: timed at batch 1 only
             else:
                 c += ["skipped", "-", "-"]
                 notes.append(
@@ -488,6 +553,7 @@ def print_plain(cells: list[list[str]]) -> None:
         ("(a) default", 3),
         ("(b) lean", 3),
         ("(c) raw kernel, 1 thread", 3),
+        ("(e) BoxQPWorkspace loop", 3),
         ("(d) DAQP loop", 2),
         ("", 1),
     ]
@@ -506,7 +572,7 @@ def print_plain(cells: list[list[str]]) -> None:
 
 def print_markdown(cells: list[list[str]]) -> None:
     hdr = ["set", "batch"]
-    for g in ("default", "lean", "kernel (1 thread)"):
+    for g in ("default", "lean", "kernel (1 thread)", "single (BoxQPWorkspace)"):
         hdr += [f"{g} QP/s", "us/QP", "vs DAQP"]
     hdr += ["DAQP QP/s", "us/QP", "max abs du"]
     print("| " + " | ".join(hdr) + " |")
@@ -533,7 +599,7 @@ def print_targets(rows: Sequence[Row], ps_by_name: dict[str, ProblemSet]) -> Non
             )
     ones = [r for r in rows if r.batch == 1]
     for r in ones:
-        for meth in ("lean", "default"):
+        for meth in ("single", "lean", "default"):
             if meth not in r.best:
                 continue
             tm, td = r.best[meth], r.best["daqp"]
@@ -561,6 +627,49 @@ def _per_call(fn: Callable[[], Any], n: int = 5000, repeats: int = 5) -> float:
         finally:
             gc.enable()
     return best
+
+
+def workspace_overhead(ps: ProblemSet) -> None:
+    """Where the time of one ``BoxQPWorkspace.solve`` goes: Python wrapper, numba dispatch, the solve itself."""
+    k = ps.k
+    kr = kernel_runner(ps, ps.n, ps.n)  # the kernel's own cost per QP: boxqp_batch over the whole set, 1 thread
+    kr.run()
+    per_qp_batch = np.inf
+    for _ in range(3):
+        kr.reset()
+        t0 = time.perf_counter()
+        kr.run()
+        per_qp_batch = min(per_qp_batch, (time.perf_counter() - t0) / kr.n)
+    H1, f1, l1, u1 = ps.H[0], ps.f[0], ps.lb[0], ps.ub[0]
+    ws = BoxQPWorkspace(k)
+    out = np.empty(k)
+    fn = K.boxqp_single
+    work = ws._work  # the workspace's own array, for the raw kernel calls
+    f_short = np.zeros(k + 1)  # the kernel returns ERR_SHAPE_F before any work: what dispatch alone costs
+    pieces: list[tuple[str, Callable[[], Any]]] = [
+        ("ws.solve(H, f, lb, ub, out=out)", lambda: ws.solve(H1, f1, l1, u1, out=out)),
+        ("ws.solve(H, f, lb, ub) (a new output array per call)", lambda: ws.solve(H1, f1, l1, u1)),
+        ("ws.solve(..., out=out, warm_start=ws.active) (from its own last active set)",
+         lambda: ws.solve(H1, f1, l1, u1, out=out, warm_start=ws.active)),
+        ("  K.boxqp_single(6 arrays) called directly (dispatch + solve)", lambda: fn(H1, f1, l1, u1, out, work)),
+        ("  K.boxqp_single with a wrong-size f (dispatch + shape checks only)",
+         lambda: fn(H1, f_short, l1, u1, out, work)),
+        ("  np.empty(k)", lambda: np.empty(k)),
+    ]  # fmt: skip
+    print(
+        f"\nBoxQPWorkspace (the single-problem entry point), {ps.name}, problem 0 of the set, best of 5 x 5000 calls, "
+        "cold starts unless said:"
+    )
+    res = {}
+    for name, f in pieces:
+        res[name] = _per_call(f)
+        print(f"    {name:72s} {res[name] * 1e6:8.2f} us")
+    total, raw, disp = (res[pieces[i][0]] for i in (0, 3, 4))
+    print(
+        f"    -> Python wrapper ~{(total - raw) * 1e6:.2f} us, numba dispatch ~{disp * 1e6:.2f} us, solve "
+        f"~{(raw - disp) * 1e6:.2f} us on this problem (inside a large batch the kernel averages "
+        f"{per_qp_batch * 1e6:.3f} us per QP over the {kr.n:,} problems of the set)"
+    )
 
 
 def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
@@ -761,6 +870,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--markdown", action="store_true", help="also print the table as Markdown")
     p.add_argument("--overhead", action="store_true", help="break down the batch-size-1 time of solve_box_qp")
     p.add_argument(
+        "--repeat", type=int, default=1, help="runs of every row (the table keeps the best; ranges printed below)"
+    )
+    p.add_argument(
         "--daqp-primal-tol", type=float, default=DAQP_KW["primal_tol"], help="DAQP's primal_tol (its default: 1e-6)"
     )
     args = p.parse_args(argv)
@@ -787,7 +899,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(
         "  (a) default = solve_box_qp(H, f, lb, ub); (b) lean = validate=False, compute_lambda_min=False; "
-        "(c) kernel = _kernels.boxqp_batch,\n      1 thread, no lambda_min; (d) daqp.solve in a Python loop, "
+        "(c) kernel = _kernels.boxqp_batch,\n      1 thread, no lambda_min; (e) single = BoxQPWorkspace(k).solve(H, f, "
+        "lb, ub, out=...) in a Python loop (batch-1 rows);\n      (d) daqp.solve in a Python loop, "
         f"settings {DAQP_KW} (else its defaults). "
         "'vs DAQP' = our QPs/s / DAQP's (> 1: faster)."
     )
@@ -821,7 +934,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
         for b in batches:
-            row = bench_row(ps, b, pool, threads, est, budget)
+            row = merge_runs([bench_row(ps, b, pool, threads, est, budget) for _ in range(args.repeat)])
             rows.append(row)
             done = ", ".join(f"{m} {_us(row.best[m])} us" for m in METHODS if m in row.best)
             print(f"    batch {b:>7,}: {done}; max|du| {row.maxdiff:.1e}", flush=True)
@@ -832,6 +945,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     for note in notes:
         print("  " + note)
     print_targets(rows, ps_by_name)
+    if args.repeat > 1 and rows:
+        print_repeats(rows)
     worst = max((r.maxdiff for r in rows), default=0.0)
     verdict = "OK" if worst <= AGREE_TOL else "FAILED"
     print(
@@ -847,6 +962,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.overhead:
         key = "k=3" if "k=3" in ps_by_name else next(iter(ps_by_name))
         overhead_report(ps_by_name[key], threads, max(batches))
+        for ps in ps_by_name.values():
+            workspace_overhead(ps)
     print(f"\ntotal time {time.perf_counter() - t_start:.1f} s")
     return 0 if worst <= AGREE_TOL else 1
 

@@ -28,6 +28,7 @@ from .boxqp import (
     STATUS_GLOBAL,
     STATUS_OPTIMAL,
     BoxQPSolution,
+    BoxQPWorkspace,
     kkt_residual,
     solve_box_qp,
 )
@@ -107,6 +108,7 @@ __all__ = [
     # box QP
     "BoxQPSolution",
     "solve_box_qp",
+    "BoxQPWorkspace",
     "kkt_residual",
     "STATUS_OPTIMAL",
     "STATUS_GLOBAL",

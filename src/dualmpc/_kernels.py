@@ -1147,3 +1147,131 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
                 x[i] = xn[i]
         for i in range(n):
             xs[pr, T, i] = x[i]
+
+
+# ----------------------------------------------------------------------------------------------
+# one box QP per call (dualmpc.boxqp.BoxQPWorkspace)
+# ----------------------------------------------------------------------------------------------
+# slots of the one float64 work array of boxqp_single: options (set once), results (of the last solve), then scratch
+W_PD_TOL = 0
+W_TOL = 1
+W_MAX_ITER = 2
+W_MAX_ENUM = 3
+W_WANT_LAM = 4
+W_NONCONVEX_RAISE = 5
+W_WARM = 6  # 1: start from the active set in the work array (every solve resets it to 0); 0: cold start (all free)
+W_K = 7  # the number of variables
+W_STATUS = 8
+W_PATH = 9
+W_KKT = 10
+W_LAM = 11
+W_ITERS = 12
+W_OBJECTIVE = 13
+W_SCRATCH = 16
+
+# return codes of boxqp_single besides ERR_NONE, ERR_NONCONVEX, ERR_UNCERTIFIED and ERR_TOO_LARGE
+ERR_INFINITE_BOUND = 5  # a non-convex QP with an infinite bound (it may be unbounded)
+ERR_SHAPE_H = -1  # an argument does not have the workspace's size k
+ERR_SHAPE_F = -2
+ERR_SHAPE_LB = -3
+ERR_SHAPE_UB = -4
+ERR_SHAPE_OUT = -5
+ERR_INVALID = -6  # H or f not finite, a bound NaN, lb > ub or an empty box (nothing solved)
+
+
+@njit(cache=True)
+def single_layout(k):  # pragma: no cover - compiled
+    """The work array of :func:`boxqp_single` for k variables: (length, start of the k int64 face indices in
+    int64 units, start of the 2 k int8 states in bytes).
+
+    float64 slots: the ``W_*`` header, then M, Lw, W (k x k each), rhs, sol, target, cand (k each), then the same
+    memory viewed as int64 (face indices) and as int8 (the warm start / active set, then the next active set).
+    """
+    o_int = W_SCRATCH + 3 * k * k + 4 * k
+    o_byte = 8 * (o_int + k)
+    return o_int + k + (2 * k + 7) // 8, o_int, o_byte
+
+
+@njit(cache=True)
+def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
+    """Solve one box QP with the algorithm of :func:`boxqp_batch` (the same ``_boxqp_one``), into ``u``.
+
+    ``work`` (see :func:`single_layout`) holds the options, the results (``W_STATUS`` .. ``W_OBJECTIVE``), the
+    warm start (read when ``work[W_WARM]`` is set) that is replaced by the active set of ``u`` (the rule of
+    ``dualmpc.boxqp._state_from_u``), and all scratch. One array, because numba's dispatch costs ~0.1 us per array
+    argument (0.4 us for these six, 0.6 us for eight); no ``nogil``, which costs another ~0.07 us per call.
+
+    Returns ERR_NONE, ERR_UNCERTIFIED (``u`` is set, status failed), ERR_NONCONVEX, ERR_TOO_LARGE,
+    ERR_INFINITE_BOUND, or, with nothing solved, ERR_SHAPE_* when an argument's size is not k and ERR_INVALID for
+    data the checks of ``solve_box_qp(validate=True)`` reject (symmetry aside). That check guards the certificate:
+    ``_kkt`` drops NaN (``max(0.0, nan)`` is 0.0 in numba), so NaN data would otherwise pass as certified.
+    """
+    k = int(work[W_K])
+    warm = work[W_WARM] != 0.0
+    work[W_WARM] = 0.0
+    if H.shape[0] != k or H.shape[1] != k:
+        return ERR_SHAPE_H
+    if f.shape[0] != k:
+        return ERR_SHAPE_F
+    if lb.shape[0] != k:
+        return ERR_SHAPE_LB
+    if ub.shape[0] != k:
+        return ERR_SHAPE_UB
+    if u.shape[0] != k:
+        return ERR_SHAPE_OUT
+    finite = True  # every bound finite (infinite ones are allowed on convex problems)
+    for i in range(k):
+        lo = lb[i]
+        hi = ub[i]
+        if not (math.isfinite(f[i]) and lo <= hi and lo < np.inf and hi > -np.inf):  # False for NaN too
+            return ERR_INVALID
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            finite = False
+        for j in range(k):
+            if not math.isfinite(H[i, j]):
+                return ERR_INVALID
+    _n, o_int, o_byte = single_layout(k)
+    kk = k * k
+    o = W_SCRATCH
+    M = work[o : o + kk].reshape((k, k))
+    Lw = work[o + kk : o + 2 * kk].reshape((k, k))
+    W = work[o + 2 * kk : o + 3 * kk].reshape((k, k))
+    o += 3 * kk
+    rhs = work[o : o + k]
+    sol = work[o + k : o + 2 * k]
+    target = work[o + 2 * k : o + 3 * k]
+    cand = work[o + 3 * k : o + 4 * k]
+    fidx = work.view(np.int64)[o_int : o_int + k]
+    states = work.view(np.int8)
+    st = states[o_byte : o_byte + k]
+    new = states[o_byte + k : o_byte + 2 * k]
+    S = (M, Lw, W, rhs, sol, fidx, new, target, cand)  # the types of _scratch(k): the same compiled _boxqp_one
+    if not warm:
+        for i in range(k):
+            st[i] = 0
+    # the numpy path enumerates faces only over a finite box: with an infinite bound the convex fallback skips
+    # enumeration and a non-convex problem is an error (told apart from "too large" below)
+    max_enum = int(work[W_MAX_ENUM])
+    st_, pa, r, lv, it, c = _boxqp_one(
+        H, f, lb, ub, k, st, u, work[W_PD_TOL], work[W_TOL], int(work[W_MAX_ITER]), max_enum if finite else -1,
+        work[W_WANT_LAM] != 0.0, work[W_NONCONVEX_RAISE] != 0.0, S,
+    )  # fmt: skip
+    work[W_STATUS] = st_
+    work[W_PATH] = pa
+    work[W_KKT] = r
+    work[W_LAM] = lv
+    work[W_ITERS] = it
+    if c == ERR_TOO_LARGE and k <= max_enum:
+        return ERR_INFINITE_BOUND
+    if c != ERR_NONE:
+        work[W_OBJECTIVE] = np.nan
+        return c
+    J = 0.0
+    for i in range(k):
+        hi = 0.0
+        for j in range(k):
+            hi += H[i, j] * u[j]
+        J += u[i] * (0.5 * hi + f[i])
+        st[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+    work[W_OBJECTIVE] = J
+    return ERR_UNCERTIFIED if st_ == _FAILED else ERR_NONE

@@ -22,19 +22,24 @@ Two paths, chosen per problem from the smallest eigenvalue of ``H``:
 Every returned solution carries its KKT residual (relative, see :func:`kkt_residual`);
 a solution whose residual exceeds ``tol`` is never returned silently: by default the
 solver raises :class:`UncertifiedSolutionError`.
+
+:class:`BoxQPWorkspace` solves one problem per call with the same compiled algorithm and preallocated
+scratch, for callers that solve one QP at a time in their own loop (a few microseconds per call instead of
+the tens that :func:`solve_box_qp`'s broadcasting, validation and result object cost at batch size 1).
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validate as v
 from .exceptions import (
+    InvalidTypeError,
     NonConvexError,
     OutOfRangeError,
     ProblemTooLargeError,
@@ -52,6 +57,7 @@ __all__ = [
     "STATUS_NAMES",
     "STATUS_OPTIMAL",
     "BoxQPSolution",
+    "BoxQPWorkspace",
     "kkt_residual",
     "solve_box_qp",
 ]
@@ -622,3 +628,380 @@ def _finish(
         iterations=iters.reshape(batch),
         active=active.reshape(*batch, k),
     )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# one problem per call
+
+
+_SINGLE_SIGNATURE = "(float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1])"
+_SINGLE_KERNEL: list[Any] = []
+# slots of a workspace's float64 array, as dualmpc._kernels.W_* (spelled out so that importing this module does not
+# import numba; tests/test_boxqp_single.py checks that they agree)
+_W_WARM = 6
+_W_STATUS = 8
+_W_PATH = 9
+_W_KKT = 10
+_W_LAM = 11
+_W_ITERS = 12
+_W_OBJECTIVE = 13
+
+
+def _single_kernel() -> Any:
+    """``_kernels.boxqp_single`` for C-contiguous float64 arrays, compiled (or loaded from numba's cache) once.
+
+    Compiling further signatures is then disabled, so numba's dispatch, which types every argument anyway, is the
+    dtype / ndim / layout check of :meth:`BoxQPWorkspace.solve`: any other argument type raises ``TypeError``
+    (turned into one of our exceptions there) instead of compiling a new specialization.
+    """
+    if not _SINGLE_KERNEL:
+        from . import _kernels as K
+
+        fn = K.boxqp_single
+        fn.compile(_SINGLE_SIGNATURE)
+        fn.disable_compile()
+        _SINGLE_KERNEL.append(fn)
+    return _SINGLE_KERNEL[0]
+
+
+class BoxQPWorkspace:
+    """Solve one box QP ``min 1/2 u'Hu + f'u  s.t.  lb <= u <= ub`` per call, with everything preallocated.
+
+    The single-problem entry point, for a caller that solves one QP at a time in its own loop (e.g. inside a
+    controller). It runs the compiled algorithm of :func:`solve_box_qp` (the same kernel code: primal-dual
+    active set, the primal active-set fallback, face enumeration for non-convex problems up to
+    ``max_enum_size`` variables, the same certificate ``kkt_residual <= tol`` and the same status and path codes),
+    so its solutions equal ``solve_box_qp(..., backend="numba")``'s bit for bit and the numpy path's to rounding.
+    What it leaves out is the per-call work of :func:`solve_box_qp`: broadcasting, batch reshapes, validation,
+    the result object and numba's dispatch of a dozen arguments. Scratch space is allocated once here.
+
+    Parameters
+    ----------
+    k : int
+        Number of variables (>= 1).
+    nonconvex : {"global", "raise"}
+        A problem whose ``H`` is not positive definite: its exact global minimiser by face enumeration
+        (default), or :class:`NonConvexError`.
+    tol : float
+        Certification threshold on the relative KKT residual (:func:`kkt_residual`).
+    pd_tol : float
+        Convexity threshold, as in :func:`solve_box_qp`.
+    max_iter : int, optional
+        Primal-dual active-set iterations before the fallback (default ``max(10, 2 k)``).
+    max_enum_size : int
+        Largest ``k`` for face enumeration (``3^k`` faces), at most 16; a larger non-convex problem raises
+        :class:`ProblemTooLargeError`.
+    on_failure : {"raise", "flag"}
+        Raise :class:`UncertifiedSolutionError` when a solution fails its certificate (default), or return it
+        with :attr:`status` ``== STATUS_FAILED``.
+    compute_lambda_min : bool
+        Decide convexity from the eigenvalues of ``H`` and report :attr:`lambda_min` (as the default of
+        :func:`solve_box_qp`), or, by default here, by a Cholesky factorisation (pivots
+        ``> pd_tol * max(1, max|H|)``, as ``solve_box_qp(..., compute_lambda_min=False)``) with
+        :attr:`lambda_min` NaN. The eigenvalues are closed-form for ``k <= 3`` and Jacobi rotations above, which
+        at ``k = 12`` cost several times the solve itself.
+    check : bool
+        Validate every call's arguments in Python as :func:`solve_box_qp` does: array_likes converted, and ``H``
+        symmetric (then symmetrised) besides the checks that are always made (see Notes); off by default (it
+        costs ~40 us per call).
+
+    Notes
+    -----
+    What :meth:`solve` checks without ``check``:
+
+    * that ``H``, ``f``, ``lb``, ``ub`` are numpy arrays of dtype float64 with shapes exactly ``(k, k)``,
+      ``(k,)``, ``(k,)``, ``(k,)``, and ``out`` likewise ``(k,)`` float64 (:class:`InvalidTypeError` or
+      :class:`ShapeError` naming the argument otherwise; no batch dimensions, no lists). This costs nothing on
+      the fast path: numba types the arguments to dispatch anyway, and the kernel compares the sizes;
+    * in the kernel, while reading the data (about ``k^2`` comparisons): ``H`` and ``f`` finite, bounds not NaN,
+      ``lb <= ub``, no empty box (:class:`NonFiniteError` or :class:`OutOfRangeError`, the messages of
+      :func:`solve_box_qp`). Without it NaN data could pass the KKT certificate.
+
+    Arrays that are not C-contiguous or not writeable (transposed or ``broadcast_to`` views, read-only buffers)
+    are accepted but copied, which costs about 0.1 ms per call (numba's dispatch error comes first).
+    Not checked: symmetry of ``H`` (the kernel reads both triangles, so a non-symmetric ``H`` is solved as the
+    operator it is, not as its symmetric part) and that ``out`` does not overlap an input.
+    Infinite bounds are allowed on convex problems, as in :func:`solve_box_qp`.
+
+    A workspace holds the state of its last solve, so one workspace serves one thread at a time.
+
+    Examples
+    --------
+    >>> ws = BoxQPWorkspace(3)
+    >>> u = np.empty(3)
+    >>> H, f = np.diag([2.0, 2.0, 2.0]), np.array([-4.0, 0.0, 1.0])
+    >>> ws.solve(H, f, -np.ones(3), np.ones(3), out=u)
+    array([ 1. ,  0. , -0.5])
+    >>> ws.status == STATUS_OPTIMAL, ws.iterations
+    (True, 2)
+    """
+
+    __slots__ = ("_active", "_check", "_k", "_kernel", "_nonconvex", "_on_failure", "_tol", "_work")
+
+    def __init__(
+        self,
+        k: int,
+        *,
+        nonconvex: Literal["global", "raise"] = "global",
+        tol: float = 1e-10,
+        pd_tol: float = 1e-12,
+        max_iter: int | None = None,
+        max_enum_size: int = 12,
+        on_failure: Literal["raise", "flag"] = "raise",
+        compute_lambda_min: bool = False,
+        check: bool = False,
+    ) -> None:
+        from . import _kernels as K
+
+        k = v.integer("k", k, low=1)
+        if nonconvex not in ("global", "raise"):
+            raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {nonconvex!r}")
+        if on_failure not in ("raise", "flag"):
+            raise OutOfRangeError(f"on_failure: expected 'raise' or 'flag', found {on_failure!r}")
+        for name, flag in (("compute_lambda_min", compute_lambda_min), ("check", check)):
+            if not isinstance(flag, (bool, np.bool_)):
+                raise InvalidTypeError(f"{name}: expected a bool, found {type(flag).__name__} {flag!r}")
+        tol = v.scalar("tol", tol, low=0.0, low_open=True)
+        pd_tol = v.scalar("pd_tol", pd_tol, low=0.0)
+        mi = max(10, 2 * k) if max_iter is None else v.integer("max_iter", max_iter, low=1)
+        max_enum_size = v.integer("max_enum_size", max_enum_size, low=1, high=MAX_ENUM_SIZE_LIMIT)
+        self._kernel = _single_kernel()
+        self._k = k
+        self._nonconvex = nonconvex
+        self._on_failure = on_failure
+        self._tol = tol
+        self._check = bool(check)
+        size, _o_int, o_byte = K.single_layout(k)
+        work = np.zeros(size)
+        work[K.W_PD_TOL] = pd_tol
+        work[K.W_TOL] = tol
+        work[K.W_MAX_ITER] = mi
+        work[K.W_MAX_ENUM] = max_enum_size
+        work[K.W_WANT_LAM] = float(bool(compute_lambda_min))
+        work[K.W_NONCONVEX_RAISE] = float(nonconvex == "raise")
+        work[K.W_K] = k
+        # before the first solve: no solution
+        work[K.W_STATUS] = STATUS_FAILED
+        work[K.W_PATH] = -1
+        work[K.W_KKT] = work[K.W_LAM] = work[K.W_OBJECTIVE] = np.nan
+        self._work = work
+        self._active = work.view(np.int8)[o_byte : o_byte + k]  # the kernel's warm start and active set
+
+    # ------------------------------------------------------------------------------------------------------------------
+    def solve(
+        self, H: F64, f: F64, lb: F64, ub: F64, *, out: F64 | None = None, warm_start: ArrayLike | None = None
+    ) -> F64:
+        """Solve one box QP; return its minimiser (``out`` when given).
+
+        Parameters
+        ----------
+        H : ndarray, shape (k, k), float64
+            Symmetric Hessian (any inertia; see the class notes for what is checked).
+        f : ndarray, shape (k,), float64
+            Linear term.
+        lb, ub : ndarray, shape (k,), float64
+            Bounds; infinite bounds are allowed on convex problems only.
+        out : ndarray, shape (k,), float64, optional
+            Where to write the minimiser (no allocation); by default a new array. Its contents are undefined
+            after an exception.
+        warm_start : array_like of int, shape (k,), optional
+            Active set to start from (-1 lower, 0 free, +1 upper; signs are taken), e.g. :attr:`active` of the
+            previous solve: ``warm_start=ws.active`` costs nothing (the workspace's own array), another array is
+            copied. Default: a cold start (every variable free), as :func:`solve_box_qp`.
+
+        Returns
+        -------
+        ndarray, shape (k,)
+            The minimiser; :attr:`status`, :attr:`path`, :attr:`kkt`, :attr:`objective`, :attr:`iterations`,
+            :attr:`lambda_min` and :attr:`active` describe it until the next call.
+
+        Raises
+        ------
+        InvalidTypeError, ShapeError
+            An argument is not a float64 array of the workspace's shape.
+        NonFiniteError, OutOfRangeError
+            ``H`` or ``f`` not finite, a bound NaN, ``lb > ub`` or an empty box (and, with ``check=True``,
+            :class:`NotSymmetricError` for a non-symmetric ``H``).
+        NonConvexError
+            ``H`` is not positive definite and ``nonconvex="raise"``, or it is not and a bound is infinite.
+        ProblemTooLargeError
+            A non-convex problem with more than ``max_enum_size`` variables.
+        UncertifiedSolutionError
+            The solution fails its certificate and ``on_failure="raise"``.
+        """
+        if out is None:
+            out = np.empty(self._k)
+        if warm_start is not None:
+            if warm_start is not self._active:
+                self._set_warm_start(warm_start)
+            self._work[_W_WARM] = 1.0  # the kernel reads and clears it
+        if self._check:
+            H, f, lb, ub = self._validated(H, f, lb, ub)
+        try:
+            code = self._kernel(H, f, lb, ub, out, self._work)
+        except TypeError:  # numba found no compiled signature for these argument types
+            code = self._solve_converted(H, f, lb, ub, out)
+        if code:
+            self._raise(code, H, f, lb, ub, out)
+        return out
+
+    # ------------------------------------------------------------------------------------------------------------------
+    # results of the last solve
+    @property
+    def k(self) -> int:
+        """Number of variables."""
+        return self._k
+
+    @property
+    def status(self) -> int:
+        """:data:`STATUS_OPTIMAL`, :data:`STATUS_GLOBAL` or :data:`STATUS_FAILED` (also before the first solve)."""
+        return int(self._work[_W_STATUS])
+
+    @property
+    def path(self) -> int:
+        """Which path produced the solution (:data:`PATH_NAMES`); -1 before the first solve."""
+        return int(self._work[_W_PATH])
+
+    @property
+    def kkt(self) -> float:
+        """Relative KKT residual of the solution (:func:`kkt_residual`)."""
+        return float(self._work[_W_KKT])
+
+    @property
+    def lambda_min(self) -> float:
+        """Smallest eigenvalue of ``H``; NaN unless ``compute_lambda_min=True``."""
+        return float(self._work[_W_LAM])
+
+    @property
+    def iterations(self) -> int:
+        """Active-set iterations (0 for enumeration)."""
+        return int(self._work[_W_ITERS])
+
+    @property
+    def objective(self) -> float:
+        """``1/2 u'Hu + f'u`` at the solution."""
+        return float(self._work[_W_OBJECTIVE])
+
+    @property
+    def active(self) -> NDArray[np.int8]:
+        """Active set of the solution, shape (k,): -1 at the lower bound, +1 at the upper, 0 free.
+
+        The rule of :attr:`BoxQPSolution.active`. A view of the workspace, overwritten by the next solve (copy it
+        to keep it); pass it back as ``warm_start`` to start the next solve from it.
+        """
+        return self._active
+
+    @property
+    def certified(self) -> bool:
+        """Whether the last solution passed its certificate."""
+        return self.status != STATUS_FAILED
+
+    @property
+    def convex(self) -> bool:
+        """Whether ``H`` of the last solve counted as positive definite (the convex path)."""
+        return self.path in (PATH_ACTIVE_SET, PATH_FALLBACK)
+
+    def __repr__(self) -> str:
+        return (
+            f"BoxQPWorkspace(k={self._k}, nonconvex={self._nonconvex!r}, tol={self._tol:g}, "
+            f"on_failure={self._on_failure!r}, check={self._check})"
+        )
+
+    # ------------------------------------------------------------------------------------------------------------------
+    # slow paths: warm starts given as other arrays, validation, conversion, errors
+    def _set_warm_start(self, warm_start: ArrayLike) -> None:
+        ws = v.array("warm_start", warm_start, (None,), batch=False)
+        if ws.shape != (self._k,):
+            raise ShapeError(f"warm_start: expected shape ({self._k},), found {ws.shape}")
+        self._active[:] = np.sign(ws)
+
+    def _validated(
+        self, H: ArrayLike, f: ArrayLike, lb: ArrayLike, ub: ArrayLike, *, symmetric: bool = True
+    ) -> tuple[F64, F64, F64, F64]:
+        """The checks of ``solve_box_qp(validate=True)``, for exactly one problem of size k."""
+        k = self._k
+        try:
+            Ha = v.array("H", H, (k, k), batch=False)
+            if symmetric:
+                Ha = v.symmetric("H", Ha)
+            fa = v.array("f", f, (k,), batch=False)
+            lba = v.array("lb", lb, (k,), batch=False, finite=False)
+            uba = v.array("ub", ub, (k,), batch=False, finite=False)
+            for name, arr in (("lb", lba), ("ub", uba)):
+                if np.any(np.isnan(arr)):
+                    raise OutOfRangeError(f"{name}: expected numbers or +-inf, found NaN")
+            if np.any(lba > uba):
+                i = int(np.flatnonzero(lba > uba)[0])
+                raise OutOfRangeError(
+                    f"lb, ub: expected lb <= ub, found lb = {lba[i]:g} > ub = {uba[i]:g} at index {i}"
+                )
+            if np.any(lba == np.inf) or np.any(uba == -np.inf):
+                raise OutOfRangeError("lb, ub: expected lb < +inf and ub > -inf, found an empty box")
+        except Exception:
+            self._work[_W_WARM] = 0.0  # no solve: drop a pending warm start
+            raise
+        return Ha, fa, lba, uba
+
+    def _solve_converted(self, H: object, f: object, lb: object, ub: object, out: object) -> int:
+        """The solve after dispatch raised ``TypeError``: our exception for a wrong type, dtype or number of
+        dimensions, else (another memory layout or an ndarray subclass) the kernel on C-contiguous copies."""
+        k = self._k
+        args: list[F64] = []
+        try:
+            for name, arr in (("H", H), ("f", f), ("lb", lb), ("ub", ub), ("out", out)):
+                shape = (k, k) if name == "H" else (k,)
+                if not isinstance(arr, np.ndarray):
+                    raise InvalidTypeError(
+                        f"{name}: expected a numpy.ndarray of float64 (or check=True to convert array_likes), "
+                        f"found {type(arr).__name__}"
+                    )
+                if arr.shape != shape:
+                    raise ShapeError(f"{name}: expected shape {shape}, found {arr.shape}")
+                if arr.dtype != np.float64:
+                    raise InvalidTypeError(f"{name}: expected dtype float64, found {arr.dtype}")
+                args.append(arr)
+        except Exception:
+            self._work[_W_WARM] = 0.0  # no solve: drop a pending warm start
+            raise
+        Hc, fc, lbc, ubc = (np.array(a, dtype=np.float64, order="C") for a in args[:4])  # writeable copies
+        u = np.empty(k)
+        code = int(self._kernel(Hc, fc, lbc, ubc, u, self._work))
+        args[4][...] = u
+        return code
+
+    def _raise(self, code: int, H: Any, f: Any, lb: Any, ub: Any, out: Any) -> None:
+        """Raise the exception for a nonzero kernel return code (none for a flagged uncertified solution)."""
+        from . import _kernels as K
+
+        k = self._k
+        if code == K.ERR_UNCERTIFIED:
+            if self._on_failure == "flag":
+                return
+            raise UncertifiedSolutionError(
+                f"BoxQPWorkspace.solve: expected a certified solution (relative KKT residual <= {self._tol:g}), "
+                f"found residual {self.kkt:.3g} (lambda_min(H) = {self.lambda_min:.3g}, "
+                f"path {PATH_NAMES[self.path]})"
+            )
+        if code == K.ERR_NONCONVEX:
+            lam = self.lambda_min
+            if np.isnan(lam):  # convexity was decided by Cholesky: the eigenvalue for the message
+                lam = float(np.linalg.eigvalsh(np.asarray(H, dtype=np.float64))[0])  # finite: the kernel checked
+            raise NonConvexError(
+                f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam:.6g}"
+            )
+        if code == K.ERR_TOO_LARGE:
+            raise ProblemTooLargeError(
+                f"H: expected at most max_enum_size = {int(self._work[K.W_MAX_ENUM])} variables for the exact "
+                f"non-convex path (3^k faces), found k = {k}"
+            )
+        if code == K.ERR_INVALID:  # the kernel's checks found bad data: the message of the full validation
+            self._validated(H, f, lb, ub, symmetric=False)
+            raise OutOfRangeError("H, f, lb, ub: expected finite H and f and lb <= ub, found otherwise")
+        if code == K.ERR_INFINITE_BOUND:
+            raise NonConvexError(
+                "lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf"
+            )
+        bad = {K.ERR_SHAPE_H: ("H", H), K.ERR_SHAPE_F: ("f", f), K.ERR_SHAPE_LB: ("lb", lb), K.ERR_SHAPE_UB: ("ub", ub)}
+        name, arr = bad.get(code, ("out", out))
+        shape = (k, k) if name == "H" else (k,)
+        raise ShapeError(f"{name}: expected shape {shape}, found {getattr(arr, 'shape', None)}")
