@@ -148,3 +148,43 @@ def test_cli_summary_flag_and_auto_switch(tmp_path, capsys):
         assert read_results(tmp_path / "b" / "results.nc").attrs["form"] == "full"
     finally:
         dualmpc.study.SUMMARY_THRESHOLD = monkey
+
+
+def _hard_values(rng: np.random.Generator) -> np.ndarray:
+    """Values spread over 28 decades with NaN, +-0, +-inf and values exactly on and next to bin edges."""
+    from dualmpc.summary import _EDGE_VALUES
+
+    v = rng.standard_normal((700, 4, 9)) * 10.0 ** rng.uniform(-14, 14, (700, 4, 9))
+    flat = v.reshape(-1)
+    idx = rng.permutation(flat.size)
+    edges = rng.choice(_EDGE_VALUES, 300)
+    flat[idx[:300]] = edges * rng.choice([-1.0, 1.0], 300)
+    flat[idx[300:600]] = np.nextafter(edges, 0.0)
+    flat[idx[600:700]] = np.nan
+    flat[idx[700:750]] = 0.0
+    flat[idx[750:760]] = -0.0
+    flat[idx[760:765]] = np.inf
+    flat[idx[765:770]] = -np.inf
+    return v
+
+
+def test_compiled_summary_update_equals_the_numpy_path():
+    rng = np.random.default_rng(np.random.SeedSequence(11))
+    a, b = RunningSummary((4, 9)), RunningSummary((4, 9))
+    for _ in range(3):
+        v = _hard_values(rng)
+        a.update(v)  # compiled (numba is a dependency)
+        b._update_numpy(v.reshape(v.shape[0], -1))
+    for name in ("count", "mean", "m2", "min", "max", "hist"):
+        # the same sequential sums and the same edge-defined bins: identical numbers
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_bins_are_defined_by_the_edge_values():
+    from dualmpc.summary import _EDGE_VALUES, _NSIDE, _bin_index
+
+    rng = np.random.default_rng(np.random.SeedSequence(12))
+    v = np.abs(_hard_values(rng).reshape(-1))
+    v = v[np.isfinite(v) & (v >= 1e-12) & (v < 1e12)]
+    j = _bin_index(v) - (_NSIDE + 1)
+    assert np.all(_EDGE_VALUES[j] <= v) and np.all(v < _EDGE_VALUES[j + 1])

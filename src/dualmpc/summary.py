@@ -17,6 +17,7 @@ Two things live here:
 
 from __future__ import annotations
 
+import os
 from typing import Any
 
 import numpy as np
@@ -37,12 +38,22 @@ _NBINS = 2 * _NSIDE + 1  # negative side (most negative first), zero, positive s
 _EDGES = np.linspace(_DECADES[0], _DECADES[1], _NSIDE + 1)  # log10 edges of one side
 
 
+_EDGE_VALUES = 10.0**_EDGES  # |v| edges of one side's bins: bin j holds _EDGE_VALUES[j] <= |v| < _EDGE_VALUES[j + 1]
+
+
 def _bin_index(v: F64) -> NDArray[np.int64]:
-    """Histogram bin of each value (NaN values get -1 and are not counted)."""
+    """Histogram bin of each value (NaN values get -1 and are not counted).
+
+    The bin is found from ``log10 |v|`` and then corrected by one comparison each way with
+    the edge values, so it depends on the edges only, not on the last bit of ``log10``: the
+    compiled summary kernel (:mod:`dualmpc._summary_kernels`) gives the same bins.
+    """
     a = np.abs(v)
     finite_nz = np.isfinite(v) & (a > 0)
     lg = np.where(finite_nz, np.log10(np.where(finite_nz, a, 1.0)), _DECADES[1])
     j = np.clip(np.floor((lg - _DECADES[0]) * _PER_DECADE), 0, _NSIDE - 1).astype(np.int64)
+    j = np.where(finite_nz & (j > 0) & (a < _EDGE_VALUES[j]), j - 1, j)
+    j = np.where(finite_nz & (j < _NSIDE - 1) & (a >= _EDGE_VALUES[np.minimum(j + 1, _NSIDE)]), j + 1, j)
     idx = np.where(v > 0, _NSIDE + 1 + j, np.where(v < 0, _NSIDE - 1 - j, _NSIDE))
     return np.where(np.isnan(v), -1, idx)
 
@@ -56,6 +67,12 @@ def _bin_bounds(b: NDArray[np.int64]) -> tuple[F64, F64]:
     lo = np.where(pos, 10.0 ** _EDGES[jp], np.where(neg, -(10.0 ** _EDGES[jn + 1]), 0.0))
     hi = np.where(pos, 10.0 ** _EDGES[jp + 1], np.where(neg, -(10.0 ** _EDGES[jn]), 0.0))
     return lo, hi
+
+
+def _compiled() -> bool:
+    from .closed_loop import numba_available
+
+    return numba_available() and os.environ.get("DUALMPC_SUMMARY_NUMPY") != "1"
 
 
 class RunningSummary:
@@ -78,21 +95,34 @@ class RunningSummary:
         self.hist = np.zeros((cells, _NBINS), dtype=np.int64)
 
     def update(self, values: F64) -> None:
-        """Add a chunk of episodes, shape ``(e, *cell_shape)`` (NaN entries are skipped)."""
-        v = np.asarray(values, dtype=np.float64).reshape(values.shape[0], -1)
+        """Add a chunk of episodes, shape ``(e, *cell_shape)`` (NaN entries are skipped).
+
+        Compiled (:mod:`dualmpc._summary_kernels`) when numba is importable, numpy otherwise;
+        the two give the same counts, minima, maxima and histograms and the same moments
+        (the same sequential sums over episodes).
+        """
+        v = np.ascontiguousarray(np.asarray(values, dtype=np.float64).reshape(values.shape[0], -1))
+        if _compiled():
+            from ._summary_kernels import summary_update
+
+            summary_update(v, _EDGE_VALUES, self.count, self.mean, self.m2, self.min, self.max, self.hist)
+            return
+        self._update_numpy(v)
+
+    def _update_numpy(self, v: F64) -> None:
         ok = ~np.isnan(v)
         n_b = ok.sum(axis=0).astype(np.float64)
         vz = np.where(ok, v, 0.0)
         with np.errstate(invalid="ignore", divide="ignore"):
             mean_b = np.where(n_b > 0, vz.sum(axis=0) / np.maximum(n_b, 1), 0.0)
-        m2_b = np.where(ok, (v - mean_b) ** 2, 0.0).sum(axis=0)
-        n_a = self.count
-        n = n_a + n_b
-        delta = mean_b - self.mean
-        with np.errstate(invalid="ignore", divide="ignore"):
+        with np.errstate(invalid="ignore"):  # infinite values give NaN moments, as in the compiled path
+            m2_b = np.where(ok, (v - mean_b) ** 2, 0.0).sum(axis=0)
+            n_a = self.count
+            n = n_a + n_b
+            delta = mean_b - self.mean
             frac = np.where(n > 0, n_b / np.maximum(n, 1), 0.0)
-        self.mean = self.mean + delta * frac
-        self.m2 = self.m2 + m2_b + delta**2 * n_a * frac
+            self.mean = self.mean + delta * frac
+            self.m2 = self.m2 + m2_b + delta**2 * n_a * frac
         self.count = n
         self.min = np.minimum(self.min, np.where(ok, v, np.inf).min(axis=0))
         self.max = np.maximum(self.max, np.where(ok, v, -np.inf).max(axis=0))
