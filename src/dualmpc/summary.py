@@ -17,7 +17,6 @@ Two things live here:
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import numpy as np
@@ -72,7 +71,7 @@ def _bin_bounds(b: NDArray[np.int64]) -> tuple[F64, F64]:
 def _compiled() -> bool:
     from .closed_loop import numba_available
 
-    return numba_available() and os.environ.get("DUALMPC_SUMMARY_NUMPY") != "1"
+    return numba_available()
 
 
 class RunningSummary:
