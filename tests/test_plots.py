@@ -151,6 +151,24 @@ def test_save_figures_files_and_byte_identical_replot(ds_paper: xr.Dataset, tmp_
         assert p.read_bytes() == q.read_bytes(), f"{p.name} differs after a netCDF round trip"
 
 
+def test_start_figures_renders_in_the_background_the_same_files(
+    ds_paper: xr.Dataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from dualmpc.plots import start_figures
+
+    ref = save_figures(ds_paper, tmp_path / "ref", formats=("png",))
+    for workers in ("2", "1"):
+        monkeypatch.setenv("DUALMPC_PLOT_WORKERS", workers)
+        wait = start_figures(ds_paper, tmp_path / workers, formats=("png",))
+        (tmp_path / workers / "meanwhile.txt").write_text("the caller goes on")  # while the figures render
+        paths = wait()
+        assert [p.name for p in paths] == [p.name for p in ref]
+        for p, q in zip(paths, ref, strict=True):
+            assert p.read_bytes() == q.read_bytes(), f"{p.name} ({workers} workers)"
+    with pytest.raises(OutOfRangeError, match="formats"):
+        start_figures(ds_paper, tmp_path / "bad", formats=("gif",))  # bad arguments raise at once
+
+
 def test_save_figures_skips_alpha_without_post_learning(ds_no_post: xr.Dataset, tmp_path: Path) -> None:
     paths = save_figures(ds_no_post, tmp_path, formats=("png",))
     assert [p.name for p in paths] == ["fig_mc.png", "fig_sep_time.png", "fig_convexity.png"]

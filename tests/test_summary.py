@@ -188,3 +188,19 @@ def test_bins_are_defined_by_the_edge_values():
     v = v[np.isfinite(v) & (v >= 1e-12) & (v < 1e12)]
     j = _bin_index(v) - (_NSIDE + 1)
     assert np.all(_EDGE_VALUES[j] <= v) and np.all(v < _EDGE_VALUES[j + 1])
+
+
+def test_rankdata_equals_scipy():
+    import scipy.stats
+
+    from dualmpc.summary import _rankdata
+
+    rng = np.random.default_rng(np.random.SeedSequence(13))
+    for shape in [(1, 1), (6, 9), (3, 4, 100)]:
+        ties = rng.integers(0, 4, shape).astype(float)  # many ties
+        cont = rng.normal(size=shape)
+        for a in (ties, cont):
+            np.testing.assert_array_equal(_rankdata(a), scipy.stats.rankdata(a, axis=-1))
+    a = rng.normal(size=(3, 5))
+    a[1, 2] = np.nan
+    np.testing.assert_array_equal(_rankdata(a), scipy.stats.rankdata(a, axis=-1))  # NaN rows give NaN

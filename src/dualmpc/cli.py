@@ -204,14 +204,18 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     t_study = time.perf_counter()
     command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
     ds.attrs["command"] = command
-    res_path = write_results(ds, out / "results.nc")
-    _write_text_atomic(out / "config.toml", cfg.to_toml())
-    written = [res_path, out / "config.toml"]
+    wait_figures = None
     if not args.no_figures:
-        from .plots import save_figures
+        from .plots import start_figures
 
-        written += save_figures(ds, out)
-    written.append(_write_report(ds, out, command))
+        wait_figures = start_figures(ds, out)  # rendered in forked processes while the files below are written
+    try:
+        res_path = write_results(ds, out / "results.nc")
+        _write_text_atomic(out / "config.toml", cfg.to_toml())
+        report_path = _write_report(ds, out, command)
+    finally:
+        figures = wait_figures() if wait_figures is not None else []
+    written = [res_path, out / "config.toml", *figures, report_path]
     t_end = time.perf_counter()
     _print_summary(ds, written, timings={"study": t_study - t_start, "total": t_end - t_start})
     return 0

@@ -41,6 +41,7 @@ numpy, and merges them).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -91,8 +92,9 @@ _METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2}
 _NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}
 
 
+@functools.cache
 def numba_available() -> bool:
-    """Whether the compiled kernels (numba) can be used."""
+    """Whether the compiled kernels (numba) can be used (looked up once per process)."""
     import importlib.util
 
     # looked up, not imported: importing numba costs about 0.3 s, paid only when a kernel runs

@@ -899,30 +899,58 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
     ConfigError
         ``out_dir`` cannot be created or written.
     """
+    return start_figures(ds, out_dir, formats=formats)()
+
+
+def start_figures(
+    ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] = ("png", "pdf")
+) -> Callable[[], list[Path]]:
+    """Start :func:`save_figures` in the background; return a function that waits and gives its files.
+
+    Where figures are rendered in forked processes (2 usable cores), they render while the
+    caller goes on (``dualmpc paper`` writes the results file meanwhile); otherwise they are
+    rendered when the returned function is called. Arguments and errors as :func:`save_figures`
+    (bad arguments raise here, rendering errors when waiting).
+    """
     _check_dataset(ds, (), "save_figures")
     folder, fmts = _output_target(out_dir, formats)
     stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
+    paths = [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
     workers = min(len(stems), _render_workers())
-    if workers > 1:
-        # one forked process per group of figures (rendering is CPU-bound and holds the GIL); the
-        # children inherit ``ds`` and write their files atomically; the output is byte-identical
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor
+    if workers <= 1:
 
-        global _FORK_STATE
-        _FORK_STATE = (ds, folder, tuple(fmts))
+        def render_here() -> list[Path]:
+            for stem in stems:
+                _render_one(ds, stem, folder, fmts)
+            return paths
+
+        return render_here
+    # one forked process per group of figures (rendering is CPU-bound and holds the GIL); the
+    # children inherit ``ds`` and write their files atomically; the output is byte-identical
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    global _FORK_STATE
+    _FORK_STATE = (ds, folder, tuple(fmts))
+    try:
+        ctx = multiprocessing.get_context("fork")
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+        groups = [stems[i::workers] for i in range(workers)]
+        # with the fork context the pool forks all its workers at the first submit, so they hold
+        # _FORK_STATE before it is cleared below
+        futures = [pool.submit(_render_group, g) for g in groups]
+    finally:
+        _FORK_STATE = None
+
+    def wait() -> list[Path]:
         try:
-            ctx = multiprocessing.get_context("fork")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                groups = [stems[i::workers] for i in range(workers)]
-                for fut in [pool.submit(_render_group, g) for g in groups]:
-                    fut.result()
+            for fut in futures:
+                fut.result()
         finally:
-            _FORK_STATE = None
-    else:
-        for stem in stems:
-            _render_one(ds, stem, folder, fmts)
-    return [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
+            pool.shutdown(wait=True, cancel_futures=True)
+        return paths
+
+    return wait
 
 
 _FORK_STATE: tuple[xr.Dataset, Path, tuple[str, ...]] | None = None

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.stats
+import scipy.special
 import xarray as xr
 
 __all__ = [
@@ -188,7 +188,8 @@ def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
     mean = float(np.mean(d)) if d.size else float("nan")
     if d.size < 2:
         return mean, float("nan"), float("nan")
-    half = float(scipy.stats.t.ppf(0.975, d.size - 1) * np.std(d, ddof=1) / np.sqrt(d.size))
+    # the Student-t quantile (what scipy.stats.t.ppf computes; scipy.special alone imports in a third of the time)
+    half = float(scipy.special.stdtrit(d.size - 1, 0.975) * np.std(d, ddof=1) / np.sqrt(d.size))
     return mean, mean - half, mean + half
 
 

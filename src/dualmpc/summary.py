@@ -20,7 +20,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-import scipy.stats
 from numpy.typing import NDArray
 
 __all__ = ["STATS", "QUANTILES", "RunningSummary", "episode_statistics", "EPISODE_VARIABLES"]
@@ -196,10 +195,32 @@ def _window(t_seconds: F64, a: float, b: float) -> slice:
     return slice(int(idx[0]), int(idx[-1]) + 1) if idx.size else slice(0, 0)
 
 
+def _rankdata(a: F64) -> F64:
+    """Ranks along the last axis, ties given their average rank (``scipy.stats.rankdata``'s default).
+
+    Rows holding a NaN get NaN ranks. Written here because importing ``scipy.stats`` costs
+    about 0.5 s, a tenth of the whole ``dualmpc paper`` command.
+    """
+    order = np.argsort(a, axis=-1, kind="stable")
+    s = np.take_along_axis(a, order, axis=-1)
+    n = a.shape[-1]
+    pos = np.broadcast_to(np.arange(n), a.shape)
+    new = np.ones(a.shape, dtype=bool)
+    new[..., 1:] = s[..., 1:] != s[..., :-1]
+    last = np.ones(a.shape, dtype=bool)
+    last[..., :-1] = new[..., 1:]
+    first_idx = np.maximum.accumulate(np.where(new, pos, 0), axis=-1)
+    last_idx = np.flip(np.minimum.accumulate(np.flip(np.where(last, pos, n - 1), axis=-1), axis=-1), axis=-1)
+    ranks_sorted = 0.5 * (first_idx + last_idx) + 1.0
+    out = np.empty(a.shape)
+    np.put_along_axis(out, order, ranks_sorted, axis=-1)
+    return np.where(np.isnan(a).any(axis=-1, keepdims=True), np.nan, out)
+
+
 def _spearman(a: F64, b: F64) -> F64:
     """Row-wise Spearman correlation along the last axis (NaN for a constant row)."""
-    ra = scipy.stats.rankdata(a, axis=-1)
-    rb = scipy.stats.rankdata(b, axis=-1)
+    ra = _rankdata(a)
+    rb = _rankdata(b)
     ra = ra - ra.mean(axis=-1, keepdims=True)
     rb = rb - rb.mean(axis=-1, keepdims=True)
     num = (ra * rb).sum(axis=-1)
