@@ -700,6 +700,77 @@ def _condense_full(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox, T1, Y):  
             H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
 
 
+@njit(cache=True)
+def _condense_hf(Om, Ga, L, P, n, m, N, H, F, T1, Y, Z):  # pragma: no cover - compiled
+    """H (symmetric) and F (k, n) with f = F x0 for a model whose condensed QP is reused over many x0.
+
+    The same sums as :func:`_condense_full` with the terminal cost, with ``x0`` left out, for the
+    oracle (true model) and the frozen post-learning models: their H and F are computed once per
+    pair instead of once per step. ``T1`` (k, k), ``Y`` (n, k) and ``Z`` (n, n) are scratch.
+    """
+    k = N * m
+    for a in range(k):
+        for b in range(k):
+            T1[a, b] = 0.0
+        for b in range(n):
+            F[a, b] = 0.0
+    for kk in range(N + 1):
+        # Y = Wk Ga[kk], Z = Wk Om[kk], with Wk = Lxx (kk < N) or P (kk = N)
+        for i in range(n):
+            for b in range(k):
+                s = 0.0
+                for j in range(n):
+                    s += (L[i, j] if kk < N else P[i, j]) * Ga[kk, j, b]
+                Y[i, b] = s
+            for b in range(n):
+                s = 0.0
+                for j in range(n):
+                    s += (L[i, j] if kk < N else P[i, j]) * Om[kk, j, b]
+                Z[i, b] = s
+        for a in range(k):
+            for b in range(k):
+                s = 0.0
+                for i in range(n):
+                    s += Ga[kk, i, a] * Y[i, b]
+                T1[a, b] += 2.0 * s
+            for b in range(n):
+                s = 0.0
+                for i in range(n):
+                    s += Ga[kk, i, a] * Z[i, b]
+                F[a, b] += 2.0 * s
+    for kk in range(N):
+        for a in range(k):
+            for c in range(m):
+                col = kk * m + c
+                s = 0.0
+                for i in range(n):
+                    s += Ga[kk, i, a] * L[i, n + c]
+                T1[a, col] += 2.0 * s
+                T1[col, a] += 2.0 * s
+        for c in range(m):
+            col = kk * m + c
+            for b in range(n):
+                s = 0.0
+                for i in range(n):
+                    s += Om[kk, i, b] * L[i, n + c]
+                F[col, b] += 2.0 * s
+            for c2 in range(m):
+                T1[col, kk * m + c2] += 2.0 * L[n + c, n + c2]
+    for a in range(k):
+        for b in range(k):
+            H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
+
+
+@njit(cache=True)
+def _apply_f(F, x, k, n, f):  # pragma: no cover - compiled
+    """f = F x."""
+    for a in range(k):
+        s = 0.0
+        for b in range(n):
+            s += F[a, b] * x[b]
+        f[a] = s
+
+
 @njit(nogil=True, cache=True)
 def learn_kernel(
     method_code,
@@ -818,6 +889,11 @@ def learn_kernel(
         Wp = np.empty((k, k))
         Cc = np.empty((k, k))
         _prediction(A_true, B_true, n, m, N, Om_o, Ga_o)
+        # the oracle's QP (true model): H once per pair, f = F_or x per step
+        H_or = np.empty((k, k))
+        F_or = np.empty((k, n))
+        _condense_hf(Om_o, Ga_o, Mst, P, n, m, N, H_or, F_or, T1, np.empty((n, k)), np.empty((n, n)))
+        f_or = np.empty(k)
         err[pr] = ERR_NONE
         for t in range(T):
             for i in range(n):
@@ -924,9 +1000,9 @@ def learn_kernel(
             elif st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
             # oracle
-            _condense_full(Om_o, Ga_o, x, Mst, P, n, m, N, Hq, fq, True, Ox, T1, Yc)
+            _apply_f(F_or, x, k, n, f_or)
             st, pa, r4, lv, it, c = _boxqp_one(
-                Hq, fq, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
+                H_or, f_or, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
             )
             kmax = max(kmax, r4)
             if st == _FAILED:
@@ -1105,23 +1181,23 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
         S = _scratch(k)
         Om = np.empty((N + 1, n, n))
         Ga = np.empty((N + 1, n, k))
-        Ox = np.empty((N + 1, n))
         H = np.empty((k, k))
+        F = np.empty((k, n))
         f = np.empty(k)
-        T1 = np.empty((k, k))
-        Yc = np.empty((n + 1, max(k, n)))
         u = np.empty(k)
         st = np.zeros(k, dtype=np.int8)
         x = np.empty(n)
         xn = np.empty(n)
         _prediction(A_models[pr], B_models[pr], n, m, N, Om, Ga)
+        # the model is frozen: H once per pair, f = F x per step
+        _condense_hf(Om, Ga, Mst, P, n, m, N, H, F, np.empty((k, k)), np.empty((n, k)), np.empty((n, n)))
         for i in range(n):
             x[i] = xs[pr, 0, i]
         err[pr] = ERR_NONE
         for t in range(T):
             for i in range(n):
                 xs[pr, t, i] = x[i]
-            _condense_full(Om, Ga, x, Mst, P, n, m, N, H, f, True, Ox, T1, Yc)
+            _apply_f(F, x, k, n, f)
             status, pa, r, lv, it, c = _boxqp_one(
                 H, f, lb, ub, k, st, u, 1e-12, 1e-10, max(10, 2 * k), 12, False, False, S
             )
