@@ -421,3 +421,17 @@ def test_store_belief_false_drops_only_the_belief_traces():
     scale = np.max(np.abs(ref["Sigma"]))
     np.testing.assert_allclose(full["Sigma"], ref["Sigma"], rtol=1e-9, atol=1e-9 * scale)  # as in the study test
     np.testing.assert_allclose(full["theta_hat"], ref["theta_hat"], rtol=1e-9, atol=1e-9)  # theta is O(1)
+
+
+def test_nan_data_is_never_certified_by_the_compiled_residual():
+    from dualmpc import _kernels as K
+
+    eye = np.eye(3)
+    ones = np.ones(3)
+    assert K._kkt(eye, -ones, -ones, ones, ones, 3) == 0.0  # u = 1 is the exact solution
+    for name in ("H", "f", "lb", "ub", "u"):
+        args = {"H": eye.copy(), "f": -ones.copy(), "lb": -ones.copy(), "ub": ones.copy(), "u": ones.copy()}
+        arr = args[name]
+        arr.flat[1] = np.nan
+        r = K._kkt(args["H"], args["f"], args["lb"], args["ub"], args["u"], 3)
+        assert np.isnan(r), name  # numba's max(0.0, nan) is 0.0: the residual must not drop it

@@ -191,6 +191,8 @@ def _kkt(H, f, lb, ub, u, k):  # pragma: no cover - compiled
         for j in range(k):
             hu += H[i, j] * u[j]
         g = hu + f[i]
+        if g != g or u[i] != u[i] or lb[i] != lb[i] or ub[i] != ub[i]:
+            return np.nan  # NaN data or solution: never certified (max() below would drop a NaN)
         humax = max(humax, abs(hu))
         fmax = max(fmax, abs(f[i]))
         at_lb = u[i] <= lb[i]
