@@ -32,7 +32,7 @@ from .boxqp import (
     kkt_residual,
     solve_box_qp,
 )
-from .condense import CondensedQP, condense, mpc_cost, predict_states, prediction_matrices
+from .condense import CondensedQP, condense, condense_stages, mpc_cost, predict_states, prediction_matrices
 from .exceptions import (
     ConfigError,
     DualMPCError,
@@ -47,6 +47,8 @@ from .exceptions import (
     UncertifiedSolutionError,
     UnknownKeywordError,
 )
+from .exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
+from .horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
 from .information import info_weight, max_alpha_hessian, max_alpha_stage, stage_matrix
 from .metrics import (
     covariance_sensitivity,
@@ -102,6 +104,7 @@ __all__ = [
     # condensing
     "CondensedQP",
     "condense",
+    "condense_stages",
     "prediction_matrices",
     "predict_states",
     "mpc_cost",
@@ -126,6 +129,14 @@ __all__ = [
     "FunctionPolicy",
     "as_policy",
     "make_policy",
+    # exploration baselines and the covariance-propagated dual MPC
+    "ExcitedCEPolicy",
+    "ThompsonPolicy",
+    "posterior_sample",
+    "HorizonDualPolicy",
+    "HorizonResult",
+    "horizon_objective",
+    "predict_covariances",
     # metrics
     "separation_gap",
     "covariance_sensitivity",
