@@ -204,3 +204,15 @@ def test_rankdata_equals_scipy():
     a = rng.normal(size=(3, 5))
     a[1, 2] = np.nan
     np.testing.assert_array_equal(_rankdata(a), scipy.stats.rankdata(a, axis=-1))  # NaN rows give NaN
+
+
+def test_compiled_summary_update_on_threads_equals_the_numpy_path():
+    rng = np.random.default_rng(np.random.SeedSequence(14))
+    v = rng.standard_normal((2048, 3, 200)) * 10.0 ** rng.uniform(-6, 6, (2048, 3, 200))  # > 2^20 values: threads
+    v[rng.random(v.shape) < 0.01] = np.nan
+    a, b = RunningSummary((3, 200)), RunningSummary((3, 200))
+    for _ in range(2):
+        a.update(v)
+        b._update_numpy(v.reshape(v.shape[0], -1))
+    for name in ("count", "mean", "m2", "min", "max", "hist"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)

@@ -21,15 +21,18 @@ _LOG10_2 = math.log10(2.0)
 
 
 @njit(cache=True, nogil=True)
-def summary_update(v, edges, count, mean, m2, vmin, vmax, hist):  # type: ignore[no-untyped-def]
-    """Merge the chunk ``v`` (e, cells) into the running arrays (each of length ``cells``) in place."""  # pragma: no cover - compiled
+def summary_update(v, lo, hi, edges, count, mean, m2, vmin, vmax, hist):  # type: ignore[no-untyped-def]
+    """Merge columns ``lo .. hi-1`` of the chunk ``v`` (e, cells) into the running arrays in place.
+
+    Cells are independent, so disjoint column ranges can run on different threads (nogil).
+    """  # pragma: no cover - compiled
     e, cells = v.shape
     n_b = np.zeros(cells)
     s = np.zeros(cells)
     cmin = np.full(cells, np.inf)
     cmax = np.full(cells, -np.inf)
     for i in range(e):
-        for j in range(cells):
+        for j in range(lo, hi):
             x = v[i, j]
             if math.isnan(x):
                 continue
@@ -60,17 +63,17 @@ def summary_update(v, edges, count, mean, m2, vmin, vmax, hist):  # type: ignore
             else:
                 hist[j, _NSIDE] += 1
     mean_b = np.zeros(cells)
-    for j in range(cells):
+    for j in range(lo, hi):
         if n_b[j] > 0:
             mean_b[j] = s[j] / max(n_b[j], 1.0)
     m2_b = np.zeros(cells)
     for i in range(e):
-        for j in range(cells):
+        for j in range(lo, hi):
             x = v[i, j]
             if not math.isnan(x):
                 d = x - mean_b[j]
                 m2_b[j] += d * d
-    for j in range(cells):
+    for j in range(lo, hi):
         n_a = count[j]
         n = n_a + n_b[j]
         delta = mean_b[j] - mean[j]

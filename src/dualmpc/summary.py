@@ -102,8 +102,14 @@ class RunningSummary:
         v = np.ascontiguousarray(np.asarray(values, dtype=np.float64).reshape(values.shape[0], -1))
         if _compiled():
             from ._summary_kernels import summary_update
+            from .closed_loop import _run_split, default_threads
 
-            summary_update(v, _EDGE_VALUES, self.count, self.mean, self.m2, self.min, self.max, self.hist)
+            def work(lo: int, hi: int) -> None:
+                summary_update(v, lo, hi, _EDGE_VALUES, self.count, self.mean, self.m2, self.min, self.max, self.hist)
+
+            cells = v.shape[1]
+            threads = default_threads() if v.size >= 1 << 20 else 1  # a thread pool costs more than a small chunk
+            _run_split(work, cells, threads, block=-(-cells // threads))
             return
         self._update_numpy(v)
 
