@@ -317,7 +317,8 @@ _SECTION_DOC = {
     "or a registered benchmark (dualmpc.systems.SYSTEMS)",
     "cost": "MPC weights Q, R, terminal P (omit for P = Q), horizon N, input box u_min <= u <= u_max",
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
-    "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps",
+    "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps, "
+    "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings",
 }
 
 
