@@ -7,7 +7,7 @@ import pytest
 import xarray as xr
 
 from dualmpc.belief import mat
-from dualmpc.closed_loop import ALL_METHODS, KERNEL_METHODS, method_draws
+from dualmpc.closed_loop import ALL_METHODS, PAPER_METHODS, method_draws
 from dualmpc.config import StudyConfig, load_config, paper_config, preset_config
 from dualmpc.exceptions import OutOfRangeError
 from dualmpc.exploration import ExcitedCEPolicy, ThompsonPolicy
@@ -18,7 +18,7 @@ from dualmpc.study import run_study
 from dualmpc.systems import SYSTEMS
 
 SHORT = {"steps": 12, "episodes": 3}
-EXTRA = [m for m in ALL_METHODS if m not in KERNEL_METHODS]
+EXTRA = [m for m in ALL_METHODS if m not in PAPER_METHODS]
 
 
 def _cfg(methods=ALL_METHODS, **kw) -> StudyConfig:
@@ -34,6 +34,9 @@ def ds_all() -> xr.Dataset:
 def test_every_method_runs_on_every_system(system):
     cfg = preset_config(system).replace(methods=list(ALL_METHODS), steps=6, episodes=2)
     ds = run_study(cfg, backend="numpy")
+    compiled = run_study(cfg, backend="numba")  # every method but dual_horizon compiled
+    for name in ("u", "x", "S", "G", "M_orc", "theta_hat"):
+        np.testing.assert_allclose(compiled[name].values, ds[name].values, rtol=1e-8, atol=1e-10, err_msg=name)
     cost = cfg.cost.build()
     assert [str(m) for m in ds["method"].values] == list(ALL_METHODS)
     u = ds["u"].isel(time=slice(0, -1)).values

@@ -796,6 +796,9 @@ def learn_kernel(
     nonconvex_code,
     clip_fraction,
     store_belief,
+    excite,
+    exc_std,
+    tsamp,
     xs,
     us,
     uce,
@@ -812,7 +815,10 @@ def learn_kernel(
 ):  # pragma: no cover - compiled
     """Algorithm 1 for a flat batch of (method, episode) pairs; one pair per parallel iteration.
 
-    method_code: 0 dual, 1 CE, 2 oracle (which shadow input is applied).
+    method_code: 0 dual, 1 CE, 2 oracle (which shadow input is applied), 3 CE + excitation
+    (``clip(u_ce + exc_std[t] excite[e, t])``), 4 Thompson sampling (CE MPC with the model
+    ``theta + chol(Sigma) tsamp[e, t]``). ``excite`` (E, T, m) and ``tsamp`` (E, T, p) are only
+    read for methods 3 and 4 (pass any 3-d arrays otherwise).
     nonconvex_code: 0 global (face enumeration), 1 raise (err flag), 2 clip alpha.
     Writes every output array in place; ``err[pair]`` holds an ERR_* code.
     """
@@ -890,6 +896,17 @@ def learn_kernel(
         Tmp = np.empty((p, p))
         Wp = np.empty((k, k))
         Cc = np.empty((k, k))
+        # Thompson sampling (method 4): the sampled model and its QP
+        Cs = np.empty((p, p))
+        ths_ = np.empty(p)
+        A_s = np.empty((n, n))
+        B_s = np.empty((n, m))
+        Om_s = np.empty((N + 1, n, n))
+        Ga_s = np.empty((N + 1, n, k))
+        H_ts = np.empty((k, k))
+        f_ts = np.empty(k)
+        u_ts = np.empty(k)
+        st_ts = np.zeros(k, dtype=np.int8)
         _prediction(A_true, B_true, n, m, N, Om_o, Ga_o)
         # the oracle's QP (true model): H once per pair, f = F_or x per step
         H_or = np.empty((k, k))
@@ -1009,6 +1026,30 @@ def learn_kernel(
             kmax = max(kmax, r4)
             if st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
+            if meth == 4:
+                # a model drawn from the posterior: theta + C xi with Sigma = C C'
+                if not _chol(Sig, p, Cs, 0.0):
+                    err[pr] = ERR_BELIEF
+                    break
+                for i in range(p):
+                    sv = th[i]
+                    for q in range(i + 1):
+                        sv += Cs[i, q] * tsamp[e, t, q]
+                    ths_[i] = sv
+                for j in range(d):
+                    for i in range(n):
+                        if j < n:
+                            A_s[i, j] = ths_[j * n + i]
+                        else:
+                            B_s[i, j - n] = ths_[j * n + i]
+                _prediction(A_s, B_s, n, m, N, Om_s, Ga_s)
+                _condense_full(Om_s, Ga_s, x, Mst, P, n, m, N, H_ts, f_ts, True, Ox, T1, Yc)
+                st, pa, r5, lv, it, c = _boxqp_one(
+                    H_ts, f_ts, lb, ub, k, st_ts, u_ts, pd_tol, tol, max_iter, max_enum, False, False, S
+                )
+                kmax = max(kmax, r5)
+                if st == _FAILED:
+                    err[pr] = ERR_UNCERTIFIED
             scal[pr, t, I_KKT] = kmax
             # record shadow inputs and metrics
             sS = 0.0
@@ -1019,7 +1060,16 @@ def learn_kernel(
                 udu[pr, t, c2] = u_du[c2]
                 ude[pr, t, c2] = u_de[c2]
                 uor[pr, t, c2] = u_or[c2]
-                ua = u_du[c2] if meth == 0 else (u_ce[c2] if meth == 1 else u_or[c2])
+                if meth == 0:
+                    ua = u_du[c2]
+                elif meth == 1:
+                    ua = u_ce[c2]
+                elif meth == 2:
+                    ua = u_or[c2]
+                elif meth == 3:
+                    ua = min(max(u_ce[c2] + exc_std[t] * excite[e, t, c2], umin[c2]), umax[c2])
+                else:
+                    ua = u_ts[c2]
                 us[pr, t, c2] = ua
                 z[n + c2] = ua
                 sS += (u_du[c2] - u_ce[c2]) ** 2

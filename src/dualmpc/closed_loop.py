@@ -24,7 +24,8 @@ own shadow input; the baselines beyond the paper apply
 * ``ce_excite``: the CE input plus Gaussian excitation, clipped to the box
   (:class:`~dualmpc.exploration.ExcitedCEPolicy`);
 * ``thompson``: CE MPC with a model drawn from the method's posterior each step
-  (:class:`~dualmpc.exploration.ThompsonPolicy`);
+  (:class:`~dualmpc.exploration.ThompsonPolicy`; the kernels use their own Cholesky factor,
+  so the two backends agree to rounding);
 * ``dual_horizon``: the dual MPC with the covariance propagated over the horizon, solved by
   SQP from the step's fixed-covariance dual plan (:class:`~dualmpc.horizon.HorizonDualPolicy`).
 
@@ -33,9 +34,9 @@ methods, at each method's own belief. The random draws of ``ce_excite`` and ``th
 from streams of their own, ``SeedSequence(seed, spawn_key=(2, e))`` (excitation,
 ``standard_normal((T, m))``) and ``SeedSequence(seed, spawn_key=(3, e))`` (posterior samples,
 ``standard_normal((T, p))``), so adding a method changes no other method's numbers. The
-compiled kernels implement the paper's three methods; the baselines run on the numpy path
-(with ``backend="numba"`` a study runs the paper's methods compiled and the baselines on
-numpy, and merges them).
+compiled kernels implement every method but ``dual_horizon``, which runs on the numpy path
+(with ``backend="numba"`` a study runs the others compiled and ``dual_horizon`` on numpy, and
+merges them).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ __all__ = [
     "THOMPSON_STREAM",
     "LEARN_PHASE",
     "LearningSpec",
+    "PAPER_METHODS",
     "default_threads",
     "episode_noise",
     "method_draws",
@@ -82,13 +84,15 @@ EXCITE_STREAM = 2
 THOMPSON_STREAM = 3
 """``spawn_key`` prefix of the posterior-sample draws of ``thompson``."""
 
-KERNEL_METHODS = ("dual", "ce", "oracle")
-"""The paper's applied methods (Algorithm 1); the compiled kernels implement these."""
-ALL_METHODS = (*KERNEL_METHODS, "ce_excite", "thompson", "dual_horizon")
+PAPER_METHODS = ("dual", "ce", "oracle")
+"""The paper's applied methods (Algorithm 1)."""
+KERNEL_METHODS = (*PAPER_METHODS, "ce_excite", "thompson")
+"""The applied methods the compiled kernels implement (``dual_horizon`` runs on numpy)."""
+ALL_METHODS = (*KERNEL_METHODS, "dual_horizon")
 """Every applied method a study can run (module docstring)."""
 
 Backend = Literal["auto", "numba", "numpy"]
-_METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2}
+_METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2, "ce_excite": 3, "thompson": 4}
 _NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}
 
 
@@ -316,14 +320,18 @@ def simulate_learning(
         extra = [mth for mth in spec.methods if mth not in KERNEL_METHODS]
         if not extra:
             return _with_sqp_defaults(
-                _simulate_learning_numba(spec, noise, store_belief=store_belief, threads=threads, progress=progress)
+                _simulate_learning_numba(
+                    spec, noise, draws, store_belief=store_belief, threads=threads, progress=progress
+                )
             )
         parts = []
         if kern:
             sub = dataclasses.replace(spec, methods=tuple(kern))
             parts.append(
                 _with_sqp_defaults(
-                    _simulate_learning_numba(sub, noise, store_belief=store_belief, threads=threads, progress=None)
+                    _simulate_learning_numba(
+                        sub, noise, draws, store_belief=store_belief, threads=threads, progress=None
+                    )
                 )
             )
         sub = dataclasses.replace(spec, methods=tuple(extra))
@@ -516,16 +524,27 @@ def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec) -> None:
         )
     if K.ERR_BELIEF in codes:
         raise UncertifiedSolutionError(
-            "Sigma: expected a positive definite innovation covariance, found a failed factorisation"
+            "Sigma: expected positive definite covariances (the innovation's, and the posterior's for thompson's "
+            "samples), found a failed Cholesky factorisation"
         )
     raise UncertifiedSolutionError(
         "solve_box_qp: expected certified QP solutions (KKT residual <= 1e-10), found a failure"
     )
 
 
+def excitation_std(spec: LearningSpec, steps: int) -> F64:
+    """Standard deviation of ``ce_excite``'s excitation at ``t = 0 .. steps-1``."""
+    from .exploration import ExcitedCEPolicy
+
+    return ExcitedCEPolicy(spec.cost, variance=spec.excitation_var, decay=spec.excitation_decay).std(
+        np.arange(steps, dtype=float)
+    )
+
+
 def _simulate_learning_numba(
     spec: LearningSpec,
     noise: F64,
+    draws: dict[str, F64],
     *,
     store_belief: bool,
     threads: int | None,
@@ -563,6 +582,9 @@ def _simulate_learning_numba(
         _NONCONVEX_CODES[spec.nonconvex],
         0.9,
         bool(store_belief),
+        _c(draws["excite"]) if "excite" in draws else np.zeros((1, 1, 1)),
+        _c(excitation_std(spec, T)),
+        _c(draws["thompson"]) if "thompson" in draws else np.zeros((1, 1, 1)),
     )
 
     def work(a: int, b: int) -> None:
