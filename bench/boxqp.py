@@ -4,8 +4,12 @@ Prints QPs per second and microseconds per QP of
 
 * ``default``: ``solve_box_qp(H, f, lb, ub)`` (validate=True, compute_lambda_min=True, threads default);
 * ``lean``: ``solve_box_qp(H, f, lb, ub, validate=False, compute_lambda_min=False)`` (same threads);
-* ``kernel``: the compiled kernel ``dualmpc._kernels.boxqp_batch`` called directly, single-threaded, on
-  preallocated contiguous arrays, without lambda_min (what the kernel itself costs per QP);
+* ``kernel``: the compiled batch kernel of ``solve_box_qp``'s numba path, ``dualmpc._boxqp_fast.boxqp_range``,
+  called directly, single-threaded, on the whole batch in preallocated contiguous arrays (outputs included),
+  without lambda_min (what the kernel itself costs per QP);
+* ``kernel_old``: the same for the previous batch kernel, ``dualmpc._kernels.boxqp_batch`` (the baseline of the
+  index-based rewrite; its outputs are allocated by the kernel, and objective and active set are not computed);
+  ``new/old`` = kernel_old's time per QP / kernel's, in the same run;
 * ``single`` (batch 1 rows only): ``dualmpc.BoxQPWorkspace(k).solve(H, f, lb, ub, out=...)``, the single-problem
   entry point, one problem at a time in a Python loop like DAQP's, cold starts, outputs preallocated (one
   ``(pool, k)`` array, ``out`` a row of it), the workspace built before timing; its defaults (convexity by Cholesky,
@@ -14,7 +18,9 @@ Prints QPs per second and microseconds per QP of
 
 for random strictly convex problems of 3, 12 and 50 variables and a "paper-like" 3-variable set (the CE
 condensed QP of the paper's double integrator), at batch sizes 1, 100, 10^4 and 10^5, and the ratio
-ours/DAQP in QPs/s (> 1: ours is faster). Every measured solution is checked against DAQP's to 1e-8.
+ours/DAQP in QPs/s (> 1: ours is faster). Every measured solution is checked against DAQP's to 1e-8, and the
+two kernels' solutions against each other bit for bit (the new kernel performs the old one's floating-point
+operations in the same order).
 
 Problems (seeded with ``numpy.random.SeedSequence(seed, spawn_key=(set,))``):
 
@@ -69,6 +75,7 @@ import daqp
 import numba
 import numpy as np
 
+from dualmpc import _boxqp_fast as FK
 from dualmpc import _kernels as K
 from dualmpc.boxqp import BoxQPSolution, BoxQPWorkspace, solve_box_qp
 from dualmpc.closed_loop import default_threads
@@ -79,8 +86,8 @@ TOL = 1e-10
 MAX_ENUM = 12
 AGREE_TOL = 1e-8  # max |u_ours - u_daqp| accepted
 ACTIVE_TARGET = 0.4  # fraction of active bounds the f scaling aims at
-METHODS = ("default", "lean", "kernel", "single", "daqp")
-PRIORITY = ("daqp", "single", "lean", "kernel", "default")  # order in which a row's time budget is handed out
+METHODS = ("default", "lean", "kernel", "kernel_old", "single", "daqp")
+PRIORITY = ("daqp", "single", "lean", "kernel", "kernel_old", "default")  # order in which a row's budget is handed out
 SINGLE_ONLY_AT = 1  # the batch size whose rows time the single-problem workspace (its cost per QP ignores b)
 TARGETS = {3: 5e6, 12: 5e5}  # QPs/s at large batches (from the issue)
 # DAQP's default primal_tol = 1e-6 lets a bound be violated by up to 1e-6 on near-degenerate problems (seen:
@@ -260,6 +267,38 @@ def sbqp_runner(ps: ProblemSet, n: int, b: int, threads: int | None, lean: bool)
 
 
 def kernel_runner(ps: ProblemSet, n: int, b: int) -> Runner:
+    """``_boxqp_fast.boxqp_range`` (the kernel of solve_box_qp's numba path) on calls of b problems, 1 thread."""
+    k = ps.k
+    mi = max(10, 2 * k)
+    H, f, lb, ub = (np.ascontiguousarray(a[:n]) for a in (ps.H, ps.f, ps.lb, ps.ub))
+    warm = np.zeros((1, k), dtype=np.int8)  # not read: cold starts
+    u = np.empty((n, k))
+    objective, kkt, lam = np.empty(n), np.empty(n), np.empty(n)
+    status, path, code = (np.empty(n, dtype=np.int8) for _ in range(3))
+    iters = np.empty(n, dtype=np.int32)
+    active = np.empty((n, k), dtype=np.int8)
+    outs = (u, objective, status, path, kkt, lam, iters, code, active)
+    fn = FK.boxqp_range
+    starts = list(range(0, n, b))
+
+    def run() -> int:
+        flags = 0
+        for a in starts:
+            flags |= fn(
+                H, f, lb, ub, warm, False, a, min(n, a + b), PD_TOL, TOL, mi, MAX_ENUM, False, False, False, *outs
+            )
+        return flags
+
+    def solutions(flags: int) -> np.ndarray:
+        if flags or np.any(status != 0):
+            raise RuntimeError(f"kernel: {int(np.sum(status != 0))} problems not certified optimal")
+        return u.copy()
+
+    return Runner(run, solutions, n=n)
+
+
+def kernel_old_runner(ps: ProblemSet, n: int, b: int) -> Runner:
+    """``_kernels.boxqp_batch`` (the previous batch kernel) on calls of b problems, 1 thread."""
     k = ps.k
     mi = max(10, 2 * k)
     state = np.zeros((n, k), dtype=np.int8)
@@ -277,7 +316,7 @@ def kernel_runner(ps: ProblemSet, n: int, b: int) -> Runner:
     def solutions(out: list[tuple[np.ndarray, ...]]) -> np.ndarray:
         status = np.concatenate([o[1] for o in out])
         if np.any(status != 0):
-            raise RuntimeError(f"kernel: {int(np.sum(status != 0))} problems not certified optimal")
+            raise RuntimeError(f"kernel_old: {int(np.sum(status != 0))} problems not certified optimal")
         return np.concatenate([o[0] for o in out])
 
     def reset() -> None:  # cold start every repeat (the kernel overwrites the warm-start state)
@@ -336,6 +375,8 @@ def make_runner(method: str, ps: ProblemSet, n: int, b: int, threads: int | None
         return sbqp_runner(ps, n, b, threads, lean=True)
     if method == "kernel":
         return kernel_runner(ps, n, b)
+    if method == "kernel_old":
+        return kernel_old_runner(ps, n, b)
     if method == "single":
         return single_runner(ps, n)
     return daqp_runner(ps, n)
@@ -386,6 +427,7 @@ class Row:
     maxdiff: float = np.nan
     diffs: dict[str, float] = field(default_factory=dict)
     runs: list[dict[str, float]] = field(default_factory=list)  # best seconds per QP of each run (--repeat)
+    kernels_differ: int = -1  # problems whose u differs between kernel and kernel_old in any bit (-1: not compared)
 
 
 def merge_runs(runs: Sequence[Row]) -> Row:
@@ -399,6 +441,7 @@ def merge_runs(runs: Sequence[Row]) -> Row:
         row.maxdiff = max(row.maxdiff, r.maxdiff)
         row.mismatch += [x for x in r.mismatch if x not in row.mismatch]
         row.daqp_failed = max(row.daqp_failed, r.daqp_failed)
+        row.kernels_differ = max(row.kernels_differ, r.kernels_differ)
     row.runs = per_run
     return row
 
@@ -415,6 +458,10 @@ def print_repeats(rows: Sequence[Row]) -> None:
             if m != "daqp":
                 ratios = [run["daqp"] / run[m] for run in r.runs if m in run and "daqp" in run]
                 line += f"   vs DAQP {min(ratios):.2f}x .. {max(ratios):.2f}x"
+            if m == "kernel":
+                ratios = [run["kernel_old"] / run[m] for run in r.runs if m in run and "kernel_old" in run]
+                if ratios:
+                    line += f"   new/old {min(ratios):.2f}x .. {max(ratios):.2f}x"
             print(line)
 
 
@@ -485,6 +532,10 @@ def bench_row(
                 f"DAQP J = {J[1]:.15g}, bound violation {viol[1]:.1e}"
             )
     row.maxdiff = worst
+    if "kernel" in outs and "kernel_old" in outs:  # the same floating-point operations: the same bits
+        un = runners["kernel"].solutions(outs["kernel"])
+        uo = runners["kernel_old"].solutions(outs["kernel_old"])
+        row.kernels_differ = int(np.sum(np.any(un != uo, axis=1)))
     return row
 
 
@@ -509,6 +560,7 @@ HEADER = [
     "default QP/s", "us/QP", "vs DAQP",
     "lean QP/s", "us/QP", "vs DAQP",
     "kernel 1T QP/s", "us/QP", "vs DAQP",
+    "kernel_old QP/s", "us/QP", "new/old",
     "single QP/s", "us/QP", "vs DAQP",
     "DAQP QP/s", "us/QP",
     "max|du|",
@@ -521,10 +573,14 @@ def table_cells(rows: Sequence[Row]) -> tuple[list[list[str]], list[str]]:
     for r in rows:
         c = [r.set_name, f"{r.batch:,}"]
         td = r.best.get("daqp", np.nan)
-        for meth in ("default", "lean", "kernel", "single"):
+        for meth in ("default", "lean", "kernel", "kernel_old", "single"):
             if meth in r.best:
                 t = r.best[meth]
-                c += [_rate(1 / t), _us(t), f"{td / t:.2f}x"]
+                if meth == "kernel_old":  # its third column: the new kernel's speed-up over it
+                    ratio = f"{t / r.best['kernel']:.2f}x" if "kernel" in r.best else "-"
+                    c += [_rate(1 / t), _us(t), ratio]
+                else:
+                    c += [_rate(1 / t), _us(t), f"{td / t:.2f}x"]
             elif meth == "single" and r.batch != SINGLE_ONLY_AT:
                 c += ["-", "-", "-"]  # one problem per call: timed at batch 1 only
             else:
@@ -541,6 +597,8 @@ def table_cells(rows: Sequence[Row]) -> tuple[list[list[str]], list[str]]:
         if r.n_daqp < r.n:
             notes.append(f"{r.set_name} x {r.batch:,}: * DAQP timed on the first {r.n_daqp:,} of the {r.n:,} problems")
         notes += [f"{r.set_name} x {r.batch:,}: MISMATCH {m}" for m in r.mismatch]
+        if r.kernels_differ > 0:
+            notes.append(f"{r.set_name} x {r.batch:,}: kernel and kernel_old differ on {r.kernels_differ} problems")
         if r.daqp_failed:
             notes.append(f"{r.set_name} x {r.batch:,}: DAQP exitflag != 1 on {r.daqp_failed} problems (not compared)")
     return cells, notes
@@ -553,6 +611,7 @@ def print_plain(cells: list[list[str]]) -> None:
         ("(a) default", 3),
         ("(b) lean", 3),
         ("(c) raw kernel, 1 thread", 3),
+        ("(c') previous kernel", 3),
         ("(e) BoxQPWorkspace loop", 3),
         ("(d) DAQP loop", 2),
         ("", 1),
@@ -572,8 +631,8 @@ def print_plain(cells: list[list[str]]) -> None:
 
 def print_markdown(cells: list[list[str]]) -> None:
     hdr = ["set", "batch"]
-    for g in ("default", "lean", "kernel (1 thread)", "single (BoxQPWorkspace)"):
-        hdr += [f"{g} QP/s", "us/QP", "vs DAQP"]
+    for g in ("default", "lean", "kernel (1 thread)", "kernel_old (1 thread)", "single (BoxQPWorkspace)"):
+        hdr += [f"{g} QP/s", "us/QP", "new/old" if g.startswith("kernel_old") else "vs DAQP"]
     hdr += ["DAQP QP/s", "us/QP", "max abs du"]
     print("| " + " | ".join(hdr) + " |")
     print("|" + "|".join(["---"] + ["---:"] * (len(hdr) - 1)) + "|")
@@ -587,14 +646,14 @@ def print_targets(rows: Sequence[Row], ps_by_name: dict[str, ProblemSet]) -> Non
         big = [r for r in rows if ps_by_name[r.set_name].k == k and r.batch >= 10_000]
         if not big:
             continue
-        for meth in ("lean", "default", "kernel"):
+        for meth in ("lean", "default", "kernel", "kernel_old"):
             vals = [(1 / r.best[meth], r) for r in big if meth in r.best]
             if not vals:
                 continue
             best, r = max(vals, key=lambda t: t[0])
             verdict = "met" if best >= target else "NOT met"
             print(
-                f"  >= {_rate(target)}QP/s at {k} variables, large batches: {meth:7s} best {_rate(best)}QP/s "
+                f"  >= {_rate(target)}QP/s at {k} variables, large batches: {meth:10s} best {_rate(best)}QP/s "
                 f"({r.set_name} x {r.batch:,}) -> {verdict}"
             )
     ones = [r for r in rows if r.batch == 1]
@@ -632,7 +691,8 @@ def _per_call(fn: Callable[[], Any], n: int = 5000, repeats: int = 5) -> float:
 def workspace_overhead(ps: ProblemSet) -> None:
     """Where the time of one ``BoxQPWorkspace.solve`` goes: Python wrapper, numba dispatch, the solve itself."""
     k = ps.k
-    kr = kernel_runner(ps, ps.n, ps.n)  # the kernel's own cost per QP: boxqp_batch over the whole set, 1 thread
+    # the cost per QP of the code the workspace runs (_kernels._boxqp_one): boxqp_batch over the whole set, 1 thread
+    kr = kernel_old_runner(ps, ps.n, ps.n)
     kr.run()
     per_qp_batch = np.inf
     for _ in range(3):
@@ -667,7 +727,7 @@ def workspace_overhead(ps: ProblemSet) -> None:
     total, raw, disp = (res[pieces[i][0]] for i in (0, 3, 4))
     print(
         f"    -> Python wrapper ~{(total - raw) * 1e6:.2f} us, numba dispatch ~{disp * 1e6:.2f} us, solve "
-        f"~{(raw - disp) * 1e6:.2f} us on this problem (inside a large batch the kernel averages "
+        f"~{(raw - disp) * 1e6:.2f} us on this problem (inside a large batch the old kernel, _kernels.boxqp_batch, averages "
         f"{per_qp_batch * 1e6:.3f} us per QP over the {kr.n:,} problems of the set)"
     )
 
@@ -675,7 +735,7 @@ def workspace_overhead(ps: ProblemSet) -> None:
 def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     """Time the pieces of the lean path of solve_box_qp for one problem (k, k) (replicated from boxqp.py)."""
     from dualmpc import _validate as v
-    from dualmpc.boxqp import _objective, _state_from_u
+    from dualmpc.boxqp import _block_size
     from dualmpc.closed_loop import _run_split, resolve_backend
 
     k = ps.k
@@ -685,13 +745,13 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     totals = {
         "solve_box_qp default": lambda: solve_box_qp(H1, f1, l1, u1, backend=BACKEND[0], threads=threads),
         "solve_box_qp lean": lambda: solve_box_qp(
-            H1, f1, l1, u1, validate=False, compute_lambda_min=False, threads=threads
+            H1, f1, l1, u1, validate=False, compute_lambda_min=False, threads=threads, backend=BACKEND[0]
         ),
         "solve_box_qp validate=False, compute_lambda_min=True": lambda: solve_box_qp(
-            H1, f1, l1, u1, validate=False, threads=threads
+            H1, f1, l1, u1, validate=False, threads=threads, backend=BACKEND[0]
         ),
         "solve_box_qp validate=True, compute_lambda_min=False": lambda: solve_box_qp(
-            H1, f1, l1, u1, compute_lambda_min=False, threads=threads
+            H1, f1, l1, u1, compute_lambda_min=False, threads=threads, backend=BACKEND[0]
         ),
         "daqp.solve": lambda: daqp.solve(H1, f1, np.zeros((0, k)), u1, l1, np.zeros(k, dtype=np.int32), **DAQP_KW),
     }
@@ -705,12 +765,19 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
 
     # the kernel: call overhead = time at batch 1 - per-QP time inside a large batch
     Hb, fb, lbb, ubb = (np.ascontiguousarray(a[:1]) for a in (ps.H, ps.f, ps.lb, ps.ub))
-    st = np.zeros((1, k), dtype=np.int8)
+    warm = np.zeros((1, k), dtype=np.int8)
     mi = max(10, 2 * k)
+    u = np.empty((1, k))
+    objective, kkt, lam = np.empty(1), np.empty(1), np.empty(1)
+    status, path, code = (np.empty(1, dtype=np.int8) for _ in range(3))
+    iters = np.empty(1, dtype=np.int32)
+    state = np.empty((1, k), dtype=np.int8)
+    outs1 = (u, objective, status, path, kkt, lam, iters, code, state)
 
     def kern1() -> Any:
-        st[0] = 0
-        return K.boxqp_batch(Hb, fb, lbb, ubb, st, PD_TOL, TOL, mi, MAX_ENUM, False, False, False)
+        return FK.boxqp_range(
+            Hb, fb, lbb, ubb, warm, False, 0, 1, PD_TOL, TOL, mi, MAX_ENUM, False, False, False, *outs1
+        )
 
     kr = kernel_runner(ps, min(large, ps.n), min(large, ps.n))
     kr.run()
@@ -728,24 +795,15 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     ff = np.broadcast_to(f1, (*batch, k)).reshape(-1, k)
     lbf = np.broadcast_to(l1, (*batch, k)).reshape(-1, k)
     ubf = np.broadcast_to(u1, (*batch, k)).reshape(-1, k)
-    out1 = kern1()
-    u = np.empty((1, k))
-    status, path, code = (np.empty(1, dtype=np.int8) for _ in range(3))
-    kkt, lam = np.empty(1), np.empty(1)
-    iters = np.empty(1, dtype=np.int32)
-    state = np.zeros((1, k), dtype=np.int8)
     require = ("C", "W", "A")
 
     def imports() -> None:
-        from dualmpc import _kernels  # noqa: F401
+        from dualmpc import _boxqp_fast  # noqa: F401
         from dualmpc.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
-
-    def unpack() -> None:
-        u[0:1], status[0:1], path[0:1], kkt[0:1], lam[0:1], iters[0:1], code[0:1] = out1
 
     def solution() -> BoxQPSolution:
         return BoxQPSolution(
-            u=u.reshape(*batch, k), objective=np.zeros(1).reshape(batch), status=status.reshape(batch),
+            u=u.reshape(*batch, k), objective=objective.reshape(batch), status=status.reshape(batch),
             path=path.reshape(batch), kkt=kkt.reshape(batch), lambda_min=lam.reshape(batch),
             iterations=iters.reshape(batch), active=state.reshape(*batch, k),
         )  # fmt: skip
@@ -769,26 +827,20 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
             "np.all(np.isfinite(lbf)) and np.all(np.isfinite(ubf))",
             lambda: np.all(np.isfinite(lbf)) and np.all(np.isfinite(ubf)),
         ),
-        ("state = np.zeros((nb, k), int8)", lambda: np.zeros((1, k), dtype=np.int8)),
+        ("warm = np.zeros((1, k), int8) (not read on a cold start)", lambda: np.zeros((1, k), dtype=np.int8)),
         (
             "np.require(C, W, A) x 4 (copies: broadcast_to views are read-only)",
             lambda: [np.require(a, dtype=np.float64, requirements=require) for a in (Hf, ff, lbf, ubf)],
         ),
-        ("7 x np.empty (outputs)", lambda: [np.empty(1) for _ in range(7)]),
+        ("9 x np.empty (outputs)", lambda: [np.empty(1) for _ in range(9)]),
+        ("_block_size(nb, threads, k)", lambda: _block_size(1, nthreads, k)),
         ("default_threads() (os.environ + sched_getaffinity)", default_threads),
         (
             "_run_split(no-op, 1, threads) (no thread pool at nb = 1)",
             lambda: _run_split(lambda a, b: None, 1, nthreads),
         ),
-        ("K.boxqp_batch call, 1 problem (kernel incl. numba dispatch)", kern1),
-        ("unpack the 7 kernel outputs into u[a:b], status[a:b], ...", unpack),
-        (
-            "np.any(code == 1), np.any(code == 3), np.any(status == -1)",
-            lambda: (np.any(code == 1), np.any(code == 3), np.any(status == -1)),
-        ),
-        ("_objective (2 einsums)", lambda: _objective(Hf, ff, u)),
+        ("FK.boxqp_range call, 1 problem (kernel incl. numba dispatch of 24 arguments)", kern1),
         ("BoxQPSolution(...) with 8 reshapes", solution),
-        ("_state_from_u(u, lb, ub) (the returned active set)", lambda: _state_from_u(u, lbf, ubf)),
     ]
     print("  pieces of the lean path (validate=False, compute_lambda_min=False), replicated from boxqp.py:")
     total = 0.0
@@ -801,7 +853,7 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     )
     print(
         f"    kernel: {t_k1 * 1e6:.2f} us per call at batch 1 vs {best * 1e6:.3f} us per QP inside a batch of "
-        f"{kr.n:,}: call overhead (dispatch of 12 arguments, 7 output arrays allocated and boxed) "
+        f"{kr.n:,}: call overhead (dispatch of 24 arguments, scratch allocated) "
         f"~{(t_k1 - best) * 1e6:.2f} us"
     )
     print("  thread split of larger batches (_run_split with a no-op fn, pure overhead):")
@@ -899,9 +951,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(
         "  (a) default = solve_box_qp(H, f, lb, ub); (b) lean = validate=False, compute_lambda_min=False; "
-        "(c) kernel = _kernels.boxqp_batch,\n      1 thread, no lambda_min; (e) single = BoxQPWorkspace(k).solve(H, f, "
-        "lb, ub, out=...) in a Python loop (batch-1 rows);\n      (d) daqp.solve in a Python loop, "
-        f"settings {DAQP_KW} (else its defaults). "
+        "(c) kernel = _boxqp_fast.boxqp_range\n      (solve_box_qp's numba kernel), 1 thread, no lambda_min; "
+        "(c') kernel_old = _kernels.boxqp_batch (the previous one), likewise; 'new/old' = its time / kernel's;\n"
+        "      (e) single = BoxQPWorkspace(k).solve(H, f, lb, ub, out=...) in a Python loop (batch-1 rows); "
+        f"(d) daqp.solve in a Python loop,\n      settings {DAQP_KW} (else its defaults). "
         "'vs DAQP' = our QPs/s / DAQP's (> 1: faster)."
     )
     print()
@@ -923,7 +976,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         need = pool
         for b in batches:
             n = max(b, pool)
-            if any(estimate(est[m], n, b) <= budget for m in ("lean", "kernel", "default")):
+            if any(estimate(est[m], n, b) <= budget for m in ("lean", "kernel", "kernel_old", "default")):
                 need = max(need, n)
         ps = small if need <= small.n else mk(need)
         ps.rescale(small.scale)
@@ -952,6 +1005,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"\nagreement with DAQP: max |u - u_daqp| = {worst:.2e} over all rows and methods (tol {AGREE_TOL:g}): {verdict}"
     )
+    compared = [r for r in rows if r.kernels_differ >= 0]
+    if compared:
+        differ = sum(r.kernels_differ for r in compared)
+        print(
+            f"kernel vs kernel_old: u bit for bit equal on {len(compared)} rows"
+            if differ == 0
+            else f"kernel vs kernel_old: u differs in some bit on {differ} problems (see the notes)"
+        )
     if args.markdown:
         print()
         print_markdown(cells)

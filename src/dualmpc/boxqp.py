@@ -542,8 +542,13 @@ def _solve_numba(
     compute_lambda_min: bool,
     threads: int | None,
 ) -> BoxQPSolution:
-    """The compiled path of :func:`solve_box_qp` (flat batch in, shaped solution out)."""
-    from . import _kernels as K
+    """The compiled path of :func:`solve_box_qp` (flat batch in, shaped solution out).
+
+    The kernel (:func:`dualmpc._boxqp_fast.boxqp_range`) writes every output, objective and active set included,
+    into the arrays allocated here, one block of problems per call, and returns what occurred in its block, so
+    nothing is sliced, copied or scanned here afterwards.
+    """
+    from . import _boxqp_fast as FK
     from .closed_loop import _run_split, default_threads
 
     nb = ff.shape[0]
@@ -551,48 +556,76 @@ def _solve_numba(
         ws = v.array("warm_start", warm_start, (None,))
         if ws.shape[-1:] != (k,):
             raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
-        state = np.array(np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(nb, k), order="C")
+        warm = np.array(np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(nb, k), order="C")
     else:
-        state = np.zeros((nb, k), dtype=np.int8)
+        warm = np.zeros((1, k), dtype=np.int8)  # not read
+    if method == "enumerate" and k > max_enum_size:  # as the numpy path: never enumerate beyond the limit
+        raise ProblemTooLargeError(
+            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
+            f"(3^k faces), found k = {k}"
+        )
     # writeable C-contiguous float64 (read-only broadcast views would compile a second signature)
     Hc, fc, lc, uc = (np.require(a, dtype=np.float64, requirements=("C", "W", "A")) for a in (Hf, ff, lbf, ubf))
     u = np.empty((nb, k))
+    objective = np.empty(nb)
     status = np.empty(nb, dtype=np.int8)
     path = np.empty(nb, dtype=np.int8)
     kkt = np.empty(nb)
     lam = np.empty(nb)
     iters = np.empty(nb, dtype=np.int32)
     code = np.empty(nb, dtype=np.int8)
+    active = np.empty((nb, k), dtype=np.int8)
     mi = max(10, 2 * k) if max_iter is None else int(max_iter)
-    want_lam = bool(compute_lambda_min) or method == "enumerate"
-    if method == "enumerate" and k > max_enum_size:  # as the numpy path: never enumerate beyond the limit
-        raise ProblemTooLargeError(
-            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
-            f"(3^k faces), found k = {k}"
-        )
+    force_enum = method == "enumerate"
+    want_lam = bool(compute_lambda_min) or force_enum
+    use_warm = warm_start is not None
+    flags: list[int] = []
+    kernel = FK.boxqp_range
 
     def work(a: int, b: int) -> None:
-        res = K.boxqp_batch(
-            Hc[a:b], fc[a:b], lc[a:b], uc[a:b], state[a:b], pd_tol, tol, mi, max_enum_size,
-            want_lam, nonconvex == "raise", method == "enumerate",
+        flags.append(
+            kernel(
+                Hc, fc, lc, uc, warm, use_warm, a, b, pd_tol, tol, mi, max_enum_size, want_lam,
+                nonconvex == "raise", force_enum, u, objective, status, path, kkt, lam, iters, code, active,
+            )
         )  # fmt: skip
-        u[a:b], status[a:b], path[a:b], kkt[a:b], lam[a:b], iters[a:b], code[a:b] = res
 
-    _run_split(work, nb, default_threads() if threads is None else threads)
-    if np.any(code == 1):
-        i = int(np.flatnonzero(code == 1)[0])
+    nthreads = default_threads() if threads is None else threads
+    _run_split(work, nb, nthreads, block=_block_size(nb, nthreads, k))
+    seen = 0
+    for fl in flags:
+        seen |= fl
+    if seen & FK.FLAG_NONCONVEX:
+        i = int(np.flatnonzero(code == FK.CODE_NONCONVEX)[0])
+        lam_i = lam[i]
+        if np.isnan(lam_i):  # convexity was decided by Cholesky: the eigenvalue for the message
+            lam_i = float(np.linalg.eigvalsh(Hc[i])[0]) if np.all(np.isfinite(Hc[i])) else np.nan
         raise NonConvexError(
-            f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam[i]:.6g} "
+            f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam_i:.6g} "
             f"for problem {np.unravel_index(i, batch) if batch else ()}"
         )
-    if np.any(code == 3):
+    if seen & FK.FLAG_TOO_LARGE:
         raise ProblemTooLargeError(
             f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
             f"(3^k faces), found k = {k}"
         )
-    # the active set as the numpy path computes it (the kernel's own may say +1 where lb = ub)
-    active = _state_from_u(u, lc, uc)
-    return _finish(Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure)
+    return _finish(
+        Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure,
+        objective=objective, any_failed=bool(seen & FK.FLAG_FAILED),
+    )  # fmt: skip
+
+
+def _block_size(nb: int, threads: int, k: int) -> int:
+    """Problems per kernel call of :func:`_solve_numba`.
+
+    At least ~2 ms of solves per block (a QP takes roughly 0.02 k^2 us on one core), since each block costs some
+    40 us of dispatch and thread hand-off and a thread pool ~0.3 ms to start (a batch of one block runs without
+    one: on a shared 2-core machine a second thread did not pay for itself below that), and about four blocks per
+    thread, to balance the load. The results do not depend on it.
+    """
+    per_thread = -(-nb // max(1, 4 * threads))
+    floor = max(16, 100_000 // max(1, k * k))
+    return max(floor, min(per_thread, 65_536))
 
 
 def _finish(
@@ -608,10 +641,18 @@ def _finish(
     batch: tuple[int, ...],
     tol: float,
     on_failure: str,
+    *,
+    objective: F64 | None = None,
+    any_failed: bool | None = None,
 ) -> BoxQPSolution:
-    """Raise for an uncertified solution (unless ``on_failure="flag"``), else shape the flat results."""
+    """Raise for an uncertified solution (unless ``on_failure="flag"``), else shape the flat results.
+
+    ``objective`` and ``any_failed`` (whether some status is failed), when the caller has them, are not recomputed.
+    """
     k = u.shape[-1]
-    if on_failure == "raise" and np.any(status == STATUS_FAILED):
+    if any_failed is None:
+        any_failed = bool(np.any(status == STATUS_FAILED))
+    if on_failure == "raise" and any_failed:
         i = int(np.flatnonzero(status == STATUS_FAILED)[0])
         raise UncertifiedSolutionError(
             f"solve_box_qp: expected a certified solution (relative KKT residual <= {tol:g}), "
@@ -620,7 +661,7 @@ def _finish(
         )
     return BoxQPSolution(
         u=u.reshape(*batch, k),
-        objective=_objective(H, f, u).reshape(batch),
+        objective=(_objective(H, f, u) if objective is None else objective).reshape(batch),
         status=status.reshape(batch),
         path=path.reshape(batch),
         kkt=kkt.reshape(batch),
