@@ -19,6 +19,7 @@ and the threshold 0 ("a correlation") or 0.5 ("a strong correlation").
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -174,9 +175,14 @@ def render_comparisons(rows: list[Comparison]) -> str:
                 c.verdict,
             )
         )
-    widths = [max(len(r[i]) for r in table) for i in range(5)]
+    return _text_table(table)
+
+
+def _text_table(rows: Sequence[Sequence[str]]) -> str:
+    """Columns padded to their widest entry, the first row a header underlined with dashes."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     out = []
-    for j, r in enumerate(table):
+    for j, r in enumerate(rows):
         out.append("  ".join(x.ljust(w) for x, w in zip(r, widths, strict=True)).rstrip())
         if j == 0:
             out.append("  ".join("-" * w for w in widths))
@@ -538,10 +544,4 @@ def render_table(claims: list[Claim]) -> str:
                     c.verdict,
                 )
             )
-    widths = [max(len(r[i]) for r in rows) for i in range(4)]
-    out = []
-    for j, r in enumerate(rows):
-        out.append("  ".join(s.ljust(w) for s, w in zip(r, widths, strict=True)).rstrip())
-        if j == 0:
-            out.append("  ".join("-" * w for w in widths))
-    return "\n".join(out)
+    return _text_table(rows)
