@@ -604,6 +604,334 @@ def boxqp_batch(H, f, lb, ub, state, pd_tol, tol, max_iter, max_enum, want_lam, 
 
 
 # ----------------------------------------------------------------------------------------------
+# k = 3 (the paper's QP) in the closed loop: straight-line scalar code
+# ----------------------------------------------------------------------------------------------
+# Copies of dualmpc._boxqp_fast's scalar helpers (same operations): numba's on-disk cache does not
+# notice a change to a function in another file, so the kernels of one file call only their own.
+@njit(cache=True, nogil=True)
+def _q3_nmax(a, b):  # pragma: no cover - compiled
+    """max(a, b), NaN if either is NaN (numba's max drops a NaN second argument)."""
+    if a >= b:
+        return a
+    if a < b:
+        return b
+    return np.nan
+
+
+@njit(cache=True, nogil=True)
+def _q3_kkt_term(xi, lo, hi, hui, fi):  # pragma: no cover - compiled
+    """One variable's term of the KKT residual: its bound violation or wrong-signed / nonzero gradient."""
+    g = hui + fi
+    at_lb = xi <= lo
+    at_ub = xi >= hi
+    if at_lb and at_ub:
+        r = 0.0
+    elif at_lb:
+        r = _q3_nmax(-g, 0.0)
+    elif at_ub:
+        r = _q3_nmax(g, 0.0)
+    else:
+        r = abs(g)
+    return _q3_nmax(r, _q3_nmax(_q3_nmax(lo - xi, xi - hi), 0.0))
+
+
+@njit(cache=True, nogil=True)
+def _q3_scaled(res, fmax, humax):  # pragma: no cover - compiled
+    """res / (1 + max|f| + max|H u|); NaN when that scale is not finite."""
+    scale = 1.0 + fmax + humax
+    if not scale < np.inf:  # infinite or NaN
+        return np.nan
+    return res / scale
+
+
+@njit(cache=True, nogil=True)
+def _q3_eig3(a00, a11, a22, a01, a02, a12):  # pragma: no cover - compiled
+    """Smallest and largest eigenvalue of a symmetric 3 x 3 matrix in closed form (``_kernels._eig3``): NaN where
+    two eigenvalues nearly coincide (``acos`` would lose half the digits), for the caller to use Jacobi instead."""
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    if p1 == 0.0:
+        lo = min(a00, min(a11, a22))
+        hi = max(a00, max(a11, a22))
+        return lo, hi
+    q = (a00 + a11 + a22) / 3.0
+    d0 = a00 - q
+    d1 = a11 - q
+    d2 = a22 - q
+    p = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
+    b00 = d0 / p
+    b11 = d1 / p
+    b22 = d2 / p
+    b01 = a01 / p
+    b02 = a02 / p
+    b12 = a12 / p
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    r = min(1.0, max(-1.0, 0.5 * det))
+    if abs(r) > 0.999:
+        return np.nan, np.nan
+    phi = math.acos(r) / 3.0
+    hi = q + 2.0 * p * math.cos(phi)
+    lo = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _q3_pdas(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no cover - compiled
+    """``_pdas`` for k = 3 from face (s0, s1, s2) and x = 0, in straight-line code on scalars, bit for bit.
+
+    ``hh`` = H row by row, ``ff``, ``lo``, ``hi`` = f, lb, ub (tuples: no arrays, hence no reference counting per
+    call). The same operations in the same order as ``_pdas`` (and ``_kernels._pdas``), with one branch on the
+    number of free variables per iteration instead of a dozen loops whose trip counts change with the face, and
+    everything in registers. ``factored``: ``fac`` = (d0, d1, d2, l10, l20, l21) is the Cholesky factor of the
+    whole H (the convexity test's) and the face is all free. Returns (iterations, converged, x0, x1, x2, hu0, hu1,
+    hu2), hu = H x of the last classification (meaningful when converged).
+    """
+    h00, h01, h02, h10, h11, h12, h20, h21, h22 = hh
+    f0, f1, f2 = ff
+    lo0, lo1, lo2 = lo
+    hi0, hi1, hi2 = hi
+    d0, d1, d2, l10, l20, l21 = fac
+    x0 = 0.0
+    x1 = 0.0
+    x2 = 0.0
+    u0 = 0.0
+    u1 = 0.0
+    u2 = 0.0
+    conv = False
+    it = 0
+    while it < max_iter:
+        it += 1
+        x0 = lo0 if s0 < 0 else (hi0 if s0 > 0 else x0)
+        x1 = lo1 if s1 < 0 else (hi1 if s1 > 0 else x1)
+        x2 = lo2 if s2 < 0 else (hi2 if s2 > 0 else x2)
+        nf = (1 if s0 == 0 else 0) + (1 if s1 == 0 else 0) + (1 if s2 == 0 else 0)
+        if nf == 3:
+            r0 = -f0
+            r1 = -f1
+            r2 = -f2
+            if not (factored and it == 1):
+                d0 = h00
+                if not d0 > 0.0:
+                    break
+                d0 = math.sqrt(d0)
+                l10 = h10 / d0
+                l20 = h20 / d0
+                d1 = h11 - l10 * l10
+                if not d1 > 0.0:
+                    break
+                d1 = math.sqrt(d1)
+                l21 = (h21 - l20 * l10) / d1
+                d2 = h22 - l20 * l20 - l21 * l21
+                if not d2 > 0.0:
+                    break
+                d2 = math.sqrt(d2)
+            # solve; residual of the reduced system; its correction (forward, then back substitution each)
+            y0 = r0 / d0
+            y1 = (r1 - l10 * y0) / d1
+            y2 = (r2 - l20 * y0 - l21 * y1) / d2
+            y2 = y2 / d2
+            y1 = (y1 - l21 * y2) / d1
+            y0 = (y0 - l10 * y1 - l20 * y2) / d0
+            e0 = r0 - h00 * y0 - h01 * y1 - h02 * y2
+            e1 = r1 - h10 * y0 - h11 * y1 - h12 * y2
+            e2 = r2 - h20 * y0 - h21 * y1 - h22 * y2
+            e0 = e0 / d0
+            e1 = (e1 - l10 * e0) / d1
+            e2 = (e2 - l20 * e0 - l21 * e1) / d2
+            e2 = e2 / d2
+            e1 = (e1 - l21 * e2) / d1
+            e0 = (e0 - l10 * e1 - l20 * e2) / d0
+            x0 = y0 + e0
+            x1 = y1 + e1
+            x2 = y2 + e2
+        elif nf == 2:
+            # the free pair (p, q), p < q: its block and right-hand side (the one fixed variable moved over)
+            if s0 != 0:
+                hpp, hpq, hqp, hqq = h11, h12, h21, h22
+                r0 = -f1 - h10 * x0
+                r1 = -f2 - h20 * x0
+            elif s1 != 0:
+                hpp, hpq, hqp, hqq = h00, h02, h20, h22
+                r0 = -f0 - h01 * x1
+                r1 = -f2 - h21 * x1
+            else:
+                hpp, hpq, hqp, hqq = h00, h01, h10, h11
+                r0 = -f0 - h02 * x2
+                r1 = -f1 - h12 * x2
+            c0 = hpp
+            if not c0 > 0.0:
+                break
+            c0 = math.sqrt(c0)
+            m10 = hqp / c0
+            c1 = hqq - m10 * m10
+            if not c1 > 0.0:
+                break
+            c1 = math.sqrt(c1)
+            y0 = r0 / c0
+            y1 = (r1 - m10 * y0) / c1
+            y1 = y1 / c1
+            y0 = (y0 - m10 * y1) / c0
+            e0 = r0 - hpp * y0 - hpq * y1
+            e1 = r1 - hqp * y0 - hqq * y1
+            e0 = e0 / c0
+            e1 = (e1 - m10 * e0) / c1
+            e1 = e1 / c1
+            e0 = (e0 - m10 * e1) / c0
+            y0 = y0 + e0
+            y1 = y1 + e1
+            if s0 != 0:
+                x1 = y0
+                x2 = y1
+            elif s1 != 0:
+                x0 = y0
+                x2 = y1
+            else:
+                x0 = y0
+                x1 = y1
+        elif nf == 1:
+            if s0 == 0:
+                hpp = h00
+                r0 = -f0 - h01 * x1 - h02 * x2
+            elif s1 == 0:
+                hpp = h11
+                r0 = -f1 - h10 * x0 - h12 * x2
+            else:
+                hpp = h22
+                r0 = -f2 - h20 * x0 - h21 * x1
+            c0 = hpp
+            if not c0 > 0.0:
+                break
+            c0 = math.sqrt(c0)
+            y0 = r0 / c0
+            y0 = y0 / c0
+            e0 = r0 - hpp * y0
+            e0 = e0 / c0
+            e0 = e0 / c0
+            y0 = y0 + e0
+            if s0 == 0:
+                x0 = y0
+            elif s1 == 0:
+                x1 = y0
+            else:
+                x2 = y0
+        # classify: g summed from f, hu from 0 (as _pdas)
+        p00 = h00 * x0
+        p01 = h01 * x1
+        p02 = h02 * x2
+        p10 = h10 * x0
+        p11 = h11 * x1
+        p12 = h12 * x2
+        p20 = h20 * x0
+        p21 = h21 * x1
+        p22 = h22 * x2
+        u0 = 0.0 + p00 + p01 + p02
+        u1 = 0.0 + p10 + p11 + p12
+        u2 = 0.0 + p20 + p21 + p22
+        w0 = x0 - (f0 + p00 + p01 + p02) / h00
+        w1 = x1 - (f1 + p10 + p11 + p12) / h11
+        w2 = x2 - (f2 + p20 + p21 + p22) / h22
+        n0 = -1 if w0 < lo0 else (1 if w0 > hi0 else 0)
+        n1 = -1 if w1 < lo1 else (1 if w1 > hi1 else 0)
+        n2 = -1 if w2 < lo2 else (1 if w2 > hi2 else 0)
+        same = n0 == s0 and n1 == s1 and n2 == s2
+        s0 = n0
+        s1 = n1
+        s2 = n2
+        if same:
+            conv = True
+            break
+    return it, conv, x0, x1, x2, u0, u1, u2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _qp3(H, f, lb, ub, st, u, pd_tol, tol, max_iter, want_lam, W):  # pragma: no cover - compiled
+    """The closed loop's k = 3 QP on scalars: (handled, path-free status, residual, lambda_min, iterations).
+
+    A convex problem that the primal-dual iteration certifies is solved here as ``_boxqp_one`` solves
+    it (the same convexity test, iteration and certificate, in the straight-line scalar code of
+    ``_boxqp_fast``); ``u`` and the warm start ``st`` (the active set of the answer) are then
+    written and ``handled`` is True. Otherwise nothing is written and the caller runs
+    ``_boxqp_one`` (non-convex problems, the fallback paths). Inlined, so the arrays cost no
+    reference counting per call.
+    """
+    h00 = H[0, 0]
+    h01 = H[0, 1]
+    h02 = H[0, 2]
+    h10 = H[1, 0]
+    h11 = H[1, 1]
+    h12 = H[1, 2]
+    h20 = H[2, 0]
+    h21 = H[2, 1]
+    h22 = H[2, 2]
+    lv = np.nan
+    d0 = d1 = d2 = l10 = l20 = l21 = 1.0
+    factored = False
+    if want_lam:
+        lo, hi = _q3_eig3(h00, h11, h22, h01, h02, h12)
+        if math.isnan(lo):  # near-repeated eigenvalues: Jacobi rotations
+            lo, hi = _eig_min_max(H, 3, W)
+        lv = lo
+        ok = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
+    else:
+        hmax = max(
+            max(max(max(1.0, abs(h00)), abs(h01)), abs(h02)),
+            max(max(max(abs(h10), abs(h11)), abs(h12)), max(max(abs(h20), abs(h21)), abs(h22))),
+        )
+        thr = pd_tol * hmax
+        d0 = h00
+        ok = d0 > thr
+        if ok:
+            d0 = math.sqrt(d0)
+            l10 = h10 / d0
+            l20 = h20 / d0
+            d1 = h11 - l10 * l10
+            ok = d1 > thr
+            if ok:
+                d1 = math.sqrt(d1)
+                l21 = (h21 - l20 * l10) / d1
+                d2 = h22 - l20 * l20 - l21 * l21
+                ok = d2 > thr
+                if ok:
+                    d2 = math.sqrt(d2)
+        factored = ok
+    if not ok:
+        return False, 0.0, lv, 0
+    s0 = st[0]
+    s1 = st[1]
+    s2 = st[2]
+    factored = factored and s0 == 0 and s1 == 0 and s2 == 0
+    f0 = f[0]
+    f1 = f[1]
+    f2 = f[2]
+    lo0 = lb[0]
+    lo1 = lb[1]
+    lo2 = lb[2]
+    hi0 = ub[0]
+    hi1 = ub[1]
+    hi2 = ub[2]
+    it, conv, x0, x1, x2, u0, u1, u2 = _q3_pdas(
+        (h00, h01, h02, h10, h11, h12, h20, h21, h22), (f0, f1, f2), (lo0, lo1, lo2), (hi0, hi1, hi2),
+        s0, s1, s2, max_iter, factored, (d0, d1, d2, l10, l20, l21),
+    )  # fmt: skip
+    if not conv:
+        return False, 0.0, lv, 0
+    humax = _q3_nmax(_q3_nmax(_q3_nmax(0.0, abs(u0)), abs(u1)), abs(u2))
+    fmax = _q3_nmax(_q3_nmax(_q3_nmax(0.0, abs(f0)), abs(f1)), abs(f2))
+    res = _q3_nmax(0.0, _q3_kkt_term(x0, lo0, hi0, u0, f0))
+    res = _q3_nmax(res, _q3_kkt_term(x1, lo1, hi1, u1, f1))
+    res = _q3_nmax(res, _q3_kkt_term(x2, lo2, hi2, u2, f2))
+    r = _q3_scaled(res, fmax, humax)
+    if not r <= tol:
+        return False, 0.0, lv, 0
+    u[0] = x0
+    u[1] = x1
+    u[2] = x2
+    st[0] = -1 if x0 <= lo0 else (1 if x0 >= hi0 else 0)
+    st[1] = -1 if x1 <= lo1 else (1 if x1 >= hi1 else 0)
+    st[2] = -1 if x2 <= lo2 else (1 if x2 >= hi2 else 0)
+    return True, r, lv, it
+
+
+# ----------------------------------------------------------------------------------------------
 # condensing and the closed loop
 # ----------------------------------------------------------------------------------------------
 @njit(cache=True)
@@ -977,9 +1305,14 @@ def learn_kernel(
             scal[pr, t, I_LAM_L] = lamL
             nraise = nonconvex_code == 1
             # CE shadow
-            st, pa, r1, lv, it, c = _boxqp_one(
-                Hce, fce, lb, ub, k, st_ce, u_ce, pd_tol, tol, max_iter, max_enum, False, False, S
-            )
+            ok3 = False
+            if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                ok3, r1, lv, it = _qp3(Hce, fce, lb, ub, st_ce, u_ce, pd_tol, tol, max_iter, False, S[2])
+                st, pa, c = _OPTIMAL, _P_ACTIVE, 0
+            if not ok3:
+                st, pa, r1, lv, it, c = _boxqp_one(
+                    Hce, fce, lb, ub, k, st_ce, u_ce, pd_tol, tol, max_iter, max_enum, False, False, S
+                )
             kmax = r1
             if st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
@@ -988,9 +1321,14 @@ def learn_kernel(
                 fq[i] = fce[i] - a_eff * fw[i]
                 for j in range(k):
                     Hq[i, j] = Hce[i, j] - a_eff * Hw[i, j]
-            st, pa, r2, lv, it, c = _boxqp_one(
-                Hq, fq, lb, ub, k, st_du, u_du, pd_tol, tol, max_iter, max_enum, True, nraise, S
-            )
+            ok3 = False
+            if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                ok3, r2, lv, it = _qp3(Hq, fq, lb, ub, st_du, u_du, pd_tol, tol, max_iter, True, S[2])
+                st, pa, c = _OPTIMAL, _P_ACTIVE, 0
+            if not ok3:
+                st, pa, r2, lv, it, c = _boxqp_one(
+                    Hq, fq, lb, ub, k, st_du, u_du, pd_tol, tol, max_iter, max_enum, True, nraise, S
+                )
             scal[pr, t, I_LAM_H] = lv
             scal[pr, t, I_PATH_DU] = pa
             kmax = max(kmax, r2)
@@ -1006,9 +1344,14 @@ def learn_kernel(
                 fq[i] = fce[i] - ae * fw[i]
                 for j in range(k):
                     Hq[i, j] = Hce[i, j] - ae * Hw[i, j]
-            st, pa, r3, lv, it, c = _boxqp_one(
-                Hq, fq, lb, ub, k, st_de, u_de, pd_tol, tol, max_iter, max_enum, True, nraise, S
-            )
+            ok3 = False
+            if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                ok3, r3, lv, it = _qp3(Hq, fq, lb, ub, st_de, u_de, pd_tol, tol, max_iter, True, S[2])
+                st, pa, c = _OPTIMAL, _P_ACTIVE, 0
+            if not ok3:
+                st, pa, r3, lv, it, c = _boxqp_one(
+                    Hq, fq, lb, ub, k, st_de, u_de, pd_tol, tol, max_iter, max_enum, True, nraise, S
+                )
             scal[pr, t, I_LAM_HE] = lv
             scal[pr, t, I_PATH_DE] = pa
             kmax = max(kmax, r3)
@@ -1020,9 +1363,14 @@ def learn_kernel(
                 err[pr] = ERR_UNCERTIFIED
             # oracle
             _apply_f(F_or, x, k, n, f_or)
-            st, pa, r4, lv, it, c = _boxqp_one(
-                H_or, f_or, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
-            )
+            ok3 = False
+            if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                ok3, r4, lv, it = _qp3(H_or, f_or, lb, ub, st_or, u_or, pd_tol, tol, max_iter, False, S[2])
+                st, pa, c = _OPTIMAL, _P_ACTIVE, 0
+            if not ok3:
+                st, pa, r4, lv, it, c = _boxqp_one(
+                    H_or, f_or, lb, ub, k, st_or, u_or, pd_tol, tol, max_iter, max_enum, False, False, S
+                )
             kmax = max(kmax, r4)
             if st == _FAILED:
                 err[pr] = ERR_UNCERTIFIED
@@ -1044,9 +1392,14 @@ def learn_kernel(
                             B_s[i, j - n] = ths_[j * n + i]
                 _prediction(A_s, B_s, n, m, N, Om_s, Ga_s)
                 _condense_full(Om_s, Ga_s, x, Mst, P, n, m, N, H_ts, f_ts, True, Ox, T1, Yc)
-                st, pa, r5, lv, it, c = _boxqp_one(
-                    H_ts, f_ts, lb, ub, k, st_ts, u_ts, pd_tol, tol, max_iter, max_enum, False, False, S
-                )
+                ok3 = False
+                if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                    ok3, r5, lv, it = _qp3(H_ts, f_ts, lb, ub, st_ts, u_ts, pd_tol, tol, max_iter, False, S[2])
+                    st, pa, c = _OPTIMAL, _P_ACTIVE, 0
+                if not ok3:
+                    st, pa, r5, lv, it, c = _boxqp_one(
+                        H_ts, f_ts, lb, ub, k, st_ts, u_ts, pd_tol, tol, max_iter, max_enum, False, False, S
+                    )
                 kmax = max(kmax, r5)
                 if st == _FAILED:
                     err[pr] = ERR_UNCERTIFIED
@@ -1250,9 +1603,14 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
             for i in range(n):
                 xs[pr, t, i] = x[i]
             _apply_f(F, x, k, n, f)
-            status, pa, r, lv, it, c = _boxqp_one(
-                H, f, lb, ub, k, st, u, 1e-12, 1e-10, max(10, 2 * k), 12, False, False, S
-            )
+            ok3 = False
+            if k == 3:  # the straight-line path; anything it does not certify goes to _boxqp_one
+                ok3, r, lv, it = _qp3(H, f, lb, ub, st, u, 1e-12, 1e-10, 10, False, S[2])
+                status, pa, c = _OPTIMAL, _P_ACTIVE, 0
+            if not ok3:
+                status, pa, r, lv, it, c = _boxqp_one(
+                    H, f, lb, ub, k, st, u, 1e-12, 1e-10, max(10, 2 * k), 12, False, False, S
+                )
             if status == _FAILED:
                 err[pr] = ERR_UNCERTIFIED if c == 0 else ERR_TOO_LARGE
             stg = 0.0
