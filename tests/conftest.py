@@ -90,3 +90,20 @@ def _indefinite_box_qps(rng: np.random.Generator, nb: int, k: int) -> tuple[F64,
     lb = -rng.uniform(0.1, 1.0, (nb, k))
     ub = rng.uniform(0.1, 1.0, (nb, k))
     return H, f, lb, ub
+
+
+def daqp_box_qp(H: F64, f: F64, lb: F64, ub: F64) -> F64:
+    """DAQP's minimiser of one box QP (the tests' independent solver; DAQP exit flag 1 = optimal).
+
+    ``primal_tol = 1e-10``: with DAQP's default 1e-6 a near-degenerate bound can be left violated by
+    ~1e-6 (bench/boxqp.py), which would fail the tests' 1e-8 comparisons.
+    """
+    import daqp
+
+    k = f.shape[0]
+    x, _fval, exitflag, _info = daqp.solve(
+        np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(f, dtype=np.float64), np.zeros((0, k)),
+        np.array(ub, dtype=np.float64), np.array(lb, dtype=np.float64), np.zeros(k, np.int32), primal_tol=1e-10,
+    )  # fmt: skip
+    assert exitflag == 1, exitflag
+    return np.asarray(x)

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import itertools
 
-import daqp
 import numpy as np
 import pytest
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite_batch  # one generator for both modules
+from conftest import daqp_box_qp as _daqp
 
 
 def _natural_residual(H, f, lb, ub, u):
@@ -51,15 +51,6 @@ def _convex_batch(rng, nb, k, *, special_bounds=True):
         ub = np.where((rng.random((nb, k)) < 0.05) & ~eq, np.inf, ub)
         lb = np.where((rng.random((nb, k)) < 0.05) & ~eq, -np.inf, lb)
     return H, f, lb, ub
-
-
-def _daqp(H, f, lb, ub):
-    k = f.shape[0]
-    x, _fval, exitflag, _info = daqp.solve(
-        np.ascontiguousarray(H), np.ascontiguousarray(f), np.zeros((0, k)), ub.copy(), lb.copy(), np.zeros(k, np.int32)
-    )
-    assert exitflag == 1, exitflag  # DAQP: 1 = optimal
-    return np.asarray(x)
 
 
 def _brute_force(H, f, lb, ub):

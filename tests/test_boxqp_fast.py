@@ -8,7 +8,6 @@ against :class:`dualmpc.BoxQPWorkspace`, which runs the old kernel's code) resul
 
 from __future__ import annotations
 
-import daqp
 import numpy as np
 import pytest
 
@@ -18,6 +17,7 @@ from dualmpc import boxqp
 
 pytest.importorskip("numba")
 
+from conftest import daqp_box_qp as _daqp
 from dualmpc import _boxqp_fast as FK
 from dualmpc import _kernels as K
 
@@ -45,17 +45,6 @@ def _convex(rng, nb, k, *, cond_scaling=True):
     ub = rng.uniform(0.0, 1.0, (nb, k)) * width
     ub = np.where(rng.random((nb, k)) < 0.02, lb, ub)
     return H, f, lb, ub
-
-
-def _daqp(H, f, lb, ub):
-    k = f.shape[0]
-    # primal_tol 1e-10: DAQP's default 1e-6 can leave a near-degenerate bound violated by ~1e-6 (bench/boxqp.py)
-    x, _fval, exitflag, _info = daqp.solve(
-        np.ascontiguousarray(H), np.ascontiguousarray(f), np.zeros((0, k)), ub.copy(), lb.copy(),
-        np.zeros(k, np.int32), primal_tol=1e-10,
-    )  # fmt: skip
-    assert exitflag == 1, exitflag  # 1: optimal
-    return np.asarray(x)
 
 
 def _old_kernel(H, f, lb, ub, *, warm=None, want_lam=False, max_iter=None, force_enum=False, tol=1e-10):

@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import doctest
 
-import daqp
 import numpy as np
 import pytest
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite
+from conftest import daqp_box_qp as _daqp
 from dualmpc import boxqp
 
 pytest.importorskip("numba")
@@ -41,15 +41,6 @@ def _convex(rng, nb, k):
     ub = rng.uniform(0.0, 1.0, (nb, k)) * width
     ub = np.where(rng.random((nb, k)) < 0.02, lb, ub)
     return H, f, lb, ub
-
-
-def _daqp(H, f, lb, ub):
-    k = f.shape[0]
-    x, _fval, exitflag, _info = daqp.solve(
-        H, f, np.zeros((0, k)), ub.copy(), lb.copy(), np.zeros(k, np.int32), primal_tol=1e-10
-    )
-    assert exitflag == 1, exitflag  # DAQP: 1 = optimal
-    return np.asarray(x)
 
 
 def _solve_all(ws, H, f, lb, ub, **kw):

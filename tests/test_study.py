@@ -9,6 +9,7 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
+from conftest import daqp_box_qp
 from dualmpc.config import StudyConfig, paper_config
 from dualmpc.study import run_study
 
@@ -52,10 +53,7 @@ def _global_box_min(H, f, lb, ub):
     """Reference global minimiser: the convex case by DAQP, otherwise every face of the box by numpy."""
     k = f.size
     if np.linalg.eigvalsh(H)[0] > 1e-9 * max(1.0, np.abs(H).max()):
-        daqp = pytest.importorskip("daqp")
-        x, _, exitflag, _ = daqp.solve(H, f, np.zeros((0, k)), ub.copy(), lb.copy(), np.zeros(k, dtype=np.int32))
-        assert exitflag >= 1
-        return np.asarray(x)
+        return daqp_box_qp(H, f, lb, ub)
     best, best_u = np.inf, None
     for state in itertools.product((-1, 0, 1), repeat=k):
         s = np.array(state)
