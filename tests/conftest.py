@@ -9,6 +9,7 @@ import pytest
 from numpy.typing import NDArray
 
 import dualmpc as dm
+from dualmpc.config import StudyConfig
 
 F64 = NDArray[np.float64]
 
@@ -107,3 +108,31 @@ def daqp_box_qp(H: F64, f: F64, lb: F64, ub: F64) -> F64:
     )  # fmt: skip
     assert exitflag == 1, exitflag
     return np.asarray(x)
+
+
+def three_state_two_input_config(**study: object) -> StudyConfig:
+    """A 3-state, 2-input system with a non-diagonal prior offset (N = 2: four decision variables)."""
+    return StudyConfig.from_dict(
+        {
+            "system": {
+                "name": "custom",
+                "A": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]],
+                "B": [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
+                "sigma_w2": 1e-3,
+                "Ts": 0.1,
+            },
+            "cost": {
+                "Q": np.eye(3).tolist(),
+                "R": np.eye(2).tolist(),
+                "N": 2,
+                "u_min": [-1.0, -2.0],
+                "u_max": [1.0, 2.0],
+            },
+            "prior": {
+                "A_offset": (0.1 * np.eye(3)).tolist(),
+                "B_offset": [[0.0, 0.1], [0.0, 0.0], [0.1, 0.0]],
+                "Sigma0_scale": 0.5,
+            },
+            "study": {"x0": [1.0, 0.0, -0.5], **study},
+        }
+    )

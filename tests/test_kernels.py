@@ -15,8 +15,9 @@ import xarray as xr
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite  # one generator for both modules
+from conftest import three_state_two_input_config as _custom_config
 from dualmpc.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
-from dualmpc.config import StudyConfig, paper_config
+from dualmpc.config import paper_config
 from dualmpc.study import run_study
 
 pytest.importorskip("numba")
@@ -280,34 +281,6 @@ def test_compiled_path_is_invariant_to_threads_and_batch_split(k):
 
 # ----------------------------------------------------------------------------------------------------------------------
 # the closed loop and the study: numba vs numpy
-
-
-def _custom_config(**study) -> StudyConfig:
-    """A 3-state, 2-input system with a non-diagonal prior offset (N = 2: four decision variables)."""
-    return StudyConfig.from_dict(
-        {
-            "system": {
-                "name": "custom",
-                "A": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]],
-                "B": [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
-                "sigma_w2": 1e-3,
-                "Ts": 0.1,
-            },
-            "cost": {
-                "Q": np.eye(3).tolist(),
-                "R": np.eye(2).tolist(),
-                "N": 2,
-                "u_min": [-1.0, -2.0],
-                "u_max": [1.0, 2.0],
-            },
-            "prior": {
-                "A_offset": (0.1 * np.eye(3)).tolist(),
-                "B_offset": [[0.0, 0.1], [0.0, 0.0], [0.1, 0.0]],
-                "Sigma0_scale": 0.5,
-            },
-            "study": {"x0": [1.0, 0.0, -0.5], **study},
-        }
-    )
 
 
 def _assert_datasets_agree(ref: xr.Dataset, fast: xr.Dataset) -> None:

@@ -9,7 +9,7 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from conftest import daqp_box_qp
+from conftest import daqp_box_qp, three_state_two_input_config
 from dualmpc.config import StudyConfig, paper_config
 from dualmpc.study import run_study
 
@@ -208,30 +208,7 @@ def test_same_seed_same_numbers_and_prefix_episodes():
 
 
 def test_three_state_two_input_system_and_prior():
-    cfg = StudyConfig.from_dict(
-        {
-            "system": {
-                "name": "custom",
-                "A": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]],
-                "B": [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
-                "sigma_w2": 1e-3,
-                "Ts": 0.1,
-            },
-            "cost": {
-                "Q": np.eye(3).tolist(),
-                "R": np.eye(2).tolist(),
-                "N": 2,
-                "u_min": [-1.0, -2.0],
-                "u_max": [1.0, 2.0],
-            },
-            "prior": {
-                "A_offset": (0.1 * np.eye(3)).tolist(),
-                "B_offset": [[0.0, 0.1], [0.0, 0.0], [0.1, 0.0]],
-                "Sigma0_scale": 0.5,
-            },
-            "study": {"x0": [1.0, 0.0, -0.5], "steps": 15, "episodes": 2, "alpha": 1e-3},
-        }
-    )
+    cfg = three_state_two_input_config(steps=15, episodes=2, alpha=1e-3)
     ds = run_study(cfg)
     assert ds["x"].shape == (3, 2, 16, 3) and ds["u"].shape == (3, 2, 16, 2)
     assert ds["Sigma"].shape[-1] == 15
