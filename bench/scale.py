@@ -3,7 +3,8 @@
 Each size runs in a fresh subprocess (so that peak resident memory is that run's own) with
 the paper's system, 100 steps, the 3 applied methods, every shadow solve and the
 post-learning evaluation, in the summary form (per-time statistics over episodes, computed
-chunk by chunk). The kernels are compiled (or loaded from numba's cache) before timing.
+chunk by chunk). The kernels, generic and size-specialised (the default from 10^7 item-steps,
+3.3e4 episodes here), are compiled (or loaded from numba's cache) before timing.
 Printed per size: wall time of ``run_study``, time per episode, peak RSS of the process.
 Linear growth shows as a constant time per episode and a flat peak memory.
 
@@ -25,7 +26,8 @@ from dualmpc.config import paper_config
 from dualmpc.study import run_study
 E, T, chunk = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 cfg = paper_config().replace(episodes=E, steps=T)
-run_study(paper_config().replace(episodes=2, steps=3), summary=True)  # compile / load kernels
+for spz in (False, True):  # compile / load the generic and the size-specialised kernels
+    run_study(paper_config().replace(episodes=2, steps=3), summary=True, specialize=spz)
 t0 = time.perf_counter()
 ds = run_study(cfg, summary=True, chunk_episodes=chunk)
 wall = time.perf_counter() - t0

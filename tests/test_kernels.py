@@ -408,3 +408,47 @@ def test_nan_data_is_never_certified_by_the_compiled_residual():
         arr.flat[1] = np.nan
         r = K._kkt(args["H"], args["f"], args["lb"], args["ub"], args["u"], 3)
         assert np.isnan(r), name  # numba's max(0.0, nan) is 0.0: the residual must not drop it
+
+
+SPECIALISED = {
+    **CONFIGS,  # joseph and clip share the paper's sizes: one specialised compilation for three configs
+    "paper_all_kernel_methods": lambda: paper_config().replace(
+        steps=30, episodes=3, methods=["dual", "ce", "oracle", "ce_excite", "thompson"]
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(SPECIALISED))
+def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name):
+    """The kernels compiled for the system's sizes (loops unrolled, helpers inlined) are the same arithmetic."""
+    cfg = SPECIALISED[name]()
+    generic = run_study(cfg, backend="numba", specialize=False)
+    fixed = run_study(cfg, backend="numba", specialize=True)
+    assert set(fixed.data_vars) == set(generic.data_vars)
+    for var in generic.data_vars:
+        np.testing.assert_array_equal(fixed[var].values, generic[var].values, err_msg=var)
+    if name == "paper":  # the summary form too, chunk by chunk with the next chunk's noise drawn meanwhile
+        a = run_study(cfg.replace(episodes=5), backend="numba", summary=True, chunk_episodes=2, specialize=False)
+        b = run_study(cfg.replace(episodes=5), backend="numba", summary=True, chunk_episodes=2, specialize=True)
+        for var in a.data_vars:
+            np.testing.assert_array_equal(b[var].values, a[var].values, err_msg=var)
+
+
+def test_specialised_kernels_are_chosen_for_large_studies_only(monkeypatch):
+    from dualmpc import _kernels as K
+    from dualmpc import closed_loop as CL
+
+    used: list[str] = []
+    for attr in ("learn_kernel", "learn_kernel_fixed", "post_kernel", "post_kernel_fixed"):
+        real = getattr(K, attr)
+        monkeypatch.setattr(K, attr, lambda *a, _r=real, _n=attr: (used.append(_n), _r(*a))[1])
+    cfg = paper_config().replace(steps=10, episodes=2)  # 60 item-steps
+    monkeypatch.setattr(CL, "SPECIALIZE_WORK", 61)
+    run_study(cfg, backend="numba")
+    assert set(used) == {"learn_kernel", "post_kernel"}
+    used.clear()
+    monkeypatch.setattr(CL, "SPECIALIZE_WORK", 60)  # the whole study's size decides, also in chunks
+    run_study(cfg, backend="numba", summary=True, chunk_episodes=1)
+    assert set(used) == {"learn_kernel_fixed", "post_kernel_fixed"}
+    with pytest.raises(dm.InvalidTypeError, match=r"^specialize: expected a bool or None, found str"):
+        run_study(cfg, backend="numba", specialize="yes")  # type: ignore[arg-type]

@@ -14,9 +14,36 @@ on the batch it is solved in, on the chunking, or on the number of threads.
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
 from numba import njit
+
+_FIXED_SIZE_KERNELS = ("learn_kernel_fixed", "post_kernel_fixed")
+
+
+def _into_fixed_size(expr, caller_ir, callee_ir):  # pragma: no cover - called by numba while compiling
+    """numba inline cost model: inline a small helper into the fixed-size closed-loop kernels only.
+
+    There the sizes are compile-time constants (see :func:`learn_kernel`), so the inlined loops
+    unroll; everywhere else, the generic kernels included, the helper stays a call (inlining
+    there doubles the compile time for no gain).
+    """
+    return caller_ir.func_id.func_name in _FIXED_SIZE_KERNELS
+
+
+def _renamed(fn, name):
+    """The Python function ``fn`` under another name, for a second numba dispatcher of the same code.
+
+    numba keys its on-disk cache and the inline cost model above on the function's name, so
+    the copy is cached on its own and gets the helpers inlined.
+    """
+    code = fn.__code__.replace(co_name=name, co_qualname=name)
+    out = types.FunctionType(code, fn.__globals__, name, fn.__defaults__, fn.__closure__)
+    out.__qualname__ = name
+    out.__doc__ = fn.__doc__
+    return out
+
 
 # status and path codes, as in dualmpc.boxqp
 _OPTIMAL = 0
@@ -73,7 +100,7 @@ def _chol(A, k, L, tol):  # pragma: no cover - compiled
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline=_into_fixed_size)
 def _chol_solve(L, k, b, out):  # pragma: no cover - compiled
     """Solve (L L') out = b for the first k entries."""
     for i in range(k):
@@ -934,7 +961,7 @@ def _qp3(H, f, lb, ub, st, u, pd_tol, tol, max_iter, want_lam, W):  # pragma: no
 # ----------------------------------------------------------------------------------------------
 # condensing and the closed loop
 # ----------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline=_into_fixed_size)
 def _prediction(A, B, n, m, N, Om, Ga):  # pragma: no cover - compiled
     """Om[k] = A^k (k = 0..N), Ga[k] (n, N m): block j = A^{k-1-j} B for j < k."""
     for i in range(n):
@@ -959,7 +986,7 @@ def _prediction(A, B, n, m, N, Om, Ga):  # pragma: no cover - compiled
                     Ga[kk, i, j * m + c] = s
 
 
-@njit(cache=True)
+@njit(cache=True, inline=_into_fixed_size)
 def _condense_full(Om, Ga, x0, L, P, n, m, N, H, f, with_terminal, Ox, T1, Y):  # pragma: no cover - compiled
     """H (symmetric), f of sum_{k<N} z_k' L z_k (+ x_N' P x_N) with X = Om x0 + Ga U (see dualmpc.condense).
 
@@ -1091,7 +1118,7 @@ def _condense_hf(Om, Ga, L, P, n, m, N, H, F, T1, Y, Z):  # pragma: no cover - c
             H[a, b] = 0.5 * (T1[a, b] + T1[b, a])
 
 
-@njit(cache=True)
+@njit(cache=True, inline=_into_fixed_size)
 def _apply_f(F, x, k, n, f):  # pragma: no cover - compiled
     """f = F x."""
     for a in range(k):
@@ -1103,6 +1130,8 @@ def _apply_f(F, x, k, n, f):  # pragma: no cover - compiled
 
 @njit(nogil=True, cache=True)
 def learn_kernel(
+    lo,
+    hi,
     method_code,
     episode_idx,
     noise,
@@ -1112,6 +1141,9 @@ def learn_kernel(
     R,
     P,
     N,
+    tag_n,
+    tag_m,
+    tag_N,
     umin,
     umax,
     s2,
@@ -1141,19 +1173,28 @@ def learn_kernel(
     final_theta,
     err,
 ):  # pragma: no cover - compiled
-    """Algorithm 1 for a flat batch of (method, episode) pairs; one pair per parallel iteration.
+    """Algorithm 1 for the (method, episode) pairs ``lo .. hi-1`` of a flat batch, one after another.
+
+    Disjoint pair ranges can run on different threads (nogil); every per-pair array is indexed
+    by the pair, ``scal`` (N_SCAL, pairs, T) by the scalar's column first (each one contiguous).
 
     method_code: 0 dual, 1 CE, 2 oracle (which shadow input is applied), 3 CE + excitation
     (``clip(u_ce + exc_std[t] excite[e, t])``), 4 Thompson sampling (CE MPC with the model
     ``theta + chol(Sigma) tsamp[e, t]``). ``excite`` (E, T, m) and ``tsamp`` (E, T, p) are only
     read for methods 3 and 4 (pass any 3-d arrays otherwise).
     nonconvex_code: 0 global (face enumeration), 1 raise (err flag), 2 clip alpha.
+    ``tag_n, tag_m, tag_N``: empty tuples (sizes read from the arrays and ``N``: one compiled
+    version for every size) or tuples of lengths n, m and N, which make the sizes compile-time
+    constants. Pass those to :data:`learn_kernel_fixed` (this function under another name, with
+    the small helpers inlined): numba compiles it once per size, and its small loops unroll
+    (about 1.7x faster, the same numbers bit for bit; see dualmpc.closed_loop.SPECIALIZE_WORK).
     Writes every output array in place; ``err[pair]`` holds an ERR_* code.
     """
-    npairs = method_code.shape[0]
     T = noise.shape[1]
-    n = A_true.shape[0]
-    m = B_true.shape[1]
+    # sizes: compile-time constants when the tags are non-empty tuples (their lengths), else read here
+    n = len(tag_n) if len(tag_n) > 0 else A_true.shape[0]
+    m = len(tag_m) if len(tag_m) > 0 else B_true.shape[1]
+    N = len(tag_N) if len(tag_N) > 0 else N
     d = n + m
     p = n * d
     k = N * m
@@ -1178,7 +1219,7 @@ def learn_kernel(
     for i in range(m):
         for j in range(m):
             Mst[n + i, n + j] = R[i, j]
-    for pr in range(npairs):
+    for pr in range(lo, hi):
         e = episode_idx[pr]
         meth = method_code[pr]
         S = _scratch(k)
@@ -1297,12 +1338,12 @@ def learn_kernel(
                     a_eff = min(alpha, clip_fraction / lmax)
                     # the dual policy at (1 + eps) Sigma clips again: its H_w is (1 + eps) H_w
                     a_eps = min(alpha, clip_fraction / ((1.0 + eps) * lmax))
-            scal[pr, t, I_ALPHA] = a_eff
+            scal[I_ALPHA, pr, t] = a_eff
             for a in range(d):
                 for b in range(d):
                     Lm[a, b] = Mst[a, b] - a_eff * Wm[a, b]
             lamL, _hi = _eig_min_max(Lm, d, Wd)
-            scal[pr, t, I_LAM_L] = lamL
+            scal[I_LAM_L, pr, t] = lamL
             nraise = nonconvex_code == 1
             # CE shadow
             ok3 = False
@@ -1329,8 +1370,8 @@ def learn_kernel(
                 st, pa, r2, lv, it, c = _boxqp_one(
                     Hq, fq, lb, ub, k, st_du, u_du, pd_tol, tol, max_iter, max_enum, True, nraise, S
                 )
-            scal[pr, t, I_LAM_H] = lv
-            scal[pr, t, I_PATH_DU] = pa
+            scal[I_LAM_H, pr, t] = lv
+            scal[I_PATH_DU, pr, t] = pa
             kmax = max(kmax, r2)
             if c == 1:
                 err[pr] = ERR_NONCONVEX
@@ -1352,8 +1393,8 @@ def learn_kernel(
                 st, pa, r3, lv, it, c = _boxqp_one(
                     Hq, fq, lb, ub, k, st_de, u_de, pd_tol, tol, max_iter, max_enum, True, nraise, S
                 )
-            scal[pr, t, I_LAM_HE] = lv
-            scal[pr, t, I_PATH_DE] = pa
+            scal[I_LAM_HE, pr, t] = lv
+            scal[I_PATH_DE, pr, t] = pa
             kmax = max(kmax, r3)
             if c == 1:
                 err[pr] = ERR_NONCONVEX
@@ -1403,7 +1444,7 @@ def learn_kernel(
                 kmax = max(kmax, r5)
                 if st == _FAILED:
                     err[pr] = ERR_UNCERTIFIED
-            scal[pr, t, I_KKT] = kmax
+            scal[I_KKT, pr, t] = kmax
             # record shadow inputs and metrics
             sS = 0.0
             sG = 0.0
@@ -1434,13 +1475,13 @@ def learn_kernel(
             for i in range(p):
                 for j in range(p):
                     fro += Sig[i, j] * Sig[i, j]
-            scal[pr, t, I_S] = math.sqrt(sS)
-            scal[pr, t, I_G] = math.sqrt(sG) / (eps * math.sqrt(fro))
-            scal[pr, t, I_MORC] = math.sqrt(sM)
+            scal[I_S, pr, t] = math.sqrt(sS)
+            scal[I_G, pr, t] = math.sqrt(sG) / (eps * math.sqrt(fro))
+            scal[I_MORC, pr, t] = math.sqrt(sM)
             ep = 0.0
             for i in range(p):
                 ep += (th[i] - theta_star[i]) ** 2
-            scal[pr, t, I_EPAR] = math.sqrt(ep)
+            scal[I_EPAR, pr, t] = math.sqrt(ep)
             stg = 0.0
             for i in range(n):
                 for j in range(n):
@@ -1448,12 +1489,12 @@ def learn_kernel(
             for i in range(m):
                 for j in range(m):
                     stg += z[n + i] * R[i, j] * z[n + j]
-            scal[pr, t, I_STAGE] = stg
+            scal[I_STAGE, pr, t] = stg
             apx = 0.0
             for a in range(d):
                 for b in range(d):
                     apx += z[a] * Wm[a, b] * z[b]
-            scal[pr, t, I_INFO_APX] = apx
+            scal[I_INFO_APX, pr, t] = apx
             # belief update (eq:S .. eq:Sigma_update): SPt = Sigma Phi', N = s2 I + Phi SPt
             for a in range(p):
                 for kk in range(n):
@@ -1479,7 +1520,7 @@ def learn_kernel(
             logdet = 0.0
             for i in range(n):
                 logdet += 2.0 * math.log(Ln[i, i])
-            scal[pr, t, I_INFO] = logdet - n * math.log(s2)
+            scal[I_INFO, pr, t] = logdet - n * math.log(s2)
             # K = SPt N^{-1}: solve N K' = SPt' row by row
             for a in range(p):
                 for kk in range(n):
@@ -1559,13 +1600,42 @@ def learn_kernel(
         final_epar[pr] = math.sqrt(ep)
 
 
+learn_kernel_fixed = njit(nogil=True, cache=True)(_renamed(learn_kernel.py_func, "learn_kernel_fixed"))
+""":func:`learn_kernel` with the small helpers inlined, for size tags that are non-empty tuples."""
+
+
 @njit(nogil=True, cache=True)
-def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P, N, umin, umax, xs, us, stage, err):
-    """Post-learning closed loop: CE MPC with frozen models (one (model, episode) pair per iteration)."""  # pragma: no cover
-    npairs = A_models.shape[0]
+def post_kernel(
+    lo,
+    hi,
+    A_models,
+    B_models,
+    episode_idx,
+    noise,
+    A_true,
+    B_true,
+    Q,
+    R,
+    P,
+    N,
+    tag_n,
+    tag_m,
+    tag_N,
+    umin,
+    umax,
+    xs,
+    us,
+    stage,
+    err,
+):  # pragma: no cover - compiled
+    """Post-learning closed loop: CE MPC with frozen models, (model, episode) pairs ``lo .. hi-1``.
+
+    ``tag_n, tag_m, tag_N`` as in :func:`learn_kernel` (:data:`post_kernel_fixed` for fixed sizes).
+    """
     T = noise.shape[1]
-    n = A_true.shape[0]
-    m = B_true.shape[1]
+    n = len(tag_n) if len(tag_n) > 0 else A_true.shape[0]
+    m = len(tag_m) if len(tag_m) > 0 else B_true.shape[1]
+    N = len(tag_N) if len(tag_N) > 0 else N
     d = n + m
     k = N * m
     lb = np.empty(k)
@@ -1581,7 +1651,7 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
     for i in range(m):
         for j in range(m):
             Mst[n + i, n + j] = R[i, j]
-    for pr in range(npairs):
+    for pr in range(lo, hi):
         e = episode_idx[pr]
         S = _scratch(k)
         Om = np.empty((N + 1, n, n))
@@ -1633,6 +1703,10 @@ def post_kernel(A_models, B_models, episode_idx, noise, A_true, B_true, Q, R, P,
                 x[i] = xn[i]
         for i in range(n):
             xs[pr, T, i] = x[i]
+
+
+post_kernel_fixed = njit(nogil=True, cache=True)(_renamed(post_kernel.py_func, "post_kernel_fixed"))
+""":func:`post_kernel` with the small helpers inlined, for size tags that are non-empty tuples."""
 
 
 # ----------------------------------------------------------------------------------------------

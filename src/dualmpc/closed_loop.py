@@ -53,7 +53,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .belief import _phi_m, _sigma_phi_t, _update, mat
-from .exceptions import OutOfRangeError, ShapeError
+from .exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from .information import _info_weight
 from .policies import CEPolicy, DualPolicy, MPCCost, OraclePolicy
 from .systems import LinearSystem
@@ -116,6 +116,19 @@ state of a cache, so the same configuration always runs the same arithmetic.
 """
 
 
+SPECIALIZE_WORK = 10_000_000
+"""Jobs of at least this many item-steps run closed-loop kernels compiled for the system's sizes.
+
+Size is applied methods x episodes x steps (learning) or models x episodes x steps
+(post-learning) of the whole study. A specialised kernel has ``n``, ``m`` and ``N`` as
+compile-time constants, so its small loops unroll: the paper's study runs about 1.7x faster
+(1.7 against 2.9 us per pair and step on one core) with the same numbers, bit for bit. It is
+compiled once per size, which takes 40-80 s the first time (then it is cached on disk); the
+generic kernel serves every size from one compilation. At this size the saving (about 10 s on
+2 cores) pays for the first compilation within a few runs, and every later one.
+"""
+
+
 def resolve_backend(
     backend: str, *, belief_form: str = "covariance", work: int | None = None, small: int = SMALL_WORK
 ) -> Literal["numba", "numpy"]:
@@ -156,18 +169,35 @@ def _c(a: Any, dtype: Any = np.float64) -> NDArray[Any]:
     return np.array(a, dtype=dtype, order="C")
 
 
-def _model_constants(system: LinearSystem, cost: MPCCost) -> tuple[Any, ...]:
-    """The true model and the MPC data in the argument order of the compiled kernels."""
+def _model_constants(system: LinearSystem, cost: MPCCost, specialize: bool) -> tuple[Any, ...]:
+    """The true model and the MPC data in the argument order of the compiled kernels.
+
+    With ``specialize`` the size tags are tuples of lengths n, m and N (a kernel compiled for
+    these sizes, see :data:`SPECIALIZE_WORK`); without, empty tuples (the generic kernel).
+    """
+    n, m, N = system.n, system.m, int(cost.N)
     return (
         _c(system.A),
         _c(system.B),
         _c(cost.Q),
         _c(cost.R),
         _c(cost.P),
-        int(cost.N),
+        N,
+        (0,) * n if specialize else (),
+        (0,) * m if specialize else (),
+        (0,) * N if specialize else (),
         _c(cost.u_min),
         _c(cost.u_max),
     )
+
+
+def resolve_specialize(specialize: bool | None, work: int) -> bool:
+    """Whether to run the size-specialised kernels: ``specialize``, or by :data:`SPECIALIZE_WORK` when None."""
+    if specialize is None:
+        return work >= SPECIALIZE_WORK
+    if not isinstance(specialize, (bool, np.bool_)):
+        raise InvalidTypeError(f"specialize: expected a bool or None, found {type(specialize).__name__}")
+    return bool(specialize)
 
 
 def _run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block: int = 1024) -> None:
@@ -267,6 +297,7 @@ def simulate_learning(
     backend: Backend = "auto",
     store_belief: bool = True,
     threads: int | None = None,
+    specialize: bool | None = None,
 ) -> dict[str, F64]:
     """Run Algorithm 1 for all methods and episodes; return every trace.
 
@@ -303,6 +334,10 @@ def simulate_learning(
         Keep the full ``theta_hat`` and ``Sigma`` traces.
     threads : int, optional
         Threads for the compiled kernels (default :func:`default_threads`).
+    specialize : bool, optional
+        Run the compiled kernel built for this system's sizes (same numbers, faster, one
+        compilation per size; see :data:`SPECIALIZE_WORK`). Default: for jobs of at least
+        :data:`SPECIALIZE_WORK` item-steps. Ignored on the numpy path.
     """
     unknown = [mth for mth in spec.methods if mth not in ALL_METHODS]
     if unknown or len(set(spec.methods)) != len(spec.methods) or not spec.methods:
@@ -316,12 +351,13 @@ def simulate_learning(
             if got != want:
                 raise ShapeError(f"draws[{key!r}]: expected shape {want} for method {mth!r}, found {got}")
     if resolve_backend(backend, belief_form=spec.belief_form) == "numba":
+        spz = resolve_specialize(specialize, len(spec.methods) * noise.shape[0] * noise.shape[1])
         kern = [mth for mth in spec.methods if mth in KERNEL_METHODS]
         extra = [mth for mth in spec.methods if mth not in KERNEL_METHODS]
         if not extra:
             return _with_sqp_defaults(
                 _simulate_learning_numba(
-                    spec, noise, draws, store_belief=store_belief, threads=threads, progress=progress
+                    spec, noise, draws, store_belief=store_belief, threads=threads, progress=progress, specialize=spz
                 )
             )
         parts = []
@@ -330,7 +366,7 @@ def simulate_learning(
             parts.append(
                 _with_sqp_defaults(
                     _simulate_learning_numba(
-                        sub, noise, draws, store_belief=store_belief, threads=threads, progress=None
+                        sub, noise, draws, store_belief=store_belief, threads=threads, progress=None, specialize=spz
                     )
                 )
             )
@@ -549,6 +585,7 @@ def _simulate_learning_numba(
     store_belief: bool,
     threads: int | None,
     progress: Callable[[int, int], None] | None,
+    specialize: bool,
 ) -> dict[str, F64]:
     from . import _kernels as K
 
@@ -565,13 +602,13 @@ def _simulate_learning_numba(
     ths = np.empty((npairs, T + 1, p)) if store_belief else np.empty((npairs, 1, p))
     Sigs = np.empty((npairs, T + 1, p, p)) if store_belief else np.empty((npairs, 1, p, p))
     trS = np.empty((npairs, T + 1))
-    scal = np.empty((npairs, T, K.N_SCAL))
+    scal = np.empty((K.N_SCAL, npairs, T))  # one contiguous (pairs, T) block per scalar
     fe = np.empty(npairs)
     ft = np.empty((npairs, p))
     err = np.zeros(npairs, dtype=np.int8)
-    noise_c = _c(noise, dtype=np.float64)
+    noise_c = np.ascontiguousarray(noise, dtype=np.float64)  # a copy only if needed
     consts = (
-        *_model_constants(sysm, cost),
+        *_model_constants(sysm, cost, specialize),
         float(sysm.sigma_w2),
         float(spec.alpha),
         float(spec.eps),
@@ -587,11 +624,12 @@ def _simulate_learning_numba(
         _c(draws["thompson"]) if "thompson" in draws else np.zeros((1, 1, 1)),
     )
 
+    kernel = K.learn_kernel_fixed if specialize else K.learn_kernel
+
     def work(a: int, b: int) -> None:
-        K.learn_kernel(  # type: ignore[call-arg]
-            method_code[a:b], episode_idx[a:b], noise_c, *consts,
-            xs[a:b], us[a:b], uce[a:b], udu[a:b], ude[a:b], uor[a:b], ths[a:b], Sigs[a:b], trS[a:b],
-            scal[a:b], fe[a:b], ft[a:b], err[a:b],
+        kernel(  # type: ignore[call-arg]
+            a, b, method_code, episode_idx, noise_c, *consts,
+            xs, us, uce, udu, ude, uor, ths, Sigs, trS, scal, fe, ft, err,
         )  # fmt: skip
 
     _run_split(work, npairs, default_threads() if threads is None else threads)
@@ -617,9 +655,9 @@ def _simulate_learning_numba(
         out["theta_hat"] = r(ths)
         out["Sigma"] = r(Sigs)
     for name, idx in _SCALAR_NAMES:
-        out[name] = r(_c(scal[:, :, getattr(K, idx)]))
-    out["qp_path_dual"] = r(scal[:, :, K.I_PATH_DU].astype(np.int8))
-    out["qp_path_dual_eps"] = r(scal[:, :, K.I_PATH_DE].astype(np.int8))
+        out[name] = r(scal[getattr(K, idx)])  # views of scal: no copies
+    out["qp_path_dual"] = r(scal[K.I_PATH_DU].astype(np.int8))
+    out["qp_path_dual_eps"] = r(scal[K.I_PATH_DE].astype(np.int8))
     return out
 
 
@@ -633,6 +671,7 @@ def simulate_post_learning(
     *,
     backend: Backend = "auto",
     threads: int | None = None,
+    specialize: bool | None = None,
 ) -> dict[str, F64]:
     """Post-learning evaluation (decision 9): CE MPC (alpha = 0) with frozen models, no belief update.
 
@@ -649,9 +688,15 @@ def simulate_post_learning(
     -------
     dict of ndarray
         ``x`` (K, E, T+1, n), ``u`` (K, E, T, m), ``stage_cost`` (K, E, T).
+
+    Other Parameters
+    ----------------
+    backend, threads, specialize
+        As in :func:`simulate_learning` (the work is K x E x T).
     """
     if resolve_backend(backend) == "numba":
-        return _post_numba(system, cost, A_models, B_models, x0, noise, threads=threads)
+        spz = resolve_specialize(specialize, A_models.shape[0] * A_models.shape[1] * noise.shape[1])
+        return _post_numba(system, cost, A_models, B_models, x0, noise, threads=threads, specialize=spz)
     K, E = A_models.shape[:2]
     T = noise.shape[1]
     n, m = system.n, system.m
@@ -675,7 +720,15 @@ def simulate_post_learning(
 
 
 def _post_numba(
-    system: LinearSystem, cost: MPCCost, A_models: F64, B_models: F64, x0: F64, noise: F64, *, threads: int | None
+    system: LinearSystem,
+    cost: MPCCost,
+    A_models: F64,
+    B_models: F64,
+    x0: F64,
+    noise: F64,
+    *,
+    threads: int | None,
+    specialize: bool,
 ) -> dict[str, F64]:
     from . import _kernels as K
     from .exceptions import UncertifiedSolutionError
@@ -692,11 +745,13 @@ def _post_numba(
     us = np.empty((npairs, T, m))
     stage = np.empty((npairs, T))
     err = np.zeros(npairs, dtype=np.int8)
-    noise_c = _c(noise, dtype=np.float64)
-    consts = (*_model_constants(system, cost),)
+    noise_c = np.ascontiguousarray(noise, dtype=np.float64)  # a copy only if needed
+    consts = (*_model_constants(system, cost, specialize),)
+
+    kernel = K.post_kernel_fixed if specialize else K.post_kernel
 
     def work(a: int, b: int) -> None:
-        K.post_kernel(Am[a:b], Bm[a:b], episode_idx[a:b], noise_c, *consts, xs[a:b], us[a:b], stage[a:b], err[a:b])  # type: ignore[call-arg]
+        kernel(a, b, Am, Bm, episode_idx, noise_c, *consts, xs, us, stage, err)  # type: ignore[call-arg]
 
     _run_split(work, npairs, default_threads() if threads is None else threads)
     if np.any(err != K.ERR_NONE):
