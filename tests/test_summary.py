@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import dualmpc as dm
 from dualmpc.cli import main
 from dualmpc.config import paper_config
 from dualmpc.report import evaluate_claims
@@ -216,3 +217,44 @@ def test_compiled_summary_update_on_threads_equals_the_numpy_path():
         b._update_numpy(v.reshape(v.shape[0], -1))
     for name in ("count", "mean", "m2", "min", "max", "hist"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+@pytest.mark.parametrize("compiled", [True, False])
+def test_update_with_episodes_on_axis_1_equals_episodes_first(compiled, monkeypatch):
+    """A study's (methods, episodes, time, ...) output goes in as it lies: the same numbers as episodes first."""
+    import dualmpc.summary as SM
+
+    monkeypatch.setattr(SM, "_compiled", lambda: compiled)
+    rng = np.random.default_rng(np.random.SeedSequence(15))
+    pool = _hard_values(rng).reshape(-1)
+    a, b = RunningSummary((3, 13, 2)), RunningSummary((3, 13, 2))  # 26 inner cells: blocks of 8 end mid-row
+    for e in (5, 1, 40):
+        v = rng.choice(pool, size=(e, 3, 13, 2))  # episodes first
+        a.update(np.moveaxis(v, 0, 1), episode_axis=1)  # (3, e, 13, 2), not contiguous: copied
+        a.update(np.ascontiguousarray(np.moveaxis(v, 0, 1)), episode_axis=1)  # read where it lies
+        b.update(v)
+        b.update(v)
+    for name in ("count", "mean", "m2", "min", "max", "hist"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.hist.sum() == a.count.sum() > 0.9 * 2 * 46 * 78  # every non-NaN value binned once
+    with pytest.raises(dm.ShapeError, match=r"^values: expected cells of shape \(3, 13, 2\)"):
+        a.update(np.zeros((3, 4, 13, 3)), episode_axis=1)
+    with pytest.raises(dm.OutOfRangeError, match=r"^episode_axis: expected 0 or 1, found 2"):
+        a.update(np.zeros((3, 4, 13, 2)), episode_axis=2)
+
+
+def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
+    import dualmpc.summary as SM
+
+    rng = np.random.default_rng(np.random.SeedSequence(16))
+    a = rng.normal(size=(3, 1000, 100))  # above _RANK_COMPILED_SIZE: ranked compiled
+    a[0] = rng.integers(0, 5, (1000, 100))  # many ties
+    a[1, 7, 3] = np.nan  # a NaN row
+    a[2, 9] = 1.5  # a constant row
+    assert a.size >= SM._RANK_COMPILED_SIZE
+    got = SM._rankdata(a)
+    monkeypatch.setattr(SM, "_compiled", lambda: False)
+    want = SM._rankdata(a)
+    np.testing.assert_array_equal(got, want)
+    assert np.isnan(got[1, 7]).all() and not np.isnan(got[1, 8]).any()
+    np.testing.assert_array_equal(got[2, 9], np.full(100, 50.5))

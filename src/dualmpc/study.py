@@ -15,6 +15,7 @@ episode draws its own noise stream and is computed independently.
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import numpy as np
@@ -31,6 +32,7 @@ from .closed_loop import (
     episode_noise,
     method_draws,
     resolve_backend,
+    resolve_specialize,
     simulate_learning,
     simulate_post_learning,
 )
@@ -72,22 +74,39 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
     return system, cost, spec
 
 
+_Inputs = tuple[NDArray[np.float64], dict[str, NDArray[np.float64]], NDArray[np.float64] | None]
+
+
+def _episode_inputs(cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.int64]) -> _Inputs:
+    """The random inputs of the given episodes: learning noise, the methods' draws, post-learning noise."""
+    system, s = spec.system, cfg.study
+    noise = episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=LEARN_PHASE)
+    draws = method_draws(s.seed, episodes, s.steps, system.m, system.p, spec.methods)
+    eval_noise = (
+        episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=EVAL_PHASE)
+        if s.post_learning
+        else None
+    )
+    return noise, draws, eval_noise
+
+
 def _run_episodes(
     cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.int64], *, backend: Backend, threads: int | None,
-    store_belief: bool,
+    store_belief: bool, specialize: bool, inputs: _Inputs | None = None,
 ) -> tuple[dict[str, Any], NDArray[np.float64], dict[str, Any] | None, NDArray[np.float64] | None]:  # fmt: skip
-    """Learning and post-learning for the given episode indices."""
+    """Learning and post-learning for the given episode indices (``inputs``: their :func:`_episode_inputs`)."""
     system, cost, s = spec.system, spec.cost, cfg.study
     n = system.n
-    noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=LEARN_PHASE)
-    draws = method_draws(s.seed, episodes, s.steps, system.m, system.p, spec.methods)
-    learn = simulate_learning(spec, noise, draws=draws, backend=backend, threads=threads, store_belief=store_belief)
+    noise, draws, eval_noise = _episode_inputs(cfg, spec, episodes) if inputs is None else inputs
+    learn = simulate_learning(
+        spec, noise, draws=draws, backend=backend, threads=threads, store_belief=store_belief, specialize=specialize
+    )
     post = post_E = None
     if s.post_learning:
+        assert eval_noise is not None
         E = episodes.size
         thetas = np.concatenate([learn["theta_final"], np.broadcast_to(system.theta, (1, E, system.p))], axis=0)
         Theta = mat(thetas, n)
-        eval_noise = episode_noise(s.seed, episodes, s.steps, n, system.sigma_w2, phase=EVAL_PHASE)
         post = simulate_post_learning(
             system,
             cost,
@@ -97,9 +116,58 @@ def _run_episodes(
             eval_noise,
             backend=backend,
             threads=threads,
+            specialize=specialize,
         )
         post_E = np.linalg.norm(thetas - system.theta, axis=-1)
     return learn, noise, post, post_E
+
+
+def _summarise_chunk(
+    cfg: StudyConfig,
+    spec: LearningSpec,
+    idx: NDArray[np.int64],
+    inputs: _Inputs,
+    acc: dict[str, RunningSummary],
+    ep_stats: dict[str, list[NDArray[np.float64]]],
+    post_E_all: list[NDArray[np.float64]],
+    post_J_all: list[NDArray[np.float64]],
+    t_seconds: NDArray[np.float64],
+    *,
+    backend: Backend,
+    threads: int | None,
+    specialize: bool,
+    done: int,
+) -> int:
+    """Run the episodes ``idx`` and merge them into the running summaries; return the episodes done."""
+    T = cfg.study.steps
+    learn, _noise, post, post_E = _run_episodes(
+        cfg, spec, idx, backend=backend, threads=threads, store_belief=False, specialize=specialize, inputs=inputs
+    )
+    E_par = np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=-1)
+    per_step = {
+        "x": learn["x"],
+        "u": learn["u"],
+        "E_par": E_par,
+        "tr_Sigma": learn["tr_Sigma"],
+        "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
+        "nonconvex_dual": (learn["qp_path_dual"] == 2).astype(np.float64),
+    }
+    for name in _SUMMARISED:
+        per_step[name] = learn[name]
+    if post is not None:
+        per_step["post_x"] = post["x"]
+        per_step["post_u"] = post["u"]
+        per_step["post_stage_cost"] = post["stage_cost"]
+        post_J = np.cumsum(post["stage_cost"], axis=-1)
+        per_step["post_J_reg"] = post_J
+        post_J_all.append(post_J[..., T - 1])
+        assert post_E is not None
+        post_E_all.append(post_E)
+    for name, arr in per_step.items():
+        acc[name].update(arr, episode_axis=1)  # (methods | models, episodes, ...) as it is
+    for key, val in episode_statistics(learn, t_seconds).items():
+        ep_stats.setdefault(key, []).append(val)
+    return done + idx.size
 
 
 def run_study(
@@ -111,6 +179,7 @@ def run_study(
     summary: bool = False,
     chunk_episodes: int = 4096,
     episode_range: tuple[int, int] | None = None,
+    specialize: bool | None = None,
 ) -> xr.Dataset:
     """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
 
@@ -141,6 +210,11 @@ def run_study(
         Episode ``e`` has the same numbers whatever range it is computed in (its own noise
         stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep`).
         The result's ``episode`` dimension then has ``b - a`` entries.
+    specialize : bool, optional
+        Run the compiled kernels built for this system's sizes (the same numbers, about 1.7x
+        faster, one compilation of 40-80 s per size the first time;
+        :data:`dualmpc.closed_loop.SPECIALIZE_WORK`). Default: when the whole study (not a
+        chunk or range of it) has at least ``SPECIALIZE_WORK`` item-steps.
 
     Returns
     -------
@@ -160,6 +234,7 @@ def run_study(
     n, m = system.n, system.m
     work = len(s.methods) * s.episodes * s.steps
     used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work)
+    spz = resolve_specialize(specialize, work)
     t_seconds = np.asarray(cfg.system.Ts * np.arange(s.steps + 1), dtype=np.float64)
     methods = list(s.methods)
     models = [*methods, "true"]
@@ -182,7 +257,7 @@ def run_study(
     if not summary:
         episodes = np.arange(ep_lo, ep_hi)
         learn, noise, post, post_E = _run_episodes(
-            cfg, spec, episodes, backend=used, threads=threads, store_belief=True
+            cfg, spec, episodes, backend=used, threads=threads, store_belief=True, specialize=spz
         )
         if progress is not None:
             progress(episodes.size, episodes.size)
@@ -222,36 +297,30 @@ def run_study(
     post_E_all: list[NDArray[np.float64]] = []
     post_J_all: list[NDArray[np.float64]] = []
     done = 0
-    for start in range(ep_lo, ep_hi, chunk):
-        idx = np.arange(start, min(ep_hi, start + chunk))
-        learn, _noise, post, post_E = _run_episodes(cfg, spec, idx, backend=used, threads=threads, store_belief=False)
-        E_par = np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=-1)
-        per_step = {
-            "x": learn["x"],
-            "u": learn["u"],
-            "E_par": E_par,
-            "tr_Sigma": learn["tr_Sigma"],
-            "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
-            "nonconvex_dual": (learn["qp_path_dual"] == 2).astype(np.float64),
-        }
-        for name in _SUMMARISED:
-            per_step[name] = learn[name]
-        if post is not None:
-            per_step["post_x"] = post["x"]
-            per_step["post_u"] = post["u"]
-            per_step["post_stage_cost"] = post["stage_cost"]
-            post_J = np.cumsum(post["stage_cost"], axis=-1)
-            per_step["post_J_reg"] = post_J
-            post_J_all.append(post_J[..., T - 1])
-            assert post_E is not None
-            post_E_all.append(post_E)
-        for name, arr in per_step.items():
-            acc[name].update(np.moveaxis(arr, 1, 0))  # episodes first
-        for key, val in episode_statistics(learn, t_seconds).items():
-            ep_stats.setdefault(key, []).append(val)
-        done += idx.size
-        if progress is not None:
-            progress(done, ep_hi - ep_lo)
+    starts = list(range(ep_lo, ep_hi, chunk))
+
+    def chunk_idx(start: int) -> NDArray[np.int64]:
+        return np.arange(start, min(ep_hi, start + chunk))
+
+    # The next chunk's noise is drawn on a second thread while this chunk runs: drawing holds
+    # the GIL, the kernels do not, so it fills the cores' idle moments (the numbers are the
+    # same, each episode has its own stream).
+    prefetch = ThreadPoolExecutor(max_workers=1)
+    try:
+        pending = prefetch.submit(_episode_inputs, cfg, spec, chunk_idx(starts[0]))
+        for ci, start in enumerate(starts):
+            idx = chunk_idx(start)
+            inputs = pending.result()
+            if ci + 1 < len(starts):
+                pending = prefetch.submit(_episode_inputs, cfg, spec, chunk_idx(starts[ci + 1]))
+            done = _summarise_chunk(
+                cfg, spec, idx, inputs, acc, ep_stats, post_E_all, post_J_all, t_seconds,
+                backend=used, threads=threads, specialize=spz, done=done,
+            )  # fmt: skip
+            if progress is not None:
+                progress(done, ep_hi - ep_lo)
+    finally:
+        prefetch.shutdown(wait=True, cancel_futures=True)
     attrs["form"] = "summary"
     attrs["chunk_episodes"] = chunk
     return build_summary_dataset(

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .exceptions import OutOfRangeError, ShapeError
+
 __all__ = ["STATS", "QUANTILES", "RunningSummary", "episode_statistics", "EPISODE_VARIABLES"]
 
 F64 = NDArray[np.float64]
@@ -92,26 +94,52 @@ class RunningSummary:
         self.max = np.full(cells, -np.inf)
         self.hist = np.zeros((cells, _NBINS), dtype=np.int64)
 
-    def update(self, values: F64) -> None:
-        """Add a chunk of episodes, shape ``(e, *cell_shape)`` (NaN entries are skipped).
+    def update(self, values: F64, *, episode_axis: int = 0) -> None:
+        """Add a chunk of episodes (NaN entries are skipped).
+
+        Parameters
+        ----------
+        values : ndarray
+            Shape ``(e, *cell_shape)``, or with ``episode_axis=1`` shape
+            ``(cell_shape[0], e, *cell_shape[1:])``: a study's (methods, episodes, time, ...)
+            output as it is, without a copy on the compiled path.
+        episode_axis : {0, 1}
+            The axis of ``values`` that runs over episodes.
 
         Compiled (:mod:`dualmpc._summary_kernels`) when numba is importable, numpy otherwise;
         the two give the same counts, minima, maxima and histograms and the same moments
         (the same sequential sums over episodes).
         """
-        v = np.ascontiguousarray(np.asarray(values, dtype=np.float64).reshape(values.shape[0], -1))
+        if episode_axis not in (0, 1):
+            raise OutOfRangeError(f"episode_axis: expected 0 or 1, found {episode_axis!r}")
+        arr = np.asarray(values, dtype=np.float64)
+        if episode_axis == 1 and arr.ndim < 2:
+            raise ShapeError(f"values: expected at least 2 dimensions for episode_axis=1, found shape {arr.shape}")
+        e = arr.shape[episode_axis]
+        cells_of = arr.shape[:episode_axis] + arr.shape[episode_axis + 1 :]
+        if tuple(cells_of) != self.cell_shape:
+            raise ShapeError(
+                f"values: expected cells of shape {self.cell_shape} (episodes on axis {episode_axis}), "
+                f"found shape {arr.shape}"
+            )
+        groups = arr.shape[0] if episode_axis == 1 else 1
+        v3 = np.ascontiguousarray(arr).reshape(groups, e, -1)  # a view when the array is contiguous
         if _compiled():
             from ._summary_kernels import summary_update
             from .closed_loop import _run_split, default_threads
 
-            def work(lo: int, hi: int) -> None:
-                summary_update(v, lo, hi, _EDGE_VALUES, self.count, self.mean, self.m2, self.min, self.max, self.hist)
+            bits = v3.view(np.int64)
 
-            cells = v.shape[1]
-            threads = default_threads() if v.size >= 1 << 20 else 1  # a thread pool costs more than a small chunk
+            def work(lo: int, hi: int) -> None:
+                summary_update(
+                    v3, bits, lo, hi, _EDGE_VALUES, self.count, self.mean, self.m2, self.min, self.max, self.hist
+                )
+
+            cells = groups * v3.shape[2]
+            threads = default_threads() if v3.size >= 1 << 20 else 1  # a thread pool costs more than a small chunk
             _run_split(work, cells, threads, block=-(-cells // threads))
             return
-        self._update_numpy(v)
+        self._update_numpy(np.moveaxis(v3, 1, 0).reshape(e, -1))
 
     def _update_numpy(self, v: F64) -> None:
         ok = ~np.isnan(v)
@@ -201,12 +229,32 @@ def _window(t_seconds: F64, a: float, b: float) -> slice:
     return slice(int(idx[0]), int(idx[-1]) + 1) if idx.size else slice(0, 0)
 
 
+_RANK_COMPILED_SIZE = 1 << 18
+
+
 def _rankdata(a: F64) -> F64:
     """Ranks along the last axis, ties given their average rank (``scipy.stats.rankdata``'s default).
 
     Rows holding a NaN get NaN ranks. Written here because importing ``scipy.stats`` costs
-    about 0.5 s, a tenth of the whole ``dualmpc paper`` command.
+    about 0.5 s, a tenth of the whole ``dualmpc paper`` command. Arrays of at least
+    ``_RANK_COMPILED_SIZE`` values are ranked compiled (:func:`dualmpc._summary_kernels.rank_rows`,
+    rows on threads) when numba is importable (smaller ones do not pay for importing numba);
+    the ranks are exact, so both paths give the same numbers.
     """
+    if a.size >= _RANK_COMPILED_SIZE and _compiled():
+        from ._summary_kernels import rank_rows
+        from .closed_loop import _run_split, default_threads
+
+        a2 = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, a.shape[-1])
+        out2 = np.empty(a2.shape)
+
+        def work(lo: int, hi: int) -> None:
+            rank_rows(a2, lo, hi, out2)
+
+        rows = a2.shape[0]
+        threads = default_threads()
+        _run_split(work, rows, threads, block=-(-rows // threads))
+        return out2.reshape(a.shape)
     order = np.argsort(a, axis=-1, kind="stable")
     s = np.take_along_axis(a, order, axis=-1)
     n = a.shape[-1]
