@@ -1187,7 +1187,7 @@ def learn_kernel(
     version for every size) or tuples of lengths n, m and N, which make the sizes compile-time
     constants. Pass those to :data:`learn_kernel_fixed` (this function under another name, with
     the small helpers inlined): numba compiles it once per size, and its small loops unroll
-    (about 1.7x faster, the same numbers bit for bit; see dualmpc.closed_loop.SPECIALIZE_WORK).
+    (1.6-1.7x faster, the same numbers bit for bit; see dualmpc.closed_loop.SPECIALIZE_WORK).
     Writes every output array in place; ``err[pair]`` holds an ERR_* code.
     """
     T = noise.shape[1]

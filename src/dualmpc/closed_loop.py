@@ -121,11 +121,11 @@ SPECIALIZE_WORK = 10_000_000
 
 Size is applied methods x episodes x steps (learning) or models x episodes x steps
 (post-learning) of the whole study. A specialised kernel has ``n``, ``m`` and ``N`` as
-compile-time constants, so its small loops unroll: the paper's study runs about 1.7x faster
-(1.7 against 2.9 us per pair and step on one core) with the same numbers, bit for bit. It is
-compiled once per size, which takes 40-80 s the first time (then it is cached on disk); the
-generic kernel serves every size from one compilation. At this size the saving (about 10 s on
-2 cores) pays for the first compilation within a few runs, and every later one.
+compile-time constants, so its small loops unroll: the paper's study runs 1.6-1.7x faster
+(1.77-1.93 against 2.9-3.1 us per pair and step on one core, measured in one process) with the
+same numbers, bit for bit. It is compiled once per size, which takes about 35 s the first time
+(then it is cached on disk); the generic kernel serves every size from one compilation. At this
+size the saving (about 6 s on 2 cores) pays for the first compilation within a few runs.
 """
 
 

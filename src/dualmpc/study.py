@@ -211,8 +211,8 @@ def run_study(
         stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep`).
         The result's ``episode`` dimension then has ``b - a`` entries.
     specialize : bool, optional
-        Run the compiled kernels built for this system's sizes (the same numbers, about 1.7x
-        faster, one compilation of 40-80 s per size the first time;
+        Run the compiled kernels built for this system's sizes (the same numbers, 1.6-1.7x
+        faster per step, one compilation of about 35 s per size the first time;
         :data:`dualmpc.closed_loop.SPECIALIZE_WORK`). Default: when the whole study (not a
         chunk or range of it) has at least ``SPECIALIZE_WORK`` item-steps.
 
