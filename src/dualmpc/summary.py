@@ -123,7 +123,8 @@ class RunningSummary:
                 f"found shape {arr.shape}"
             )
         groups = arr.shape[0] if episode_axis == 1 else 1
-        v3 = np.ascontiguousarray(arr).reshape(groups, e, -1)  # a view when the array is contiguous
+        inner = int(np.prod(self.cell_shape)) // groups if self.cell_shape else 1
+        v3 = np.ascontiguousarray(arr).reshape(groups, e, inner)  # a view when the array is contiguous
         if _compiled():
             from ._summary_kernels import summary_update
             from .closed_loop import _run_split, default_threads
