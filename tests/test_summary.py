@@ -258,3 +258,14 @@ def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
     np.testing.assert_array_equal(got, want)
     assert np.isnan(got[1, 7]).all() and not np.isnan(got[1, 8]).any()
     np.testing.assert_array_equal(got[2, 9], np.full(100, 50.5))
+
+
+def test_an_empty_chunk_changes_nothing():
+    a, b = RunningSummary((3, 4)), RunningSummary((3, 4))
+    v = np.arange(60.0).reshape(3, 5, 4)
+    a.update(v, episode_axis=1)
+    b.update(v, episode_axis=1)
+    b.update(np.zeros((3, 0, 4)), episode_axis=1)
+    b.update(np.zeros((0, 3, 4)))
+    for name in ("count", "mean", "m2", "min", "max", "hist"):
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name), err_msg=name)
