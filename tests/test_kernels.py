@@ -419,11 +419,20 @@ SPECIALISED = {
 
 
 @pytest.mark.parametrize("name", list(SPECIALISED))
-def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name):
+def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name, monkeypatch):
     """The kernels compiled for the system's sizes (loops unrolled, helpers inlined) are the same arithmetic."""
+    from dualmpc import _kernels as K
+
+    ran: list[str] = []  # which kernels each run used: the comparison must not be of a kernel with itself
+    for attr in ("learn_kernel", "learn_kernel_fixed", "post_kernel", "post_kernel_fixed"):
+        real = getattr(K, attr)
+        monkeypatch.setattr(K, attr, lambda *a, _r=real, _n=attr: (ran.append(_n), _r(*a))[1])
     cfg = SPECIALISED[name]()
     generic = run_study(cfg, backend="numba", specialize=False)
+    assert set(ran) == {"learn_kernel", "post_kernel"}
+    ran.clear()
     fixed = run_study(cfg, backend="numba", specialize=True)
+    assert set(ran) == {"learn_kernel_fixed", "post_kernel_fixed"}
     assert set(fixed.data_vars) == set(generic.data_vars)
     for var in generic.data_vars:
         np.testing.assert_array_equal(fixed[var].values, generic[var].values, err_msg=var)
