@@ -125,7 +125,8 @@ compile-time constants, so its small loops unroll: the paper's study runs 1.6-1.
 (1.77-1.93 against 2.9-3.1 us per pair and step on one core, measured in one process) with the
 same numbers, bit for bit. It is compiled once per size, which takes about 35 s the first time
 (then it is cached on disk); the generic kernel serves every size from one compilation. At this
-size the saving (about 6 s on 2 cores) pays for the first compilation within a few runs.
+size the saving (estimated from the per-step times: about 6 s on 2 cores) pays for the first
+compilation within a few runs.
 """
 
 
