@@ -143,6 +143,9 @@ def test_ctrl_c_leaves_no_results_file(tmp_path):
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         env=env,
+        # a child started with SIGINT ignored (as a shell does for background jobs, so also this test
+        # when the suite runs in one) keeps ignoring it: give the run Python's usual Ctrl-C
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     # wait until the run is under way (the output folder is created after validation), then interrupt
     deadline = time.monotonic() + 60
