@@ -28,8 +28,8 @@ The one exception to "everything with cvxpy" (the non-convex steps)
 With ``alpha = 1``, ``Sigma_0 = I_6`` and ``sigma_w^2 = 5e-4``, ``W(Sigma_0) = 4000 I`` and
 ``L(Sigma)`` is indefinite in the first steps, so the dual QP is non-convex and cvxpy
 rejects it (not DCP). Whenever the numpy eigenvalues of ``L`` show that it is not positive
-definite, the QP is instead condensed with ``dualmpc.condense.condense`` and solved by
-``dualmpc.boxqp.solve_box_qp``, which returns the exact global minimiser over the input
+definite, the QP is instead condensed with ``dualmpc.qp.condense.condense`` and solved by
+``dualmpc.qp.box.solve_box_qp``, which returns the exact global minimiser over the input
 box (face enumeration when the condensed Hessian is indefinite, its certified convex
 path otherwise). These are the only two package functions used. When ``L`` is positive
 definite the problem is convex and goes to cvxpy (``cp.quad_form`` with ``cp.psd_wrap``).
@@ -58,8 +58,8 @@ import numpy as np
 import osqp
 
 # the only package imports: the exact solver for the non-convex (L not PD) QPs
-from dualmpc.boxqp import solve_box_qp
-from dualmpc.condense import condense
+from dualmpc.qp.box import solve_box_qp
+from dualmpc.qp.condense import condense
 
 # --------------------------------------------------------------------------- paper data
 TS = 0.1
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> None:
         f"cvxpy build+solve per QP {1e3 * res['cvxpy_time_s'] / max(1, res['n_qp_cvxpy']):.3f} ms"
     )
     print(
-        f"non-convex (L(Sigma) not PD) -> exact solver (dualmpc.boxqp.solve_box_qp): {res['n_qp_exact']} QP solves "
+        f"non-convex (L(Sigma) not PD) -> exact solver (dualmpc.qp.box.solve_box_qp): {res['n_qp_exact']} QP solves "
         f"({res['n_qp_exact_indefinite_H']} with an indefinite condensed Hessian) at {res['n_nonconvex_steps']} "
         f"(method, episode, step) triples"
     )

@@ -1,13 +1,13 @@
-"""Benchmark: the batched box-QP solver (``dualmpc.boxqp.solve_box_qp``) against DAQP.
+"""Benchmark: the batched box-QP solver (``dualmpc.qp.box.solve_box_qp``) against DAQP.
 
 Prints QPs per second and microseconds per QP of
 
 * ``default``: ``solve_box_qp(H, f, lb, ub)`` (validate=True, compute_lambda_min=True, threads default);
 * ``lean``: ``solve_box_qp(H, f, lb, ub, validate=False, compute_lambda_min=False)`` (same threads);
-* ``kernel``: the compiled batch kernel of ``solve_box_qp``'s numba path, ``dualmpc._boxqp_fast.boxqp_range``,
+* ``kernel``: the compiled batch kernel of ``solve_box_qp``'s numba path, ``dualmpc._numba.boxqp.boxqp_range``,
   called directly, single-threaded, on the whole batch in preallocated contiguous arrays (outputs included),
   without lambda_min (what the kernel itself costs per QP);
-* ``kernel_old``: the same for the previous batch kernel, ``dualmpc._kernels.boxqp_batch`` (the baseline of the
+* ``kernel_old``: the same for the previous batch kernel, ``dualmpc._numba.closed_loop.boxqp_batch`` (the baseline of the
   index-based rewrite; its outputs are allocated by the kernel, and objective and active set are not computed);
   ``new/old`` = kernel_old's time per QP / kernel's, in the same run;
 * ``single`` (batch 1 rows only): ``dualmpc.BoxQPWorkspace(k).solve(H, f, lb, ub, out=...)``, the single-problem
@@ -27,7 +27,7 @@ Problems (seeded with ``numpy.random.SeedSequence(seed, spawn_key=(set,))``):
 * random, k variables: ``H = G G' / k + I`` with ``G`` standard normal (eigenvalues in about [1, 5]),
   ``f = -s H z`` with ``z`` standard normal, box ``[-1, 1]``; the scale ``s`` is calibrated so that about
   40 % of the bounds are active at the solution (the unconstrained minimiser is ``s z``);
-* paper-like: ``dualmpc.condense.condense`` of ``A = [[1, .1], [0, 1]]``, ``B = [[.005], [.1]]``,
+* paper-like: ``dualmpc.qp.condense.condense`` of ``A = [[1, .1], [0, 1]]``, ``B = [[.005], [.1]]``,
   ``L = blkdiag(diag(10, 1), 1)``, ``P = diag(10, 1)``, ``N = 3`` at random ``x0 = s * normal``, box
   ``|u| <= 10`` (the paper's), ``s`` calibrated the same way.
 
@@ -74,12 +74,12 @@ from typing import Any
 import daqp
 import numba
 import numpy as np
+from dualmpc.study.closed_loop import default_threads
 
-from dualmpc import _boxqp_fast as FK
-from dualmpc import _kernels as K
-from dualmpc.boxqp import BoxQPSolution, BoxQPWorkspace, solve_box_qp
-from dualmpc.closed_loop import default_threads
-from dualmpc.condense import condense
+from dualmpc._numba import boxqp as FK
+from dualmpc._numba import closed_loop as K
+from dualmpc.qp.box import BoxQPSolution, BoxQPWorkspace, solve_box_qp
+from dualmpc.qp.condense import condense
 
 PD_TOL = 1e-12  # solve_box_qp's defaults, passed to the raw kernel
 TOL = 1e-10
@@ -734,9 +734,10 @@ def workspace_overhead(ps: ProblemSet) -> None:
 
 def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     """Time the pieces of the lean path of solve_box_qp for one problem (k, k) (replicated from boxqp.py)."""
+    from dualmpc.study.closed_loop import _run_split, resolve_backend
+
     from dualmpc import _validate as v
-    from dualmpc.boxqp import _block_size
-    from dualmpc.closed_loop import _run_split, resolve_backend
+    from dualmpc.qp.box import _block_size
 
     k = ps.k
     H1, f1, l1, u1 = ps.H[0], ps.f[0], ps.lb[0], ps.ub[0]
@@ -798,8 +799,9 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     require = ("C", "W", "A")
 
     def imports() -> None:
+        from dualmpc.study.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
+
         from dualmpc import _boxqp_fast  # noqa: F401
-        from dualmpc.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
 
     def solution() -> BoxQPSolution:
         return BoxQPSolution(

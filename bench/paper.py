@@ -1,7 +1,7 @@
 """Benchmark: the paper's whole study (learning + post-learning, every metric), dualmpc vs cvxpy+OSQP.
 
 Runs the plain cvxpy+OSQP implementation (``bench/baseline_cvxpy.py``: one cvxpy problem per
-MPC solve, tight tolerances) and ``dualmpc.study.run_study`` on the same configuration and
+MPC solve, tight tolerances) and ``dualmpc.study.run.run_study`` on the same configuration and
 seed in the same process, and prints both wall times, their ratio, and the largest
 ``|u difference|`` along the trajectories on the steps where both solved convex QPs (on the
 non-convex steps the baseline calls our exact solver, so agreement there is not a check).
@@ -39,9 +39,10 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="repeats of the dualmpc run (best is reported)")
     args = ap.parse_args()
 
+    from dualmpc.study.config import paper_config
+    from dualmpc.study.run import run_study
+
     import dualmpc
-    from dualmpc.config import paper_config
-    from dualmpc.study import run_study
 
     print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}, "
           f"dualmpc {dualmpc.__version__}")  # fmt: skip

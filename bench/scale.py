@@ -22,8 +22,8 @@ import sys
 
 CHILD = r"""
 import json, resource, sys, time
-from dualmpc.config import paper_config
-from dualmpc.study import run_study
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 E, T, chunk = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 cfg = paper_config().replace(episodes=E, steps=T)
 for spz in (False, True):  # compile / load the generic and the size-specialised kernels

@@ -5,17 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
+from dualmpc.policies.base import DualPolicy
+from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
+from dualmpc.policies.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
+from dualmpc.study.closed_loop import ALL_METHODS, PAPER_METHODS, method_draws
+from dualmpc.study.config import StudyConfig, load_config, paper_config, preset_config
+from dualmpc.study.run import run_study
 
-from dualmpc.belief import mat
-from dualmpc.closed_loop import ALL_METHODS, PAPER_METHODS, method_draws
-from dualmpc.config import StudyConfig, load_config, paper_config, preset_config
+from dualmpc.analysis.report import BASELINES, compare_methods, render_markdown
 from dualmpc.exceptions import OutOfRangeError
-from dualmpc.exploration import ExcitedCEPolicy, ThompsonPolicy
-from dualmpc.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
-from dualmpc.policies import DualPolicy
-from dualmpc.report import BASELINES, compare_methods, render_markdown
-from dualmpc.study import run_study
-from dualmpc.systems import SYSTEMS
+from dualmpc.model.belief import mat
+from dualmpc.model.systems import SYSTEMS
 
 SHORT = {"steps": 12, "episodes": 3}
 EXTRA = [m for m in ALL_METHODS if m not in PAPER_METHODS]
@@ -156,7 +156,7 @@ def test_figures_show_every_method(ds_all):
     import matplotlib
 
     matplotlib.use("Agg")
-    from dualmpc.plots import fig_mc, fig_sep_time
+    from dualmpc.plots.paper import fig_mc, fig_sep_time
 
     for fn in (fig_mc, fig_sep_time):
         fig = fn(ds_all)
@@ -211,7 +211,7 @@ def test_cli_methods_flag(tmp_path, capsys):
 
 
 def test_sweep_over_the_excitation_variance(tmp_path):
-    from dualmpc.sweep import SweepConfig, run_sweep
+    from dualmpc.sweep.core import SweepConfig, run_sweep
 
     base = _cfg(["ce", "ce_excite"], episodes=2, steps=6)
     sweep = SweepConfig.create(base, grid={"study.excitation_var": [0.0, 1.0]}, chunk_episodes=2)

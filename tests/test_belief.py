@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.belief`: vec/mat, the regressor, the BLR update (eq:S -- eq:Sigma_update) and information gain."""
+"""Tests of :mod:`dualmpc.model.belief`: vec/mat, the regressor, the BLR update (eq:S -- eq:Sigma_update) and information gain."""
 
 from __future__ import annotations
 

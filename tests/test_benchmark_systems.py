@@ -1,18 +1,18 @@
-"""The benchmark library (:data:`dualmpc.systems.SYSTEMS`), :func:`dualmpc.config.preset_config` and ``--system``."""
+"""The benchmark library (:data:`dualmpc.model.systems.SYSTEMS`), :func:`dualmpc.study.config.preset_config` and ``--system``."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import xarray as xr
+from dualmpc.results.dataset import read_results
+from dualmpc.study.config import StudyConfig, SystemConfig, load_config, paper_config, preset_config
+from dualmpc.study.run import run_study
 from scipy.signal import cont2discrete
 
 import dualmpc as dm
 from dualmpc.cli import main
-from dualmpc.config import StudyConfig, SystemConfig, load_config, paper_config, preset_config
-from dualmpc.results import read_results
-from dualmpc.study import run_study
-from dualmpc.systems import SYSTEMS, Benchmark, mass_spring_damper, scalar_unstable, two_input
+from dualmpc.model.systems import SYSTEMS, Benchmark, mass_spring_damper, scalar_unstable, two_input
 
 NAMES = sorted(SYSTEMS)
 

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.boxqp`: the batched box-QP solver, its convex and exact non-convex paths and certificates.
+"""Tests of :mod:`dualmpc.qp.box`: the batched box-QP solver, its convex and exact non-convex paths and certificates.
 
 References: the independent active-set solver DAQP (convex problems) and brute-force face enumeration written
 here (non-convex problems).

@@ -1,7 +1,7 @@
-"""Tests of :mod:`dualmpc._boxqp_fast`, the index-based batch kernel behind ``solve_box_qp(backend="numba")``.
+"""Tests of :mod:`dualmpc._numba.boxqp`, the index-based batch kernel behind ``solve_box_qp(backend="numba")``.
 
 References: DAQP (an independent active-set solver) and the numpy path of ``solve_box_qp`` for convex problems;
-``method="enumerate"`` and the previous compiled kernel ``dualmpc._kernels.boxqp_batch`` for the rest. The new
+``method="enumerate"`` and the previous compiled kernel ``dualmpc._numba.closed_loop.boxqp_batch`` for the rest. The new
 kernel performs the old one's floating-point operations in the same order, so against the old kernel (and hence
 against :class:`dualmpc.BoxQPWorkspace`, which runs the old kernel's code) results are compared bit for bit.
 """
@@ -13,13 +13,13 @@ import pytest
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps
-from dualmpc import boxqp
+from dualmpc.qp import box as boxqp
 
 pytest.importorskip("numba")
 
 from conftest import daqp_box_qp as _daqp
-from dualmpc import _boxqp_fast as FK
-from dualmpc import _kernels as K
+from dualmpc._numba import boxqp as FK
+from dualmpc._numba import closed_loop as K
 
 ROOT_SEED = 20_250_4  # issue #4
 FIELDS = ("u", "status", "path", "kkt", "lambda_min", "iterations", "active")

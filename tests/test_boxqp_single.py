@@ -15,7 +15,7 @@ import pytest
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite
 from conftest import daqp_box_qp as _daqp
-from dualmpc import boxqp
+from dualmpc.qp import box as boxqp
 
 pytest.importorskip("numba")
 
@@ -69,7 +69,7 @@ def _assert_same_as_batch(u, res, active, sol):
 
 
 def test_layout_constants_match_the_kernel():
-    from dualmpc import _kernels as K
+    from dualmpc._numba import closed_loop as K
 
     pairs = [
         (boxqp._W_WARM, K.W_WARM),

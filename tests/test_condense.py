@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.condense`: the condensed cost 1/2 U'HU + f'U + c equals the MPC cost by direct simulation."""
+"""Tests of :mod:`dualmpc.qp.condense`: the condensed cost 1/2 U'HU + f'U + c equals the MPC cost by direct simulation."""
 
 from __future__ import annotations
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from dualmpc.study.config import paper_config
+from dualmpc.study.evaluate import evaluate_policy
+from dualmpc.study.run import run_study
 
 import dualmpc as dm
-from dualmpc.config import paper_config
-from dualmpc.custom import evaluate_policy
-from dualmpc.study import run_study
 
 
 @pytest.fixture(scope="module")

@@ -1,17 +1,17 @@
-"""CE with excitation noise and Thompson-sampling MPC (dualmpc.exploration)."""
+"""CE with excitation noise and Thompson-sampling MPC (dualmpc.policies.exploration)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 import scipy.stats
+from dualmpc.policies.base import CEPolicy
+from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 
 import dualmpc as dm
-from dualmpc.boxqp import solve_box_qp
-from dualmpc.condense import condense
 from dualmpc.exceptions import InvalidTypeError, NotPositiveDefiniteError, OutOfRangeError
-from dualmpc.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
-from dualmpc.policies import CEPolicy
+from dualmpc.qp.box import solve_box_qp
+from dualmpc.qp.condense import condense
 
 SEED = 7
 

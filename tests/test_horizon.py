@@ -1,4 +1,4 @@
-"""The dual MPC with the covariance propagated over the horizon (dualmpc.horizon) and condense_stages.
+"""The dual MPC with the covariance propagated over the horizon (dualmpc.policies.horizon) and condense_stages.
 
 Checked against independent computations: the information form of the predicted covariances,
 direct simulation of the cost, central finite differences of J, CE MPC at alpha = 0, a grid
@@ -9,19 +9,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-import dualmpc as dm
-from dualmpc.condense import condense, condense_stages, mpc_cost
-from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError
-from dualmpc.horizon import (
+from dualmpc.policies.base import CEPolicy, DualPolicy
+from dualmpc.policies.horizon import (
     SQP_CONVERGED,
     SQP_MAX_ITER,
     HorizonDualPolicy,
     horizon_objective,
     predict_covariances,
 )
-from dualmpc.information import info_weight
-from dualmpc.policies import CEPolicy, DualPolicy
+
+import dualmpc as dm
+from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError
+from dualmpc.model.information import info_weight
+from dualmpc.qp.condense import condense, condense_stages, mpc_cost
 
 SEED = 20261214
 

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.information`: W(Sigma) (eq:W, eq:W_definition), L(Sigma) (eq:L) and the alpha limits."""
+"""Tests of :mod:`dualmpc.model.information`: W(Sigma) (eq:W, eq:W_definition), L(Sigma) (eq:L) and the alpha limits."""
 
 from __future__ import annotations
 

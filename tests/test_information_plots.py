@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.information_plots`: the logged exact information gain, its trace approximation, the figure."""
+"""Tests of :mod:`dualmpc.plots.information`: the logged exact information gain, its trace approximation, the figure."""
 
 from __future__ import annotations
 
@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from dualmpc.plots.information import fig_information, information_totals, save_information_figure
+from dualmpc.results.dataset import ResultsError
+from dualmpc.study.config import paper_config, preset_config
+from dualmpc.study.run import run_study
 from matplotlib.figure import Figure
 
 import dualmpc as dm
-from dualmpc.config import paper_config, preset_config
-from dualmpc.information_plots import fig_information, information_totals, save_information_figure
-from dualmpc.results import ResultsError
-from dualmpc.study import run_study
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PDF_SIGNATURE = b"%PDF-"
@@ -123,7 +123,7 @@ def test_save_information_figure_rejects_bad_input(ds_paper, tmp_path: Path):
 
 
 def test_no_pyplot_import():
-    import dualmpc.information_plots as mod
+    import dualmpc.plots.information as mod
 
     tree = ast.parse(Path(mod.__file__).read_text(encoding="utf-8"))
     imported = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc._kernels`: the compiled (numba) backend against the numpy reference path.
+"""Tests of :mod:`dualmpc._numba.closed_loop`: the compiled (numba) backend against the numpy reference path.
 
 The numpy path of :func:`dualmpc.solve_box_qp` and of the closed loop is the reference implementation; the
 compiled kernels must take the same decisions (active sets, solver paths, convexity verdicts) and agree with it to
@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
+from dualmpc.study.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite  # one generator for both modules
 from conftest import three_state_two_input_config as _custom_config
-from dualmpc.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
-from dualmpc.config import paper_config
-from dualmpc.study import run_study
 
 pytest.importorskip("numba")
 
@@ -397,7 +397,7 @@ def test_store_belief_false_drops_only_the_belief_traces():
 
 
 def test_nan_data_is_never_certified_by_the_compiled_residual():
-    from dualmpc import _kernels as K
+    from dualmpc._numba import closed_loop as K
 
     eye = np.eye(3)
     ones = np.ones(3)
@@ -421,7 +421,7 @@ SPECIALISED = {
 @pytest.mark.parametrize("name", list(SPECIALISED))
 def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name, monkeypatch):
     """The kernels compiled for the system's sizes (loops unrolled, helpers inlined) are the same arithmetic."""
-    from dualmpc import _kernels as K
+    from dualmpc._numba import closed_loop as K
 
     ran: list[str] = []  # which kernels each run used: the comparison must not be of a kernel with itself
     for attr in ("learn_kernel", "learn_kernel_fixed", "post_kernel", "post_kernel_fixed"):
@@ -444,8 +444,8 @@ def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name, monkey
 
 
 def test_specialised_kernels_are_chosen_for_large_studies_only(monkeypatch):
-    from dualmpc import _kernels as K
-    from dualmpc import closed_loop as CL
+    from dualmpc._numba import closed_loop as K
+    from dualmpc.study import closed_loop as CL
 
     used: list[str] = []
     for attr in ("learn_kernel", "learn_kernel_fixed", "post_kernel", "post_kernel_fixed"):

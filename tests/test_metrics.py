@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.metrics` against hand computations (eq:St, eq:Gt, eq:Ecr, eq:Morc, eq:ell_reg)."""
+"""Tests of :mod:`dualmpc.model.metrics` against hand computations (eq:St, eq:Gt, eq:Ecr, eq:Morc, eq:ell_reg)."""
 
 from __future__ import annotations
 

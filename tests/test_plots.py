@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.plots`: the paper's figures from a results Dataset.
+"""Tests of :mod:`dualmpc.plots.paper`: the paper's figures from a results Dataset.
 
 Small seeded studies (10-15 steps, 1-3 episodes) keep the module fast; pytest runs with
 warnings as errors, so any matplotlib or numpy warning raised while plotting fails a test.
@@ -14,15 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from matplotlib.axes import Axes
-from matplotlib.colors import to_hex, to_rgba
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Patch
-
-from dualmpc.config import StudyConfig, paper_config
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
-from dualmpc.plots import (
+from dualmpc.plots.paper import (
     FIGURE_NAMES,
     METHOD_COLORS,
     fig_alpha,
@@ -31,8 +23,16 @@ from dualmpc.plots import (
     fig_sep_time,
     save_figures,
 )
-from dualmpc.results import ResultsError, read_results, write_results
-from dualmpc.study import run_study
+from dualmpc.results.dataset import ResultsError, read_results, write_results
+from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.run import run_study
+from matplotlib.axes import Axes
+from matplotlib.colors import to_hex, to_rgba
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PDF_SIGNATURE = b"%PDF-"
@@ -154,7 +154,7 @@ def test_save_figures_files_and_byte_identical_replot(ds_paper: xr.Dataset, tmp_
 def test_start_figures_renders_in_the_background_the_same_files(
     ds_paper: xr.Dataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from dualmpc.plots import start_figures
+    from dualmpc.plots.paper import start_figures
 
     ref = save_figures(ds_paper, tmp_path / "ref", formats=("png",))
     for workers in ("2", "1"):
@@ -354,17 +354,17 @@ def test_one_episode_two_methods(ds_one: xr.Dataset, tmp_path: Path) -> None:
 
 def test_no_pyplot_state(ds_one: xr.Dataset, tmp_path: Path) -> None:
     # plots.py draws on Figure objects only: it never imports pyplot (whose global state leaks) ...
-    import dualmpc.plots
+    import dualmpc.plots.paper
 
-    tree = ast.parse(Path(dualmpc.plots.__file__).read_text(encoding="utf-8"))
+    tree = ast.parse(Path(dualmpc.plots.paper.__file__).read_text(encoding="utf-8"))
     imported = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
     imported += [f"{n.module}.{a.name}" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) for a in n.names]
     assert not [name for name in imported if "pyplot" in name]
     # ... and, in a fresh interpreter, drawing and saving figures opens no pyplot figure
     nc = write_results(ds_one, tmp_path / "one.nc")
     code = (
-        "from dualmpc.results import read_results\n"
-        "from dualmpc import plots\n"
+        "from dualmpc.results.dataset import read_results\n"
+        "from dualmpc.plots import paper as plots\n"
         f"ds = read_results({str(nc)!r})\n"
         "for fig in (plots.fig_mc(ds), plots.fig_alpha(ds)):\n"  # fig_alpha has box plots, which touch rcParams
         f"    fig.savefig({str(tmp_path / 'f.png')!r})\n"

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.policies`: CE (eq:ce_mpc), dual (eq:dual_mpc) and oracle MPC, and the Policy protocol."""
+"""Tests of :mod:`dualmpc.policies.base`: CE (eq:ce_mpc), dual (eq:dual_mpc) and oracle MPC, and the Policy protocol."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
-import dualmpc.policies
+import dualmpc.policies.base
 
 
 def _riccati_plan(A, B, Q, R, P, N, x0):
@@ -43,7 +43,9 @@ def backend(request, monkeypatch):
 
     For the tests of the QP's path, status and iterations, which both backends must satisfy.
     """
-    monkeypatch.setattr(dualmpc.policies, "solve_box_qp", functools.partial(dm.solve_box_qp, backend=request.param))
+    monkeypatch.setattr(
+        dualmpc.policies.base, "solve_box_qp", functools.partial(dm.solve_box_qp, backend=request.param)
+    )
     return request.param
 
 

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.stats
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
-from dualmpc.config import paper_config
-from dualmpc.report import (
+from dualmpc.analysis.report import (
     INCONCLUSIVE,
     MIXED,
     OPPOSITE,
@@ -18,7 +19,6 @@ from dualmpc.report import (
     render_markdown,
     render_table,
 )
-from dualmpc.study import run_study
 
 
 def test_interval_matches_scipy():

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.sensitivity`: the exact covariance sensitivity (eq:Gt as eps -> 0) and its flags.
+"""Tests of :mod:`dualmpc.analysis.sensitivity`: the exact covariance sensitivity (eq:Gt as eps -> 0) and its flags.
 
 The reference is an independent central finite difference of the dual policy,
 ``||u(1 + h) - u(1 - h)|| / (2 h ||Sigma||_F)`` with ``h = 1e-6``, computed by
@@ -12,12 +12,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 import dualmpc as dm
-from dualmpc.belief import mat
-from dualmpc.config import paper_config
-from dualmpc.sensitivity import SENSITIVITY_VARIABLES, _face_derivative, add_exact_sensitivity, dual_sensitivity
-from dualmpc.study import run_study
+from dualmpc.analysis.sensitivity import (
+    SENSITIVITY_VARIABLES,
+    _face_derivative,
+    add_exact_sensitivity,
+    dual_sensitivity,
+)
+from dualmpc.model.belief import mat
 
 S2 = 5e-4
 H_FD = 1e-6
@@ -288,7 +293,7 @@ def test_add_exact_sensitivity_rejects_other_input(study):
     with pytest.raises(dm.InvalidTypeError, match=r"config: expected a StudyConfig, found dict"):
         add_exact_sensitivity(ds, {})  # type: ignore[arg-type]
     summary = xr.Dataset({"S": (("stat", "method", "time"), np.zeros((1, 1, 2)))})
-    from dualmpc.results import ResultsError
+    from dualmpc.results.dataset import ResultsError
 
     with pytest.raises(ResultsError, match=r"expected the full results form"):
         add_exact_sensitivity(summary, cfg)

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from dualmpc.results.dataset import read_results
+from dualmpc.results.running import STATS, RunningSummary, episode_statistics
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 import dualmpc as dm
+from dualmpc.analysis.report import evaluate_claims
 from dualmpc.cli import main
-from dualmpc.config import paper_config
-from dualmpc.report import evaluate_claims
-from dualmpc.results import read_results
-from dualmpc.study import run_study
-from dualmpc.summary import STATS, RunningSummary, episode_statistics
 
 
 def test_running_summary_matches_numpy_over_chunks():
@@ -134,11 +134,11 @@ def test_cli_summary_flag_and_auto_switch(tmp_path, capsys):
     ds = read_results(out / "results.nc")
     assert ds.attrs["form"] == "summary" and "stat" in ds.dims and ds.sizes["episode"] == 6
     assert (out / "fig_mc.png").stat().st_size > 0 and (out / "report.md").exists()
-    import dualmpc.study
+    import dualmpc.study.run
 
-    monkey = dualmpc.study.SUMMARY_THRESHOLD
+    monkey = dualmpc.study.run.SUMMARY_THRESHOLD
     try:
-        dualmpc.study.SUMMARY_THRESHOLD = 4
+        dualmpc.study.run.SUMMARY_THRESHOLD = 4
         assert main(["paper", "--episodes", "5", "--steps", "8", "--no-figures", "--out", str(tmp_path / "a")]) == 0
         assert "summary form" in capsys.readouterr().err
         assert read_results(tmp_path / "a" / "results.nc").attrs["form"] == "summary"
@@ -148,12 +148,12 @@ def test_cli_summary_flag_and_auto_switch(tmp_path, capsys):
         )
         assert read_results(tmp_path / "b" / "results.nc").attrs["form"] == "full"
     finally:
-        dualmpc.study.SUMMARY_THRESHOLD = monkey
+        dualmpc.study.run.SUMMARY_THRESHOLD = monkey
 
 
 def _hard_values(rng: np.random.Generator) -> np.ndarray:
     """Values spread over 28 decades with NaN, +-0, +-inf and values exactly on and next to bin edges."""
-    from dualmpc.summary import _EDGE_VALUES
+    from dualmpc.results.running import _EDGE_VALUES
 
     v = rng.standard_normal((700, 4, 9)) * 10.0 ** rng.uniform(-14, 14, (700, 4, 9))
     flat = v.reshape(-1)
@@ -182,7 +182,7 @@ def test_compiled_summary_update_equals_the_numpy_path():
 
 
 def test_bins_are_defined_by_the_edge_values():
-    from dualmpc.summary import _EDGE_VALUES, _NSIDE, _bin_index
+    from dualmpc.results.running import _EDGE_VALUES, _NSIDE, _bin_index
 
     rng = np.random.default_rng(np.random.SeedSequence(12))
     v = np.abs(_hard_values(rng).reshape(-1))
@@ -193,8 +193,7 @@ def test_bins_are_defined_by_the_edge_values():
 
 def test_rankdata_equals_scipy():
     import scipy.stats
-
-    from dualmpc.summary import _rankdata
+    from dualmpc.results.running import _rankdata
 
     rng = np.random.default_rng(np.random.SeedSequence(13))
     for shape in [(1, 1), (6, 9), (3, 4, 100)]:
@@ -222,7 +221,7 @@ def test_compiled_summary_update_on_threads_equals_the_numpy_path():
 @pytest.mark.parametrize("compiled", [True, False])
 def test_update_with_episodes_on_axis_1_equals_episodes_first(compiled, monkeypatch):
     """A study's (methods, episodes, time, ...) output goes in as it lies: the same numbers as episodes first."""
-    import dualmpc.summary as SM
+    import dualmpc.results.running as SM
 
     monkeypatch.setattr(SM, "_compiled", lambda: compiled)
     rng = np.random.default_rng(np.random.SeedSequence(15))
@@ -244,7 +243,7 @@ def test_update_with_episodes_on_axis_1_equals_episodes_first(compiled, monkeypa
 
 
 def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
-    import dualmpc.summary as SM
+    import dualmpc.results.running as SM
 
     rng = np.random.default_rng(np.random.SeedSequence(16))
     a = rng.normal(size=(3, 1000, 100))  # above _RANK_COMPILED_SIZE: ranked compiled

@@ -18,14 +18,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
-from matplotlib.figure import Figure
-
-from dualmpc.cli import main
-from dualmpc.config import StudyConfig, paper_config
-from dualmpc.exceptions import ConfigError, NonFiniteError, OutOfRangeError, UnknownKeywordError
-from dualmpc.study import run_study
-from dualmpc.summary import EPISODE_VARIABLES, STATS
-from dualmpc.sweep import (
+from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
+from dualmpc.results.running import EPISODE_VARIABLES, STATS
+from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.run import run_study
+from dualmpc.sweep.core import (
     SweepConfig,
     SweepConfigChangedError,
     SweepError,
@@ -43,7 +40,10 @@ from dualmpc.sweep import (
     run_sweep,
     where_dual_beats_ce,
 )
-from dualmpc.sweep_plots import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
+from matplotlib.figure import Figure
+
+from dualmpc.cli import main
+from dualmpc.exceptions import ConfigError, NonFiniteError, OutOfRangeError, UnknownKeywordError
 
 STEPS = 12
 EPISODES = 6
@@ -596,7 +596,7 @@ def test_command_writes_results_and_resumes(tmp_path, capsys):
 def test_logging_default(tmp_path, caplog):
     sweep = _from({"grid": {"study.alpha": [1.0]}})
     run_sweep(sweep, out=tmp_path, scheduler="serial")
-    with caplog.at_level(logging.INFO, logger="dualmpc.sweep"):
+    with caplog.at_level(logging.INFO, logger="dualmpc.sweep.core"):
         run_sweep(sweep, out=tmp_path, scheduler="serial")
     assert "1 of 1 units already done" in caplog.text
 

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.systems` (eq:true_sys, the paper's double integrator)."""
+"""Tests of :mod:`dualmpc.model.systems` (eq:true_sys, the paper's double integrator)."""
 
 from __future__ import annotations
 

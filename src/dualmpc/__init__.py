@@ -8,32 +8,8 @@ and oracle MPC solved as batched box QPs, and the separation and validation metr
 
 from __future__ import annotations
 
-from importlib.metadata import PackageNotFoundError, version
-
-from .belief import (
-    Belief,
-    blr_update,
-    information_gain,
-    information_gain_approx,
-    mahalanobis2,
-    mat,
-    regressor,
-    vec,
-)
-from .boxqp import (
-    PATH_ACTIVE_SET,
-    PATH_ENUMERATION,
-    PATH_FALLBACK,
-    STATUS_FAILED,
-    STATUS_GLOBAL,
-    STATUS_OPTIMAL,
-    BoxQPSolution,
-    BoxQPWorkspace,
-    kkt_residual,
-    solve_box_qp,
-)
-from .condense import CondensedQP, condense, condense_stages, mpc_cost, predict_states, prediction_matrices
-from .exceptions import (
+from dualmpc._version import __version__
+from dualmpc.exceptions import (
     ConfigError,
     DualMPCError,
     InvalidTypeError,
@@ -47,10 +23,18 @@ from .exceptions import (
     UncertifiedSolutionError,
     UnknownKeywordError,
 )
-from .exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
-from .horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
-from .information import info_weight, max_alpha_hessian, max_alpha_stage, stage_matrix
-from .metrics import (
+from dualmpc.model.belief import (
+    Belief,
+    blr_update,
+    information_gain,
+    information_gain_approx,
+    mahalanobis2,
+    mat,
+    regressor,
+    vec,
+)
+from dualmpc.model.information import info_weight, max_alpha_hessian, max_alpha_stage, stage_matrix
+from dualmpc.model.metrics import (
     covariance_sensitivity,
     cumulative_cost,
     model_error,
@@ -59,7 +43,16 @@ from .metrics import (
     stage_cost,
     trace_cov,
 )
-from .policies import (
+from dualmpc.model.systems import (
+    SYSTEMS,
+    Benchmark,
+    LinearSystem,
+    double_integrator,
+    mass_spring_damper,
+    scalar_unstable,
+    two_input,
+)
+from dualmpc.policies.base import (
     CEPolicy,
     DualPolicy,
     FunctionPolicy,
@@ -70,12 +63,21 @@ from .policies import (
     as_policy,
     make_policy,
 )
-from .systems import SYSTEMS, Benchmark, LinearSystem, double_integrator, mass_spring_damper, scalar_unstable, two_input
-
-try:
-    __version__ = version("dualmpc")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0.0.0+unknown"
+from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
+from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
+from dualmpc.qp.box import (
+    PATH_ACTIVE_SET,
+    PATH_ENUMERATION,
+    PATH_FALLBACK,
+    STATUS_FAILED,
+    STATUS_GLOBAL,
+    STATUS_OPTIMAL,
+    BoxQPSolution,
+    BoxQPWorkspace,
+    kkt_residual,
+    solve_box_qp,
+)
+from dualmpc.qp.condense import CondensedQP, condense, condense_stages, mpc_cost, predict_states, prediction_matrices
 
 __all__ = [
     "__version__",

@@ -12,7 +12,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .exceptions import (
+from dualmpc.exceptions import (
     InvalidTypeError,
     NonFiniteError,
     NotPositiveDefiniteError,

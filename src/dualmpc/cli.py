@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from .exceptions import ConfigError, DualMPCError
+from dualmpc.exceptions import ConfigError, DualMPCError
 
 __all__ = ["main"]
 
@@ -86,7 +86,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
     pp.add_argument(
-        "--system", help="start from a registered benchmark's preset (dualmpc.systems.SYSTEMS) instead of the paper's"
+        "--system",
+        help="start from a registered benchmark's preset (dualmpc.model.systems.SYSTEMS) instead of the paper's",
     )
     pp.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     pp.add_argument("--no-figures", action="store_true", help="skip the figures")
@@ -161,7 +162,7 @@ def _write_text_atomic(path: Path, text: str) -> None:
 
 
 def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from .config import load_config, paper_config, preset_config
+    from dualmpc.study.config import load_config, paper_config, preset_config
 
     t_start = time.perf_counter()
     base = preset_config(args.system) if args.system is not None else None
@@ -171,7 +172,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         cfg = paper_config() if base is None else base
     changes = {k: getattr(args, k) for k in ("episodes", "steps", "seed", "alpha") if getattr(args, k) is not None}
     if args.methods is not None:
-        from .config import ALL_METHODS
+        from dualmpc.study.config import ALL_METHODS
 
         changes["methods"] = list(ALL_METHODS) if args.methods == ["all"] else args.methods
     if changes:
@@ -179,8 +180,8 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     out: Path = args.out
     _check_out_dir(out)
 
-    from .results import write_results
-    from .study import SUMMARY_THRESHOLD, run_study
+    from dualmpc.results.dataset import write_results
+    from dualmpc.study.run import SUMMARY_THRESHOLD, run_study
 
     summary = args.summary or (not args.full and cfg.study.episodes > SUMMARY_THRESHOLD)
     if summary and not args.summary:
@@ -206,7 +207,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     ds.attrs["command"] = command
     wait_figures = None
     if not args.no_figures:
-        from .plots import start_figures
+        from dualmpc.plots.paper import start_figures
 
         wait_figures = start_figures(ds, out)  # rendered in forked processes while the files below are written
     try:
@@ -222,7 +223,8 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 
 def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
-    from .sweep import (
+    from dualmpc.plots.sweep import is_alpha_sweep, save_alpha_figure
+    from dualmpc.sweep.core import (
         RESULT_FILE,
         SweepProgress,
         _check_scheduler,
@@ -232,7 +234,6 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         render_sweep_report,
         run_sweep,
     )
-    from .sweep_plots import is_alpha_sweep, save_alpha_figure
 
     t_start = time.perf_counter()
     sweep = load_sweep_config(args.config) if args.config is not None else alpha_preset()
@@ -310,7 +311,7 @@ def _progress_bar(total: int) -> Any:
 
 
 def _write_report(ds: Any, out: Path, command: str | None) -> Path:
-    from .report import render_markdown
+    from dualmpc.analysis.report import render_markdown
 
     path = out / "report.md"
     _write_text_atomic(path, render_markdown(ds, command=command))
@@ -319,7 +320,7 @@ def _write_report(ds: Any, out: Path, command: str | None) -> Path:
 
 def _print_tables(ds: Any) -> None:
     """The claims table and, where baselines beyond the paper ran, their comparisons."""
-    from .report import compare_methods, evaluate_claims, render_comparisons, render_table
+    from dualmpc.analysis.report import compare_methods, evaluate_claims, render_comparisons, render_table
 
     print(render_table(evaluate_claims(ds)))
     rows = compare_methods(ds)
@@ -338,8 +339,8 @@ def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | Non
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:
-    from .plots import save_figures
-    from .results import read_results
+    from dualmpc.plots.paper import save_figures
+    from dualmpc.results.dataset import read_results
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
@@ -350,7 +351,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .results import read_results
+    from dualmpc.results.dataset import read_results
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
@@ -376,7 +377,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "sweep":
             return _cmd_sweep(args, args_list)
         if args.command == "config":
-            from .config import paper_config
+            from dualmpc.study.config import paper_config
 
             sys.stdout.write(paper_config().to_toml())
             return 0

@@ -1,0 +1,547 @@
+"""The reproduction report (design note section 5): each claim of the paper, its statistic, a verdict.
+
+Every claim is tested on paired episode statistics ``d_e`` (the same noise drives every
+method in an episode, so differences are paired). The report gives the mean of ``d_e`` with
+a 95% Student-t interval and the number of episodes in which the claimed direction holds
+("wins"). Verdicts:
+
+* **reproduced**: the 95% interval lies entirely on the claimed side;
+* **not reproduced (opposite)**: the interval lies entirely on the other side;
+* **inconclusive**: the interval contains the threshold (or fewer than 2 episodes);
+* **mixed**: the interval lies on one side but the majority of episodes on the other (a
+  heavy tail drives the mean; the median is shown beside it).
+
+"wins" counts the episodes (with a finite statistic) on the claimed side.
+
+Correlation claims use the per-episode Spearman rank correlation ``r_e`` of two time series
+and the threshold 0 ("a correlation") or 0.5 ("a strong correlation").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.special
+import xarray as xr
+
+__all__ = [
+    "BASELINES",
+    "Claim",
+    "Comparison",
+    "compare_methods",
+    "evaluate_claims",
+    "render_comparisons",
+    "render_markdown",
+    "render_table",
+]
+
+REPRODUCED = "reproduced"
+OPPOSITE = "not reproduced (opposite)"
+INCONCLUSIVE = "inconclusive"
+SKIPPED = "not evaluated"
+MIXED = "mixed (mean and majority of episodes disagree)"
+
+
+@dataclass(frozen=True)
+class Claim:
+    """One claim of the paper and what the data say about it."""
+
+    key: str
+    quote: str
+    statistic: str
+    direction: str  # "<" or ">": the claim is mean(d) < threshold or > threshold
+    threshold: float
+    mean: float
+    ci_low: float
+    ci_high: float
+    wins: int
+    episodes: int
+    verdict: str
+    unit: str = ""
+    median: float = float("nan")
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain mapping (for JSON or tables)."""
+        return dict(self.__dict__)
+
+
+BASELINES = ("ce_excite", "thompson", "dual_horizon")
+"""The applied methods beyond the paper, compared in the report with the paper's dual and CE."""
+
+LOWER = "lower"
+HIGHER = "higher"
+NO_DIFFERENCE = "no clear difference"
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """A paired comparison of two applied methods over episodes (``d_e`` = method minus against)."""
+
+    method: str
+    against: str
+    statistic: str
+    mean: float
+    ci_low: float
+    ci_high: float
+    median: float
+    lower: int  # episodes in which ``method`` has the lower value
+    episodes: int
+    verdict: str  # "lower", "higher" (95% interval below / above 0), "no clear difference", or mixed
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain mapping (for JSON or tables)."""
+        return dict(self.__dict__)
+
+
+_COMPARED = (
+    ("ep_J_final", "J_reg at t = T-1"),
+    ("ep_trSigma_T", "tr Sigma at t = T"),
+    ("ep_E_par_T", "E_par at t = T"),
+    ("ep_M_orc_mean", "time-mean of M_orc"),
+)
+
+
+def compare_methods(ds: xr.Dataset) -> list[Comparison]:
+    """Paired comparisons of each baseline beyond the paper (:data:`BASELINES`) with dual and CE.
+
+    For every baseline among the applied methods and every reference among ``dual_horizon``'s
+    fixed-covariance counterpart ``dual`` and ``ce`` (those present): the final cumulative
+    cost, ``tr Sigma`` and ``E_par`` at ``t = T``, the time-mean oracle mismatch and, where
+    the post-learning evaluation was run, the post-learning cost of the learned models.
+    Works on both result forms (it reads the ``ep_*`` statistics).
+    """
+    methods = [str(x) for x in ds["method"].values]
+    models = [str(x) for x in ds["model"].values] if "model" in ds.coords else []
+    out: list[Comparison] = []
+    for mth in (b for b in BASELINES if b in methods):
+        for ref in (r for r in ("dual", "ce") if r in methods):
+            rows: list[tuple[str, np.ndarray]] = [
+                (desc, np.asarray(ds[var].sel({"method": mth}) - ds[var].sel({"method": ref}), dtype=float))
+                for var, desc in _COMPARED
+            ]
+            if "ep_post_J_final" in ds and mth in models and ref in models:
+                pj = ds["ep_post_J_final"]
+                rows.append(
+                    (
+                        "post-learning J_reg at t = T-1 (alpha = 0, learned models)",
+                        np.asarray(pj.sel(model=mth) - pj.sel(model=ref), dtype=float),
+                    )
+                )
+            for desc, d in rows:
+                mean, lo, hi = _t_interval(d)
+                finite = d[np.isfinite(d)]
+                lower = int(np.sum(finite < 0))
+                if not np.isfinite(lo) or lo <= 0.0 <= hi:
+                    verdict = NO_DIFFERENCE
+                elif hi < 0.0:
+                    verdict = LOWER if 2 * lower > finite.size else MIXED
+                else:
+                    verdict = HIGHER if 2 * lower < finite.size else MIXED
+                median = float(np.median(finite)) if finite.size else float("nan")
+                out.append(Comparison(mth, ref, desc, mean, lo, hi, median, lower, int(finite.size), verdict))
+    return out
+
+
+def _sqp_lines(ds: xr.Dataset) -> list[str]:
+    if "dual_horizon" not in [str(x) for x in ds["method"].values] or "ep_sqp_iter_mean" not in ds:
+        return []
+    d = ds.sel({"method": "dual_horizon"})
+    steps = (ds.sizes["time"] - 1) * ds.sizes["episode"]
+    unconverged = float(d["ep_sqp_unconverged"].sum())
+    lines = [
+        f"- dual_horizon SQP: {float(d['ep_sqp_iter_mean'].mean()):.3g} iterations per step on average; "
+        f"{unconverged:.0f} of {steps} steps stopped before the first-order residual reached tol "
+        f"(study.horizon_tol); largest residual {float(d['ep_sqp_residual_max'].max()):.3g}",
+    ]
+    if "sqp_iterations" in ds and "stat" not in ds.dims:
+        it = ds["sqp_iterations"].sel({"method": "dual_horizon"}).values
+        lines.append(f"- dual_horizon SQP: most iterations in one step {int(it.max())}")
+    return lines
+
+
+def render_comparisons(rows: list[Comparison]) -> str:
+    """The comparisons as a plain-text table for the terminal."""
+    table = [("method - against", "statistic", "mean [95% CI]", "lower", "verdict")]
+    for c in rows:
+        table.append(
+            (
+                f"{c.method} - {c.against}",
+                c.statistic,
+                f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}]",
+                f"{c.lower}/{c.episodes}",
+                c.verdict,
+            )
+        )
+    return _text_table(table)
+
+
+def _text_table(rows: Sequence[Sequence[str]]) -> str:
+    """Columns padded to their widest entry, the first row a header underlined with dashes."""
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    out = []
+    for j, r in enumerate(rows):
+        out.append("  ".join(x.ljust(w) for x, w in zip(r, widths, strict=True)).rstrip())
+        if j == 0:
+            out.append("  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
+    d = d[np.isfinite(d)]
+    mean = float(np.mean(d)) if d.size else float("nan")
+    if d.size < 2:
+        return mean, float("nan"), float("nan")
+    # the Student-t quantile (what scipy.stats.t.ppf computes; scipy.special alone imports in a third of the time)
+    half = float(scipy.special.stdtrit(d.size - 1, 0.975) * np.std(d, ddof=1) / np.sqrt(d.size))
+    return mean, mean - half, mean + half
+
+
+def _claim(
+    key: str, quote: str, statistic: str, d: np.ndarray, direction: str, threshold: float = 0.0, unit: str = ""
+) -> Claim:
+    d = np.asarray(d, dtype=float)
+    mean, lo, hi = _t_interval(d)
+    finite = d[np.isfinite(d)]
+    wins = int(np.sum(finite < threshold)) if direction == "<" else int(np.sum(finite > threshold))
+    median = float(np.median(finite)) if finite.size else float("nan")
+    if not np.isfinite(lo):
+        verdict = INCONCLUSIVE
+    elif (direction == "<" and hi < threshold) or (direction == ">" and lo > threshold):
+        verdict = REPRODUCED if 2 * wins > finite.size else MIXED
+    elif (direction == "<" and lo > threshold) or (direction == ">" and hi < threshold):
+        verdict = OPPOSITE if 2 * wins < finite.size else MIXED
+    else:
+        verdict = INCONCLUSIVE
+    return Claim(
+        key, quote, statistic, direction, threshold, mean, lo, hi, wins, int(finite.size), verdict, unit, median
+    )
+
+
+def _skipped(key: str, quote: str, why: str) -> Claim:
+    nan = float("nan")
+    return Claim(key, quote, why, "", 0.0, nan, nan, nan, 0, 0, SKIPPED)
+
+
+def evaluate_claims(ds: xr.Dataset) -> list[Claim]:
+    """Evaluate every claim of the paper's Discussion and Conclusion on a results Dataset.
+
+    Works on both result forms: it reads only the per-episode statistics ``ep_*`` and
+    ``post_E_par`` (see :data:`dualmpc.results.running.EPISODE_VARIABLES`).
+    """
+    methods = [str(x) for x in ds["method"].values]
+    T = ds.sizes["time"] - 1
+    ts = ds["t_seconds"].values
+    claims: list[Claim] = []
+
+    def ep(var: str, method: str) -> np.ndarray:
+        return np.asarray(ds[var].sel({"method": method}).values, dtype=float)
+
+    def t_at(seconds: float) -> float:
+        return float(ts[min(int(np.argmin(np.abs(ts - seconds))), T - 1)])
+
+    early, late = max(1, T // 10), T // 2
+    if "dual" in methods:
+        claims.append(
+            _claim(
+                "S_decays",
+                "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (S_t)",
+                f"mean S over the first {early} steps minus mean S over steps {late}..{T - 1} (dual run)",
+                ep("ep_S_early_late", "dual"),
+                ">",
+            )
+        )
+        claims.append(
+            _claim(
+                "G_decays",
+                "S_t and G_t are largest when Sigma_t is large and diminish as Sigma_t contracts (G_t)",
+                f"mean G over the first {early} steps minus mean G over steps {late}..{T - 1} (dual run)",
+                ep("ep_G_early_late", "dual"),
+                ">",
+            )
+        )
+        rise = ep("ep_S_rise_4s", "dual")
+        if np.any(np.isfinite(rise)):
+            claims.append(
+                _claim(
+                    "S_rises_at_4s",
+                    "the sensitivity to the covariance increases again, followed by an increased separation gap "
+                    "(around t = 4 seconds)",
+                    "mean S over t in [3.5, 4.5) s minus mean S over t in [2, 3) s (dual run)",
+                    rise,
+                    ">",
+                )
+            )
+        claims.append(
+            _claim(
+                "S_corr_trSigma",
+                "there is a strong correlation between the separation gap and the covariance trace",
+                "per-episode Spearman correlation of S_t and tr Sigma_t over time (dual run); strong: > 0.5",
+                ep("ep_corr_S_trSigma", "dual"),
+                ">",
+                0.5,
+            )
+        )
+        claims.append(
+            _claim(
+                "S_corr_Morc",
+                "we can observe a correlation between the separation gap and the oracle mismatch of the dual MPC",
+                "per-episode Spearman correlation of S_t and M_orc_t over time (dual run)",
+                ep("ep_corr_S_Morc", "dual"),
+                ">",
+                0.0,
+            )
+        )
+    else:
+        claims.append(_skipped("S_decays", "S_t and G_t diminish as Sigma_t contracts", "needs the dual method"))
+
+    if {"dual", "ce"} <= set(methods):
+
+        def diff(var: str) -> np.ndarray:
+            return ep(var, "dual") - ep(var, "ce")
+
+        claims.append(
+            _claim(
+                "dual_costlier_early",
+                "the initial excitation of the dual MPC leads to higher regulation cost than CE-MPC (up to t = 2 seconds)",
+                f"J_reg(dual) - J_reg(CE) at t = {t_at(2.0):g} s",
+                diff("ep_J_2s"),
+                ">",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_J",
+                "The dual MPC attains a lower cumulative regulation cost than CE-MPC",
+                f"J_reg(dual) - J_reg(CE) at the final step t = {T - 1}",
+                diff("ep_J_final"),
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_better_exploitation",
+                "which in turn leads to better control performance during the exploitation phase (after t = 4 seconds)",
+                f"sum of stage costs from t = {t_at(4.0):g} s to the end, dual minus CE",
+                diff("ep_stage_after_4s"),
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_trSigma",
+                "The dual MPC reduces parameter uncertainty ... faster than CE-MPC",
+                f"tr Sigma(dual) - tr Sigma(CE) at t = {T} (after the last update)",
+                diff("ep_trSigma_T"),
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_Epar",
+                "The dual MPC reduces ... model error faster than CE-MPC",
+                f"E_par(dual) - E_par(CE) at t = {T}",
+                diff("ep_E_par_T"),
+                "<",
+            )
+        )
+        claims.append(
+            _claim(
+                "dual_lower_Morc",
+                "Overall, the dual MPC achieves lower regulation cost and oracle mismatch",
+                "time-mean of M_orc, dual minus CE",
+                diff("ep_M_orc_mean"),
+                "<",
+            )
+        )
+        if "ep_post_J_final" in ds and {"dual", "ce"} <= {str(x) for x in ds["model"].values}:
+            pe, pj = ds["post_E_par"], ds["ep_post_J_final"]
+            claims.append(
+                _claim(
+                    "post_dual_more_accurate",
+                    "the identified model under dual MPC is more accurate",
+                    "post-learning model error E_par, dual-learned minus CE-learned model",
+                    np.asarray(pe.sel(model="dual") - pe.sel(model="ce")),
+                    "<",
+                )
+            )
+            claims.append(
+                _claim(
+                    "post_dual_lower_J",
+                    "and leads to better closed-loop performance even when both controllers use the same cost "
+                    "function (alpha = 0)",
+                    "post-learning J_reg at the final step, dual-learned minus CE-learned model",
+                    np.asarray(pj.sel(model="dual") - pj.sel(model="ce")),
+                    "<",
+                )
+            )
+        else:
+            claims.append(
+                _skipped(
+                    "post_dual_lower_J",
+                    "post-learning: dual's model performs better",
+                    "needs the post-learning evaluation",
+                )
+            )
+    else:
+        claims.append(
+            _skipped(
+                "dual_lower_J",
+                "dual attains a lower cumulative regulation cost than CE",
+                "needs both the dual and the CE method",
+            )
+        )
+    return claims
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "n/a"
+    return f"{x:.4g}"
+
+
+def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
+    """Convexity and certificate facts of the run for the report (either result form)."""
+    out: dict[str, Any] = {}
+    summary = "stat" in ds.dims
+    methods = [str(x) for x in ds["method"].values]
+    if "qp_path_dual" in ds:
+        path = ds["qp_path_dual"].values
+        valid = path >= 0
+        out["nonconvex_fraction"] = {mth: float(np.mean(path[i][valid[i]] == 2)) for i, mth in enumerate(methods)}
+        if "dual" in methods:
+            pd_ = ds["qp_path_dual"].sel({"method": "dual"}).values
+            out["first_convex_step_dual"] = [
+                int(np.argmax(row != 2)) if np.any(row[row >= 0] != 2) else None for row in pd_
+            ]
+    elif summary and "nonconvex_dual" in ds:
+        share = ds["nonconvex_dual"].sel(stat="mean").isel(time=slice(0, -1))
+        out["nonconvex_fraction"] = {mth: float(share.sel({"method": mth}).mean()) for mth in methods}
+    if "kkt_max" in ds:
+        k = ds["kkt_max"].sel(stat="max") if summary else ds["kkt_max"]
+        out["kkt_max"] = float(np.nanmax(k.values))
+    if "lambda_min_L" in ds:
+        lam = ds["lambda_min_L"].sel(stat="min") if summary else ds["lambda_min_L"]
+        out["lambda_min_L_t0"] = float(lam.isel(time=0).values.min())
+    return out
+
+
+def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, command: str | None = None) -> str:
+    """The report as Markdown: setting, claims table, details, diagnostics."""
+    claims = evaluate_claims(ds) if claims is None else claims
+    E = ds.sizes["episode"]
+    T = ds.sizes["time"] - 1
+    n_rep = sum(c.verdict == REPRODUCED for c in claims)
+    n_eval = sum(c.verdict != SKIPPED for c in claims)
+    lines = [
+        "# Reproduction report",
+        "",
+        f"{n_rep} of {n_eval} evaluated claims reproduced; methods {list(map(str, ds['method'].values))}, "
+        f"E = {E} episodes, T = {T} steps, seed = {ds.attrs.get('seed')}, dualmpc {ds.attrs.get('dualmpc_version')}.",
+        "",
+    ]
+    if command:
+        lines += [f"Made by: `{command}`", ""]
+    lines += [
+        "Each statistic is paired over episodes (common noise). Interval: 95% Student-t. "
+        "Verdict 'reproduced' needs the whole interval on the claimed side of the threshold.",
+        "",
+        "| claim | statistic | claimed | mean | 95% CI | median | wins | verdict |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in claims:
+        if c.verdict == SKIPPED:
+            lines.append(f"| {c.quote} | {c.statistic} | | | | | | {c.verdict} |")
+            continue
+        lines.append(
+            f"| {c.quote} | {c.statistic} | {c.direction} {c.threshold:g} | {_fmt(c.mean)} | "
+            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.median)} | {c.wins}/{c.episodes} | **{c.verdict}** |"
+        )
+    diag = diagnostics(ds)
+    lines += ["", "## Convexity and certificates", ""]
+    if "lambda_min_L_t0" in diag:
+        lines.append(
+            f"- smallest eigenvalue of L(Sigma_0): {diag['lambda_min_L_t0']:.6g} "
+            "(the paper asks for L > 0; its alpha = 1 violates it: design note, decision 4)"
+        )
+    if "nonconvex_fraction" in diag:
+        frac = ", ".join(f"{k}: {100 * val:.1f}%" for k, val in diag["nonconvex_fraction"].items())
+        lines.append(
+            f"- share of steps whose dual shadow QP was non-convex (solved exactly by face enumeration): {frac}"
+        )
+    if diag.get("first_convex_step_dual"):
+        fc = [s for s in diag["first_convex_step_dual"] if s is not None]
+        if fc:
+            lines.append(f"- dual run: first step with a convex dual QP: min {min(fc)}, max {max(fc)} over episodes")
+    if "kkt_max" in diag:
+        lines.append(f"- largest relative KKT residual of any QP solved: {diag['kkt_max']:.3g}")
+    lines += [
+        "",
+        "## Mean final values per method",
+        "",
+        "| method | J_reg(T-1) | tr Sigma(T) | E_par(T) | mean M_orc |",
+        "|---|---|---|---|---|",
+    ]
+    for mth in ds["method"].values:
+        d = ds.sel({"method": mth})
+        lines.append(
+            f"| {mth} | {_fmt(float(d['ep_J_final'].mean()))} | {_fmt(float(d['ep_trSigma_T'].mean()))} | "
+            f"{_fmt(float(d['ep_E_par_T'].mean()))} | {_fmt(float(d['ep_M_orc_mean'].mean()))} |"
+        )
+    comparisons = compare_methods(ds)
+    if comparisons:
+        lines += [
+            "",
+            "## Baselines beyond the paper",
+            "",
+            "CE with excitation noise (`ce_excite`), Thompson-sampling MPC (`thompson`) and the dual MPC with the "
+            "covariance propagated over the horizon (`dual_horizon`), each against the paper's dual and CE MPC. "
+            "Paired over episodes (d = method minus the other); 'lower' and 'higher' need the whole 95% interval "
+            "on one side of 0; 'lower' in the last column counts the episodes in which the method's value is lower.",
+            "",
+            "| method | against | statistic | mean | 95% CI | median | lower | verdict |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for cmp in comparisons:
+            lines.append(
+                f"| {cmp.method} | {cmp.against} | {cmp.statistic} | {_fmt(cmp.mean)} | [{_fmt(cmp.ci_low)}, {_fmt(cmp.ci_high)}] "
+                f"| {_fmt(cmp.median)} | {cmp.lower}/{cmp.episodes} | **{cmp.verdict}** |"
+            )
+        sqp = _sqp_lines(ds)
+        if sqp:
+            lines += ["", *sqp]
+    if "ep_post_J_final" in ds:
+        lines += [
+            "",
+            "## Post-learning evaluation (alpha = 0, frozen models)",
+            "",
+            "| model | J_reg(T-1) mean | std | E_par |",
+            "|---|---|---|---|",
+        ]
+        for mdl in ds["model"].values:
+            pj = ds["ep_post_J_final"].sel(model=mdl)
+            lines.append(
+                f"| {mdl} | {_fmt(float(pj.mean()))} | {_fmt(float(pj.std(ddof=1)) if E > 1 else float('nan'))} | "
+                f"{_fmt(float(ds['post_E_par'].sel(model=mdl).mean()))} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def render_table(claims: list[Claim]) -> str:
+    """A compact plain-text table for the terminal."""
+    rows = [("claim", "mean [95% CI]", "wins", "verdict")]
+    for c in claims:
+        if c.verdict == SKIPPED:
+            rows.append((c.key, "", "", c.verdict))
+        else:
+            rows.append(
+                (
+                    c.key,
+                    f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] ({c.direction}{c.threshold:g})",
+                    f"{c.wins}/{c.episodes}",
+                    c.verdict,
+                )
+            )
+    return _text_table(rows)

@@ -1,0 +1,338 @@
+"""The paper's study: learning phase (Algorithm 1, Monte Carlo) and post-learning evaluation.
+
+Two result forms (design note section 4):
+
+* **full** (default): every trace of every episode (:func:`dualmpc.results.dataset.build_dataset`);
+* **summary** (large studies): episodes are computed in chunks and reduced on the fly to
+  per-time statistics over episodes (mean, std, min, max, quantiles; :mod:`dualmpc.results.running`)
+  plus one number per episode for each claim of the report, so memory does not grow with the
+  number of episodes' traces.
+
+Both give the same numbers for the same seed whatever the chunk size or thread count: every
+episode draws its own noise stream and is computed independently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import xarray as xr
+from numpy.typing import NDArray
+
+from dualmpc import _validate as v
+from dualmpc.exceptions import InvalidTypeError
+from dualmpc.model.belief import mat
+from dualmpc.results.dataset import build_dataset, build_summary_dataset
+from dualmpc.results.running import RunningSummary, episode_statistics
+from dualmpc.study.closed_loop import (
+    EVAL_PHASE,
+    LEARN_PHASE,
+    Backend,
+    LearningSpec,
+    episode_noise,
+    method_draws,
+    resolve_backend,
+    resolve_specialize,
+    simulate_learning,
+    simulate_post_learning,
+)
+from dualmpc.study.config import StudyConfig, paper_config
+
+__all__ = ["run_study", "SUMMARY_THRESHOLD"]
+
+SUMMARY_THRESHOLD = 2000
+"""``dualmpc paper`` switches to the summary form above this many episodes (unless told otherwise)."""
+
+_SUMMARISED = ("S", "G", "M_orc", "stage_cost", "info_gain", "info_gain_approx", "lambda_min_L", "lambda_min_H",
+               "lambda_min_H_eps", "kkt_max")  # fmt: skip
+
+
+def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
+    system = cfg.system.build()
+    cost = cfg.cost.build()
+    theta0, Sigma0 = cfg.prior.build(system)
+    s = cfg.study
+    spec = LearningSpec(
+        system=system,
+        cost=cost,
+        theta0=theta0,
+        Sigma0=Sigma0,
+        x0=np.asarray(s.x0, dtype=float),
+        alpha=s.alpha,
+        eps=s.eps,
+        methods=tuple(s.methods),
+        belief_form=s.belief_form,
+        nonconvex=s.nonconvex,
+        excitation_var=s.excitation_var,
+        excitation_decay=s.excitation_decay,
+        horizon_max_iter=s.horizon_max_iter,
+        horizon_tol=s.horizon_tol,
+    )
+    return system, cost, spec
+
+
+_Inputs = tuple[NDArray[np.float64], dict[str, NDArray[np.float64]], NDArray[np.float64] | None]
+
+
+def _episode_inputs(cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.int64]) -> _Inputs:
+    """The random inputs of the given episodes: learning noise, the methods' draws, post-learning noise."""
+    system, s = spec.system, cfg.study
+    noise = episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=LEARN_PHASE)
+    draws = method_draws(s.seed, episodes, s.steps, system.m, system.p, spec.methods)
+    eval_noise = (
+        episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=EVAL_PHASE)
+        if s.post_learning
+        else None
+    )
+    return noise, draws, eval_noise
+
+
+def _run_episodes(
+    cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.int64], *, backend: Backend, threads: int | None,
+    store_belief: bool, specialize: bool, inputs: _Inputs | None = None,
+) -> tuple[dict[str, Any], NDArray[np.float64], dict[str, Any] | None, NDArray[np.float64] | None]:  # fmt: skip
+    """Learning and post-learning for the given episode indices (``inputs``: their :func:`_episode_inputs`)."""
+    system, cost, s = spec.system, spec.cost, cfg.study
+    n = system.n
+    noise, draws, eval_noise = _episode_inputs(cfg, spec, episodes) if inputs is None else inputs
+    learn = simulate_learning(
+        spec, noise, draws=draws, backend=backend, threads=threads, store_belief=store_belief, specialize=specialize
+    )
+    post = post_E = None
+    if s.post_learning:
+        assert eval_noise is not None
+        E = episodes.size
+        thetas = np.concatenate([learn["theta_final"], np.broadcast_to(system.theta, (1, E, system.p))], axis=0)
+        Theta = mat(thetas, n)
+        post = simulate_post_learning(
+            system,
+            cost,
+            Theta[..., :n],
+            Theta[..., n:],
+            spec.x0,
+            eval_noise,
+            backend=backend,
+            threads=threads,
+            specialize=specialize,
+        )
+        post_E = np.linalg.norm(thetas - system.theta, axis=-1)
+    return learn, noise, post, post_E
+
+
+def _summarise_chunk(
+    cfg: StudyConfig,
+    spec: LearningSpec,
+    idx: NDArray[np.int64],
+    inputs: _Inputs,
+    acc: dict[str, RunningSummary],
+    ep_stats: dict[str, list[NDArray[np.float64]]],
+    post_E_all: list[NDArray[np.float64]],
+    post_J_all: list[NDArray[np.float64]],
+    t_seconds: NDArray[np.float64],
+    *,
+    backend: Backend,
+    threads: int | None,
+    specialize: bool,
+    done: int,
+) -> int:
+    """Run the episodes ``idx`` and merge them into the running summaries; return the episodes done."""
+    T = cfg.study.steps
+    learn, _noise, post, post_E = _run_episodes(
+        cfg, spec, idx, backend=backend, threads=threads, store_belief=False, specialize=specialize, inputs=inputs
+    )
+    E_par = np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=-1)
+    per_step = {
+        "x": learn["x"],
+        "u": learn["u"],
+        "E_par": E_par,
+        "tr_Sigma": learn["tr_Sigma"],
+        "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
+        "nonconvex_dual": (learn["qp_path_dual"] == 2).astype(np.float64),
+    }
+    for name in _SUMMARISED:
+        per_step[name] = learn[name]
+    if post is not None:
+        per_step["post_x"] = post["x"]
+        per_step["post_u"] = post["u"]
+        per_step["post_stage_cost"] = post["stage_cost"]
+        post_J = np.cumsum(post["stage_cost"], axis=-1)
+        per_step["post_J_reg"] = post_J
+        post_J_all.append(post_J[..., T - 1])
+        assert post_E is not None
+        post_E_all.append(post_E)
+    for name, arr in per_step.items():
+        acc[name].update(arr, episode_axis=1)  # (methods | models, episodes, ...) as it is
+    for key, val in episode_statistics(learn, t_seconds).items():
+        ep_stats.setdefault(key, []).append(val)
+    return done + idx.size
+
+
+def run_study(
+    config: StudyConfig | None = None,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    backend: Backend = "auto",
+    threads: int | None = None,
+    summary: bool = False,
+    chunk_episodes: int = 4096,
+    episode_range: tuple[int, int] | None = None,
+    specialize: bool | None = None,
+) -> xr.Dataset:
+    """Run the whole study of ``config`` (default: the paper's) and return the results Dataset.
+
+    Learning phase: every applied method of ``config.study.methods`` in closed loop over
+    ``episodes`` episodes of ``steps`` steps with shared noise (Algorithm 1). Post-learning
+    (design decision 9): each method's final posterior mean, and the true model, drive CE MPC
+    (``alpha = 0``) from ``x0`` for ``steps`` steps with fresh noise shared across models.
+
+    Parameters
+    ----------
+    config : StudyConfig, optional
+    progress : callable, optional
+        ``progress(done, total)`` over episodes.
+    backend : {"auto", "numba", "numpy"}
+        Compiled kernels or the numpy reference path; they agree to rounding (about 1e-12,
+        checked by the tests). ``"auto"`` uses numpy for studies of fewer than
+        :data:`dualmpc.study.closed_loop.SMALL_WORK` item-steps (methods x episodes x steps; the paper's
+        study is 6,000) and the compiled kernels above.
+    threads : int, optional
+        Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).
+    summary : bool
+        Return the summary form (statistics over episodes per time, computed chunk by chunk)
+        instead of every trace.
+    chunk_episodes : int
+        Episodes per chunk in the summary form (memory ~ chunk size, not total episodes).
+    episode_range : (int, int), optional
+        Compute only episodes ``a .. b-1`` of the study (``0 <= a < b <= episodes``; default all).
+        Episode ``e`` has the same numbers whatever range it is computed in (its own noise
+        stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep.core`).
+        The result's ``episode`` dimension then has ``b - a`` entries.
+    specialize : bool, optional
+        Run the compiled kernels built for this system's sizes (the same numbers, 1.6-1.7x
+        faster per step, one compilation of about 35 s per size the first time;
+        :data:`dualmpc.study.closed_loop.SPECIALIZE_WORK`). Default: when the whole study (not a
+        chunk or range of it) has at least ``SPECIALIZE_WORK`` item-steps.
+
+    Returns
+    -------
+    xarray.Dataset
+        See :mod:`dualmpc.results.dataset` for the variables of both forms.
+    """
+    cfg = paper_config() if config is None else config
+    if not isinstance(cfg, StudyConfig):
+        raise InvalidTypeError(f"config: expected a StudyConfig, found {type(cfg).__name__}")
+    cfg.validate()
+    chunk = v.integer("chunk_episodes", chunk_episodes, low=1)
+    ep_lo, ep_hi = (0, cfg.study.episodes) if episode_range is None else episode_range
+    ep_lo = v.integer("episode_range[0]", ep_lo, low=0)
+    ep_hi = v.integer("episode_range[1]", ep_hi, low=ep_lo + 1, high=cfg.study.episodes)
+    system, _cost, spec = _setup(cfg)
+    s = cfg.study
+    n, m = system.n, system.m
+    work = len(s.methods) * s.episodes * s.steps
+    used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work)
+    spz = resolve_specialize(specialize, work)
+    t_seconds = np.asarray(cfg.system.Ts * np.arange(s.steps + 1), dtype=np.float64)
+    methods = list(s.methods)
+    models = [*methods, "true"]
+
+    from dualmpc._version import __version__
+
+    attrs: dict[str, Any] = {
+        "title": "dualmpc study: dual vs certainty-equivalent MPC (Baltussen et al.)",
+        "config_toml": cfg.to_toml(),
+        "seed": int(s.seed),
+        "seed_entropy": str(np.random.SeedSequence(s.seed).entropy),
+        "noise_streams": "SeedSequence(seed, spawn_key=(phase, episode)), phase 0 learning, 1 post-learning; "
+        "2 excitation of ce_excite, 3 posterior samples of thompson",
+        "dualmpc_version": __version__,
+        "system_name": system.name,
+        "theta_star": system.theta.tolist(),
+        "backend": used,
+    }
+
+    if not summary:
+        episodes = np.arange(ep_lo, ep_hi)
+        learn, noise, post, post_E = _run_episodes(
+            cfg, spec, episodes, backend=used, threads=threads, store_belief=True, specialize=spz
+        )
+        if progress is not None:
+            progress(episodes.size, episodes.size)
+        attrs["form"] = "full"
+        return build_dataset(
+            learn=learn,
+            post=post,
+            noise=noise,
+            methods=methods,
+            models=models,
+            n=n,
+            m=m,
+            Ts=cfg.system.Ts,
+            attrs=attrs,
+            post_E_par=post_E,
+            episode_stats=episode_statistics(learn, t_seconds),
+        )
+
+    M, T = len(methods), s.steps
+    acc: dict[str, RunningSummary] = {
+        "x": RunningSummary((M, T + 1, n)),
+        "u": RunningSummary((M, T, m)),
+        "E_par": RunningSummary((M, T + 1)),
+        "tr_Sigma": RunningSummary((M, T + 1)),
+        "J_reg": RunningSummary((M, T)),
+        "nonconvex_dual": RunningSummary((M, T)),
+    }
+    for name in _SUMMARISED:
+        acc[name] = RunningSummary((M, T))
+    if s.post_learning:
+        K = len(models)
+        acc["post_x"] = RunningSummary((K, T + 1, n))
+        acc["post_u"] = RunningSummary((K, T, m))
+        acc["post_stage_cost"] = RunningSummary((K, T))
+        acc["post_J_reg"] = RunningSummary((K, T))
+    ep_stats: dict[str, list[NDArray[np.float64]]] = {}
+    post_E_all: list[NDArray[np.float64]] = []
+    post_J_all: list[NDArray[np.float64]] = []
+    done = 0
+    starts = list(range(ep_lo, ep_hi, chunk))
+
+    def chunk_idx(start: int) -> NDArray[np.int64]:
+        return np.arange(start, min(ep_hi, start + chunk))
+
+    # The next chunk's noise is drawn on a second thread while this chunk runs: drawing holds
+    # the GIL, the kernels do not, so it fills the cores' idle moments (the numbers are the
+    # same, each episode has its own stream).
+    prefetch = ThreadPoolExecutor(max_workers=1)
+    try:
+        pending = prefetch.submit(_episode_inputs, cfg, spec, chunk_idx(starts[0]))
+        for ci, start in enumerate(starts):
+            idx = chunk_idx(start)
+            inputs = pending.result()
+            if ci + 1 < len(starts):
+                pending = prefetch.submit(_episode_inputs, cfg, spec, chunk_idx(starts[ci + 1]))
+            done = _summarise_chunk(
+                cfg, spec, idx, inputs, acc, ep_stats, post_E_all, post_J_all, t_seconds,
+                backend=used, threads=threads, specialize=spz, done=done,
+            )  # fmt: skip
+            if progress is not None:
+                progress(done, ep_hi - ep_lo)
+    finally:
+        prefetch.shutdown(wait=True, cancel_futures=True)
+    attrs["form"] = "summary"
+    attrs["chunk_episodes"] = chunk
+    return build_summary_dataset(
+        stats={name: a.result() for name, a in acc.items()},
+        episode_stats={k: np.concatenate(vals, axis=-1) for k, vals in ep_stats.items()},
+        post_E_par=np.concatenate(post_E_all, axis=-1) if post_E_all else None,
+        post_J_final=np.concatenate(post_J_all, axis=-1) if post_J_all else None,
+        methods=methods,
+        models=models,
+        n=n,
+        m=m,
+        episodes=ep_hi - ep_lo,
+        Ts=cfg.system.Ts,
+        attrs=attrs,
+    )
