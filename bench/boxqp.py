@@ -74,12 +74,12 @@ from typing import Any
 import daqp
 import numba
 import numpy as np
-from dualmpc.study.closed_loop import default_threads
 
 from dualmpc._numba import boxqp as FK
 from dualmpc._numba import closed_loop as K
 from dualmpc.qp.box import BoxQPSolution, BoxQPWorkspace, solve_box_qp
 from dualmpc.qp.condense import condense
+from dualmpc.study.closed_loop import default_threads
 
 PD_TOL = 1e-12  # solve_box_qp's defaults, passed to the raw kernel
 TOL = 1e-10
@@ -734,10 +734,9 @@ def workspace_overhead(ps: ProblemSet) -> None:
 
 def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     """Time the pieces of the lean path of solve_box_qp for one problem (k, k) (replicated from boxqp.py)."""
-    from dualmpc.study.closed_loop import _run_split, resolve_backend
-
     from dualmpc import _validate as v
     from dualmpc.qp.box import _block_size
+    from dualmpc.study.closed_loop import _run_split, resolve_backend
 
     k = ps.k
     H1, f1, l1, u1 = ps.H[0], ps.f[0], ps.lb[0], ps.ub[0]
@@ -799,9 +798,8 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     require = ("C", "W", "A")
 
     def imports() -> None:
-        from dualmpc.study.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
-
         from dualmpc import _boxqp_fast  # noqa: F401
+        from dualmpc.study.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
 
     def solution() -> BoxQPSolution:
         return BoxQPSolution(

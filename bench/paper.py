@@ -39,10 +39,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="repeats of the dualmpc run (best is reported)")
     args = ap.parse_args()
 
+    import dualmpc
     from dualmpc.study.config import paper_config
     from dualmpc.study.run import run_study
-
-    import dualmpc
 
     print(f"machine: {os.cpu_count()} cores, {platform.machine()}, python {platform.python_version()}, "
           f"dualmpc {dualmpc.__version__}")  # fmt: skip

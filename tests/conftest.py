@@ -6,10 +6,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from dualmpc.study.config import StudyConfig
 from numpy.typing import NDArray
 
 import dualmpc as dm
+from dualmpc.study.config import StudyConfig
 
 F64 = NDArray[np.float64]
 

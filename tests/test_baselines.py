@@ -5,17 +5,17 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
+
+from dualmpc.analysis.report import BASELINES, compare_methods, render_markdown
+from dualmpc.exceptions import OutOfRangeError
+from dualmpc.model.belief import mat
+from dualmpc.model.systems import SYSTEMS
 from dualmpc.policies.base import DualPolicy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
 from dualmpc.policies.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
 from dualmpc.study.closed_loop import ALL_METHODS, PAPER_METHODS, method_draws
 from dualmpc.study.config import StudyConfig, load_config, paper_config, preset_config
 from dualmpc.study.run import run_study
-
-from dualmpc.analysis.report import BASELINES, compare_methods, render_markdown
-from dualmpc.exceptions import OutOfRangeError
-from dualmpc.model.belief import mat
-from dualmpc.model.systems import SYSTEMS
 
 SHORT = {"steps": 12, "episodes": 3}
 EXTRA = [m for m in ALL_METHODS if m not in PAPER_METHODS]

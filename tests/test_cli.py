@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dualmpc.results.dataset import read_results
-from dualmpc.study.config import load_config, paper_config
 
 from dualmpc.cli import main
+from dualmpc.results.dataset import read_results
+from dualmpc.study.config import load_config, paper_config
 
 
 def test_config_prints_the_paper_preset(capsys, tmp_path):

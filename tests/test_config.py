@@ -6,9 +6,9 @@ import tomllib
 
 import numpy as np
 import pytest
-from dualmpc.study.config import StudyConfig, load_config, paper_config
 
 import dualmpc as dm
+from dualmpc.study.config import StudyConfig, load_config, paper_config
 
 
 def test_paper_defaults_are_the_papers_numbers():

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+import dualmpc as dm
 from dualmpc.study.config import paper_config
 from dualmpc.study.evaluate import evaluate_policy
 from dualmpc.study.run import run_study
-
-import dualmpc as dm
 
 
 @pytest.fixture(scope="module")

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.stats
-from dualmpc.policies.base import CEPolicy
-from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 
 import dualmpc as dm
 from dualmpc.exceptions import InvalidTypeError, NotPositiveDefiniteError, OutOfRangeError
+from dualmpc.policies.base import CEPolicy
+from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense
 

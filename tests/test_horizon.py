@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
+import dualmpc as dm
+from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError
+from dualmpc.model.information import info_weight
 from dualmpc.policies.base import CEPolicy, DualPolicy
 from dualmpc.policies.horizon import (
     SQP_CONVERGED,
@@ -17,10 +21,6 @@ from dualmpc.policies.horizon import (
     horizon_objective,
     predict_covariances,
 )
-
-import dualmpc as dm
-from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError
-from dualmpc.model.information import info_weight
 from dualmpc.qp.condense import condense, condense_stages, mpc_cost
 
 SEED = 20261214

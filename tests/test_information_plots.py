@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from matplotlib.figure import Figure
+
+import dualmpc as dm
 from dualmpc.plots.information import fig_information, information_totals, save_information_figure
 from dualmpc.results.dataset import ResultsError
 from dualmpc.study.config import paper_config, preset_config
 from dualmpc.study.run import run_study
-from matplotlib.figure import Figure
-
-import dualmpc as dm
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PDF_SIGNATURE = b"%PDF-"

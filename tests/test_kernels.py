@@ -12,13 +12,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
-from dualmpc.study.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
-from dualmpc.study.config import paper_config
-from dualmpc.study.run import run_study
 
 import dualmpc as dm
 from conftest import _indefinite_box_qps as _indefinite  # one generator for both modules
 from conftest import three_state_two_input_config as _custom_config
+from dualmpc.study.closed_loop import LEARN_PHASE, LearningSpec, episode_noise, simulate_learning
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 pytest.importorskip("numba")
 

@@ -14,6 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from matplotlib.axes import Axes
+from matplotlib.colors import to_hex, to_rgba
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Patch
+
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.plots.paper import (
     FIGURE_NAMES,
     METHOD_COLORS,
@@ -26,13 +33,6 @@ from dualmpc.plots.paper import (
 from dualmpc.results.dataset import ResultsError, read_results, write_results
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.run import run_study
-from matplotlib.axes import Axes
-from matplotlib.colors import to_hex, to_rgba
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.patches import Patch
-
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 PDF_SIGNATURE = b"%PDF-"

@@ -5,8 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.stats
-from dualmpc.study.config import paper_config
-from dualmpc.study.run import run_study
 
 from dualmpc.analysis.report import (
     INCONCLUSIVE,
@@ -19,6 +17,8 @@ from dualmpc.analysis.report import (
     render_markdown,
     render_table,
 )
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 
 def test_interval_matches_scipy():

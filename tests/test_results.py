@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+
+import dualmpc as dm
 from dualmpc.results.dataset import VARIABLES, ResultsError, read_results, write_results
 from dualmpc.study.config import load_config, paper_config
 from dualmpc.study.run import run_study
-
-import dualmpc as dm
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

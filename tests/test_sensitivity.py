@@ -12,8 +12,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import xarray as xr
-from dualmpc.study.config import paper_config
-from dualmpc.study.run import run_study
 
 import dualmpc as dm
 from dualmpc.analysis.sensitivity import (
@@ -23,6 +21,8 @@ from dualmpc.analysis.sensitivity import (
     dual_sensitivity,
 )
 from dualmpc.model.belief import mat
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 S2 = 5e-4
 H_FD = 1e-6

@@ -7,11 +7,11 @@ import itertools
 import numpy as np
 import pytest
 import xarray as xr
-from dualmpc.study.config import StudyConfig, paper_config
-from dualmpc.study.run import run_study
 
 import dualmpc as dm
 from conftest import daqp_box_qp, three_state_two_input_config
+from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.run import run_study
 
 STEPS = 40
 EPISODES = 3

@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from dualmpc.results.dataset import read_results
-from dualmpc.results.running import STATS, RunningSummary, episode_statistics
-from dualmpc.study.config import paper_config
-from dualmpc.study.run import run_study
 
 import dualmpc as dm
 from dualmpc.analysis.report import evaluate_claims
 from dualmpc.cli import main
+from dualmpc.results.dataset import read_results
+from dualmpc.results.running import STATS, RunningSummary, episode_statistics
+from dualmpc.study.config import paper_config
+from dualmpc.study.run import run_study
 
 
 def test_running_summary_matches_numpy_over_chunks():
@@ -193,6 +193,7 @@ def test_bins_are_defined_by_the_edge_values():
 
 def test_rankdata_equals_scipy():
     import scipy.stats
+
     from dualmpc.results.running import _rankdata
 
     rng = np.random.default_rng(np.random.SeedSequence(13))

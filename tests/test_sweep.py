@@ -18,6 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import xarray as xr
+from matplotlib.figure import Figure
+
+from dualmpc.cli import main
+from dualmpc.exceptions import ConfigError, NonFiniteError, OutOfRangeError, UnknownKeywordError
 from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
 from dualmpc.results.running import EPISODE_VARIABLES, STATS
 from dualmpc.study.config import StudyConfig, paper_config
@@ -40,10 +44,6 @@ from dualmpc.sweep.core import (
     run_sweep,
     where_dual_beats_ce,
 )
-from matplotlib.figure import Figure
-
-from dualmpc.cli import main
-from dualmpc.exceptions import ConfigError, NonFiniteError, OutOfRangeError, UnknownKeywordError
 
 STEPS = 12
 EPISODES = 6

@@ -26,7 +26,7 @@ _LOG2_MANT = np.log2(1.0 + (np.arange(1024) + 0.5) / 1024.0)  # log2 of the mant
 
 
 @njit(cache=True, nogil=True)
-def summary_update(v, vi, lo, hi, edges, count, mean, m2, vmin, vmax, hist):  # type: ignore[no-untyped-def]
+def summary_update(v, vi, lo, hi, edges, count, mean, m2, vmin, vmax, hist):
     """Merge cells ``lo .. hi-1`` of the chunk ``v`` (groups, e, inner) into the running arrays in place.
 
     Cell ``c = g * inner + i`` is ``v[g, :, i]`` over the chunk's ``e`` episodes (a chunk shaped
@@ -110,7 +110,7 @@ def summary_update(v, vi, lo, hi, edges, count, mean, m2, vmin, vmax, hist):  # 
 
 
 @njit(cache=True, nogil=True)
-def rank_rows(a, lo, hi, out):  # type: ignore[no-untyped-def]
+def rank_rows(a, lo, hi, out):
     """Average ranks (1-based, ties given their mean rank) of rows ``lo .. hi-1`` of ``a`` (rows, n) into ``out``.
 
     A row holding a NaN gets NaN ranks. Ranks are exact (integers and halves), so these are the
