@@ -77,9 +77,9 @@ import numpy as np
 
 from dualmpc._numba import boxqp as FK
 from dualmpc._numba import closed_loop as K
+from dualmpc._runtime import default_threads
 from dualmpc.qp.box import BoxQPSolution, BoxQPWorkspace, solve_box_qp
 from dualmpc.qp.condense import condense
-from dualmpc.study.closed_loop import default_threads
 
 PD_TOL = 1e-12  # solve_box_qp's defaults, passed to the raw kernel
 TOL = 1e-10
@@ -735,8 +735,8 @@ def workspace_overhead(ps: ProblemSet) -> None:
 def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     """Time the pieces of the lean path of solve_box_qp for one problem (k, k) (replicated from boxqp.py)."""
     from dualmpc import _validate as v
+    from dualmpc._runtime import resolve_backend, run_split
     from dualmpc.qp.box import _block_size
-    from dualmpc.study.closed_loop import _run_split, resolve_backend
 
     k = ps.k
     H1, f1, l1, u1 = ps.H[0], ps.f[0], ps.lb[0], ps.ub[0]
@@ -799,7 +799,7 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
 
     def imports() -> None:
         from dualmpc import _boxqp_fast  # noqa: F401
-        from dualmpc.study.closed_loop import _run_split, default_threads, resolve_backend  # noqa: F401
+        from dualmpc._runtime import default_threads, resolve_backend, run_split  # noqa: F401
 
     def solution() -> BoxQPSolution:
         return BoxQPSolution(
@@ -836,8 +836,8 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
         ("_block_size(nb, threads, k)", lambda: _block_size(1, nthreads, k)),
         ("default_threads() (os.environ + sched_getaffinity)", default_threads),
         (
-            "_run_split(no-op, 1, threads) (no thread pool at nb = 1)",
-            lambda: _run_split(lambda a, b: None, 1, nthreads),
+            "run_split(no-op, 1, threads) (no thread pool at nb = 1)",
+            lambda: run_split(lambda a, b: None, 1, nthreads),
         ),
         ("FK.boxqp_range call, 1 problem (kernel incl. numba dispatch of 24 arguments)", kern1),
         ("BoxQPSolution(...) with 8 reshapes", solution),
@@ -856,11 +856,11 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
         f"{kr.n:,}: call overhead (dispatch of 24 arguments, scratch allocated) "
         f"~{(t_k1 - best) * 1e6:.2f} us"
     )
-    print("  thread split of larger batches (_run_split with a no-op fn, pure overhead):")
+    print("  thread split of larger batches (run_split with a no-op fn, pure overhead):")
     for nb in (100, 10_000):
-        t = _per_call(lambda nb=nb: _run_split(lambda a, b: None, nb, nthreads), n=200)
+        t = _per_call(lambda nb=nb: run_split(lambda a, b: None, nb, nthreads), n=200)
         print(
-            f"    {f'_run_split(no-op, {nb:,}, threads={nthreads})':72s} {t * 1e6:8.2f} us = {t / nb * 1e6:.3f} us per QP"
+            f"    {f'run_split(no-op, {nb:,}, threads={nthreads})':72s} {t * 1e6:8.2f} us = {t / nb * 1e6:.3f} us per QP"
         )
     # validation pieces (the default path also computes lambda_min, which costs little at k = 3)
     Ha = v.array("H", H1, (None, None))

@@ -13,8 +13,9 @@ from dualmpc.model.systems import SYSTEMS
 from dualmpc.policies.base import DualPolicy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
 from dualmpc.policies.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
-from dualmpc.study.closed_loop import ALL_METHODS, PAPER_METHODS, method_draws
 from dualmpc.study.config import StudyConfig, load_config, paper_config, preset_config
+from dualmpc.study.methods import ALL_METHODS, PAPER_METHODS
+from dualmpc.study.noise import method_draws
 from dualmpc.study.run import run_study
 
 SHORT = {"steps": 12, "episodes": 3}

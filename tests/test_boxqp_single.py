@@ -68,22 +68,13 @@ def _assert_same_as_batch(u, res, active, sol):
     np.testing.assert_allclose(res["objective"], sol.objective, rtol=1e-12, atol=1e-12)
 
 
-def test_layout_constants_match_the_kernel():
+def test_work_array_layout():
+    from dualmpc import _codes as C
     from dualmpc._numba import closed_loop as K
 
-    pairs = [
-        (boxqp._W_WARM, K.W_WARM),
-        (boxqp._W_STATUS, K.W_STATUS),
-        (boxqp._W_PATH, K.W_PATH),
-        (boxqp._W_KKT, K.W_KKT),
-        (boxqp._W_LAM, K.W_LAM),
-        (boxqp._W_ITERS, K.W_ITERS),
-        (boxqp._W_OBJECTIVE, K.W_OBJECTIVE),
-    ]
-    assert all(a == b for a, b in pairs)
     for k in (1, 3, 12, 50):  # the int64 and int8 views of the work array lie after the float64 scratch, inside it
         size, o_int, o_byte = K.single_layout(k)
-        assert o_int >= K.W_SCRATCH + 3 * k * k + 4 * k and o_byte >= 8 * (o_int + k) and 8 * size >= o_byte + 2 * k
+        assert o_int >= C.W_SCRATCH + 3 * k * k + 4 * k and o_byte >= 8 * (o_int + k) and 8 * size >= o_byte + 2 * k
     assert "BoxQPWorkspace" in dm.__all__ and dm.BoxQPWorkspace is boxqp.BoxQPWorkspace
 
 

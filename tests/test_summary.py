@@ -182,12 +182,12 @@ def test_compiled_summary_update_equals_the_numpy_path():
 
 
 def test_bins_are_defined_by_the_edge_values():
-    from dualmpc.results.running import _EDGE_VALUES, _NSIDE, _bin_index
+    from dualmpc.results.running import _EDGE_VALUES, _NSIDE, bin_index
 
     rng = np.random.default_rng(np.random.SeedSequence(12))
     v = np.abs(_hard_values(rng).reshape(-1))
     v = v[np.isfinite(v) & (v >= 1e-12) & (v < 1e12)]
-    j = _bin_index(v) - (_NSIDE + 1)
+    j = bin_index(v) - (_NSIDE + 1)
     assert np.all(_EDGE_VALUES[j] <= v) and np.all(v < _EDGE_VALUES[j + 1])
 
 

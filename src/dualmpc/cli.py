@@ -227,8 +227,8 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from dualmpc.sweep.core import (
         RESULT_FILE,
         SweepProgress,
-        _check_scheduler,
         alpha_preset,
+        check_scheduler,
         collect_sweep,
         load_sweep_config,
         render_sweep_report,
@@ -240,7 +240,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     changes = {k: getattr(args, k) for k in ("episodes", "steps") if getattr(args, k) is not None}
     if changes or args.chunk_episodes is not None:
         sweep = sweep.replace(chunk_episodes=args.chunk_episodes, **changes)
-    _check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made
+    check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made
     out: Path = args.out if args.out is not None else Path(sweep.out or Path("results") / "sweep")
     _check_out_dir(out)
     command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)

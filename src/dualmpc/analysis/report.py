@@ -131,7 +131,7 @@ def compare_methods(ds: xr.Dataset) -> list[Comparison]:
                     )
                 )
             for desc, d in rows:
-                mean, lo, hi = _t_interval(d)
+                mean, lo, hi = t_interval(d)
                 finite = d[np.isfinite(d)]
                 lower = int(np.sum(finite < 0))
                 if not np.isfinite(lo) or lo <= 0.0 <= hi:
@@ -189,7 +189,7 @@ def _text_table(rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(out)
 
 
-def _t_interval(d: np.ndarray) -> tuple[float, float, float]:
+def t_interval(d: np.ndarray) -> tuple[float, float, float]:
     d = d[np.isfinite(d)]
     mean = float(np.mean(d)) if d.size else float("nan")
     if d.size < 2:
@@ -203,7 +203,7 @@ def _claim(
     key: str, quote: str, statistic: str, d: np.ndarray, direction: str, threshold: float = 0.0, unit: str = ""
 ) -> Claim:
     d = np.asarray(d, dtype=float)
-    mean, lo, hi = _t_interval(d)
+    mean, lo, hi = t_interval(d)
     finite = d[np.isfinite(d)]
     wins = int(np.sum(finite < threshold)) if direction == "<" else int(np.sum(finite > threshold))
     median = float(np.median(finite)) if finite.size else float("nan")

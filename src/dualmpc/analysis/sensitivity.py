@@ -60,7 +60,7 @@ from numpy.typing import ArrayLike, NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from dualmpc.model.belief import mat
-from dualmpc.model.information import _info_weight, _max_alpha_pencil
+from dualmpc.model.information import info_weight_unchecked, max_alpha_pencil
 from dualmpc.policies.base import MPCCost
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense
@@ -291,7 +291,7 @@ def _dual_sensitivity(
     backend: Literal["auto", "numba", "numpy"],
 ) -> DualSensitivity:
     n, m, N = cost.n, cost.m, cost.N
-    W = _info_weight(Sigma, sigma_w2, n)
+    W = info_weight_unchecked(Sigma, sigma_w2, n)
     ce = condense(A, B, x, cost.stage, cost.P, N)
     cw = condense(A, B, x, W, np.zeros_like(cost.P), N)
     batch = np.broadcast_shapes(ce.H.shape[:-2], ce.f.shape[:-1], cw.H.shape[:-2], cw.f.shape[:-1])
@@ -305,7 +305,7 @@ def _dual_sensitivity(
     w_eps = np.full(batch, alpha * (1.0 + eps))
     dw = np.full(batch, alpha)
     if clip_fraction is not None and alpha > 0.0:
-        cap = clip_fraction * np.broadcast_to(_max_alpha_pencil(ce.H, cw.H), batch)
+        cap = clip_fraction * np.broadcast_to(max_alpha_pencil(ce.H, cw.H), batch)
         w0 = np.minimum(alpha, cap)
         # DualPolicy clips alpha against the Hessian of (1 + eps) Sigma, whose H_W is (1 + eps) H_W
         w_eps = (1.0 + eps) * np.minimum(alpha, cap / (1.0 + eps))

@@ -62,7 +62,7 @@ def regressor(z: ArrayLike, n: int) -> F64:
     return (za[..., None, :, None] * eye[:, None, :]).reshape(*za.shape[:-1], n, za.shape[-1] * n)
 
 
-def _sigma_phi_t(Sigma: F64, z: F64, n: int) -> F64:
+def sigma_phi_t(Sigma: F64, z: F64, n: int) -> F64:
     """``Sigma Phi'`` without forming ``Phi``: (..., p, p), (..., d) -> (..., p, n)."""
     p = Sigma.shape[-1]
     d = p // n
@@ -70,7 +70,7 @@ def _sigma_phi_t(Sigma: F64, z: F64, n: int) -> F64:
     return np.einsum("...ajk,...j->...ak", S, z)
 
 
-def _phi_m(M: F64, z: F64, n: int) -> F64:
+def phi_times(M: F64, z: F64, n: int) -> F64:
     """``Phi M`` for M of shape (..., p, k): returns (..., n, k)."""
     p = M.shape[-2]
     d = p // n
@@ -82,7 +82,7 @@ def _sym(M: F64) -> F64:
     return 0.5 * (M + np.swapaxes(M, -1, -2))
 
 
-def _update(theta: F64, Sigma: F64, z: F64, x_next: F64, sigma_w2: float, form: str) -> tuple[F64, F64]:
+def blr_update_unchecked(theta: F64, Sigma: F64, z: F64, x_next: F64, sigma_w2: float, form: str) -> tuple[F64, F64]:
     """Unchecked BLR update (all arrays already validated and broadcastable)."""
     n = x_next.shape[-1]
     if form == "information":
@@ -99,12 +99,12 @@ def _update(theta: F64, Sigma: F64, z: F64, x_next: F64, sigma_w2: float, form: 
         Sigma_new = np.swapaxes(ci, -1, -2) @ ci
         theta_new = np.einsum("...ij,...j->...i", Sigma_new, eta_new)
         return theta_new, _sym(Sigma_new)
-    SPt = _sigma_phi_t(Sigma, z, n)  # Sigma Phi', (..., p, n)
-    Nmat = sigma_w2 * np.eye(n) + _phi_m(SPt, z, n)  # eq:S
+    SPt = sigma_phi_t(Sigma, z, n)  # Sigma Phi', (..., p, n)
+    Nmat = sigma_w2 * np.eye(n) + phi_times(SPt, z, n)  # eq:S
     Nmat = _sym(Nmat)
     # K = Sigma Phi' N^{-1}  (eq:K), via a solve with the symmetric N
     K = np.swapaxes(np.linalg.solve(Nmat, np.swapaxes(SPt, -1, -2)), -1, -2)
-    pred = _phi_m(theta[..., :, None], z, n)[..., 0]
+    pred = phi_times(theta[..., :, None], z, n)[..., 0]
     theta_new = theta + np.einsum("...pk,...k->...p", K, x_next - pred)  # eq:theta_update
     if form == "covariance":
         Sigma_new = Sigma - K @ np.swapaxes(SPt, -1, -2)  # eq:Sigma_update: Sigma - K Phi Sigma
@@ -163,7 +163,7 @@ def blr_update(
     p = n * d
     th = v.array("theta", theta, (p,))
     S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
-    return _update(th, S, za, xn, s2, form)
+    return blr_update_unchecked(th, S, za, xn, s2, form)
 
 
 def information_gain(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, n: int) -> F64:
@@ -181,7 +181,7 @@ def information_gain(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, n: int)
     za = v.array("z", z, (None,))
     p = n * za.shape[-1]
     S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
-    Nmat = _sym(s2 * np.eye(n) + _phi_m(_sigma_phi_t(S, za, n), za, n)) / s2
+    Nmat = _sym(s2 * np.eye(n) + phi_times(sigma_phi_t(S, za, n), za, n)) / s2
     _, logdet = np.linalg.slogdet(Nmat)
     return np.asarray(logdet)
 

@@ -20,7 +20,7 @@ __all__ = ["info_weight", "max_alpha_hessian", "max_alpha_stage", "stage_matrix"
 F64 = NDArray[np.float64]
 
 
-def _info_weight(Sigma: F64, sigma_w2: float, n: int) -> F64:
+def info_weight_unchecked(Sigma: F64, sigma_w2: float, n: int) -> F64:
     p = Sigma.shape[-1]
     d = p // n
     S = Sigma.reshape(*Sigma.shape[:-2], d, n, d, n)
@@ -52,7 +52,7 @@ def info_weight(Sigma: ArrayLike, *, sigma_w2: float, n: int) -> F64:
     if S.shape[-2] != p or p % nn:
         raise ShapeError(f"Sigma: expected shape (..., p, p) with p a multiple of n = {nn}, found {S.shape}")
     S = v.positive_definite("Sigma", S, semi=True)
-    return _info_weight(S, s2, nn)
+    return info_weight_unchecked(S, s2, nn)
 
 
 def stage_matrix(Q: F64, R: F64, W: F64 | None = None, alpha: float = 0.0) -> F64:
@@ -66,7 +66,7 @@ def stage_matrix(Q: F64, R: F64, W: F64 | None = None, alpha: float = 0.0) -> F6
     return M - alpha * W
 
 
-def _max_alpha_pencil(M: F64, K: F64) -> F64:
+def max_alpha_pencil(M: F64, K: F64) -> F64:
     """Sup of ``alpha >= 0`` with ``M - alpha K`` positive definite, for PD ``M`` and symmetric ``K``.
 
     ``M - alpha K > 0`` iff ``alpha * lambda_max(C^{-1} K C^{-T}) < 1`` with ``M = C C'``;
@@ -93,7 +93,7 @@ def max_alpha_stage(Sigma: ArrayLike, *, Q: ArrayLike, R: ArrayLike, sigma_w2: f
     Qa = v.positive_definite("Q", v.array("Q", Q, (None, None), batch=False))
     Ra = v.positive_definite("R", v.array("R", R, (None, None), batch=False))
     W = info_weight(Sigma, sigma_w2=sigma_w2, n=Qa.shape[0])
-    return _max_alpha_pencil(stage_matrix(Qa, Ra), W)
+    return max_alpha_pencil(stage_matrix(Qa, Ra), W)
 
 
 def max_alpha_hessian(
@@ -129,4 +129,4 @@ def max_alpha_hessian(
     H_ce = condense(Aa, Ba, x0, stage_matrix(Qa, Ra), Pa, Nn).H
     # H_W: the Hessian of sum_k z_k' W z_k (no terminal term), so H(alpha) = H_ce - alpha H_W
     H_w = condense(Aa, Ba, x0, W, np.zeros_like(Pa), Nn).H
-    return _max_alpha_pencil(H_ce, H_w)
+    return max_alpha_pencil(H_ce, H_w)

@@ -51,10 +51,10 @@ from dualmpc.plots.paper import (
     _names,
     _new_figure,
     _output_target,
-    _save_atomic,
     _time_axis,
     _time_series,
     _valid_steps,
+    save_figure_atomic,
 )
 from dualmpc.results.dataset import ResultsError
 
@@ -237,7 +237,7 @@ def save_information_figure(
     written = []
     for i, fmt in enumerate(fmts):
         target = folder / f"{INFORMATION_FIGURE}.{fmt}"
-        _save_atomic(fig, target, fmt)
+        save_figure_atomic(fig, target, fmt)
         written.append(target)
         if i == 0:
             fig.set_layout_engine("none")  # layout solved by the first draw; keep it (as plots.save_figures)

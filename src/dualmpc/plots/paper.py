@@ -839,7 +839,7 @@ _FIGURES: dict[str, Callable[[xr.Dataset], Figure]] = {
 }
 
 
-def _save_atomic(fig: Figure, target: Path, fmt: str) -> None:
+def save_figure_atomic(fig: Figure, target: Path, fmt: str) -> None:
     """Save ``fig`` to a temporary file beside ``target``, then rename it onto ``target``."""
     tmp = target.parent / f".{target.name}.{os.getpid()}.tmp"
     try:
@@ -982,7 +982,7 @@ def _render_group(stems: Sequence[str]) -> None:
 def _render_one(ds: xr.Dataset, stem: str, folder: Path, fmts: Sequence[str]) -> None:
     fig = _FIGURES[stem](ds)
     for i, fmt in enumerate(fmts):
-        _save_atomic(fig, folder / f"{stem}.{fmt}", fmt)
+        save_figure_atomic(fig, folder / f"{stem}.{fmt}", fmt)
         if i == 0:
             # the constrained layout has been solved by the first draw; keep it for the other
             # formats instead of solving it again (same positions, a fraction of the time)

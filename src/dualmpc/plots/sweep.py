@@ -26,7 +26,7 @@ from matplotlib.patches import Patch
 from numpy.typing import NDArray
 
 from dualmpc.exceptions import ConfigError, InvalidTypeError
-from dualmpc.plots.paper import METHOD_COLORS, _save_atomic
+from dualmpc.plots.paper import METHOD_COLORS, save_figure_atomic
 
 __all__ = ["ALPHA_FIGURE", "fig_alpha_sweep", "is_alpha_sweep", "save_alpha_figure"]
 
@@ -144,6 +144,6 @@ def save_alpha_figure(ds: xr.Dataset, out_dir: str | Path, *, formats: tuple[str
     written = []
     for fmt in formats:
         target = out / f"{ALPHA_FIGURE}.{fmt}"
-        _save_atomic(fig, target, fmt)
+        save_figure_atomic(fig, target, fmt)
         written.append(target)
     return written

@@ -24,7 +24,7 @@ from dualmpc.exceptions import (
     UnknownKeywordError,
 )
 from dualmpc.model.belief import Belief
-from dualmpc.model.information import _info_weight, _max_alpha_pencil, stage_matrix
+from dualmpc.model.information import info_weight_unchecked, max_alpha_pencil, stage_matrix
 from dualmpc.model.systems import LinearSystem
 from dualmpc.qp.box import BoxQPSolution, solve_box_qp
 from dualmpc.qp.condense import condense
@@ -183,7 +183,7 @@ class Policy(Protocol):
         ...
 
 
-def _check_x(x: ArrayLike, n: int) -> F64:
+def check_state(x: ArrayLike, n: int) -> F64:
     return v.array("x", x, (n,))
 
 
@@ -221,8 +221,8 @@ class CEPolicy:
 
     def __call__(self, x: ArrayLike, belief: Belief, *, warm_start: ArrayLike | None = None) -> PolicyResult:
         """First input of eq:ce_mpc for each state and belief of the batch."""
-        xa = _check_x(x, self.cost.n)
-        _check_belief(belief, self.cost)
+        xa = check_state(x, self.cost.n)
+        check_belief(belief, self.cost)
         return self.solve_model(xa, belief.A, belief.B, warm_start=warm_start)
 
     def solve_model(self, x: F64, A: F64, B: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
@@ -269,20 +269,20 @@ class DualPolicy:
 
     def __call__(self, x: ArrayLike, belief: Belief, *, warm_start: ArrayLike | None = None) -> PolicyResult:
         """First input of eq:dual_mpc for each state and belief of the batch."""
-        xa = _check_x(x, self.cost.n)
-        _check_belief(belief, self.cost)
+        xa = check_state(x, self.cost.n)
+        check_belief(belief, self.cost)
         return self.solve_model(xa, belief.A, belief.B, belief.Sigma, warm_start=warm_start)
 
     def solve_model(self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
         """eq:dual_mpc for model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p)."""
         cost = self.cost
-        W = _info_weight(Sigma, self.sigma_w2, cost.n)
+        W = info_weight_unchecked(Sigma, self.sigma_w2, cost.n)
         M = cost.stage
         alpha = np.full(W.shape[:-2], self.alpha)
         if self.nonconvex == "clip" and self.alpha > 0.0:
             qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
             qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            amax = _max_alpha_pencil(qp_ce.H, qp_w.H)
+            amax = max_alpha_pencil(qp_ce.H, qp_w.H)
             alpha = np.minimum(alpha, self.clip_fraction * amax)
         L = M - alpha[..., None, None] * W
         lam_L: F64 = np.asarray(np.linalg.eigvalsh(L)[..., 0], dtype=np.float64)
@@ -292,7 +292,7 @@ class DualPolicy:
         except NonConvexError as exc:
             qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
             qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            safe = float(np.min(_max_alpha_pencil(qp_ce.H, qp_w.H)))
+            safe = float(np.min(max_alpha_pencil(qp_ce.H, qp_w.H)))
             raise NonConvexError(
                 f"alpha: expected alpha below the largest value that keeps the dual QP convex "
                 f"(nonconvex='raise'), found alpha = {self.alpha:g} with lambda_min(L) = {np.min(lam_L):.6g}; "
@@ -323,7 +323,7 @@ class OraclePolicy:
         self, x: ArrayLike, belief: Belief | None = None, *, warm_start: ArrayLike | None = None
     ) -> PolicyResult:
         """First input of eq:ce_mpc with the true model."""
-        xa = _check_x(x, self.cost.n)
+        xa = check_state(x, self.cost.n)
         res, _ = _solve_mpc(
             self.cost, xa, self.system.A, self.system.B, self.cost.stage, nonconvex="global", warm_start=warm_start
         )
@@ -380,7 +380,7 @@ def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePoli
     return policy
 
 
-def _check_belief(belief: Belief, cost: MPCCost) -> None:
+def check_belief(belief: Belief, cost: MPCCost) -> None:
     if not isinstance(belief, Belief):
         raise InvalidTypeError(f"belief: expected a Belief, found {type(belief).__name__}")
     if belief.n != cost.n or belief.m != cost.m:

@@ -24,7 +24,7 @@ from numpy.typing import ArrayLike, NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, NotPositiveDefiniteError
 from dualmpc.model.belief import Belief, mat
-from dualmpc.policies.base import CEPolicy, MPCCost, PolicyResult, _check_belief, _check_x
+from dualmpc.policies.base import CEPolicy, MPCCost, PolicyResult, check_belief, check_state
 
 __all__ = ["ExcitedCEPolicy", "ThompsonPolicy", "posterior_sample"]
 
@@ -73,8 +73,8 @@ class ExcitedCEPolicy:
 
     def __call__(self, x: ArrayLike, belief: Belief, *, t: int, rng: np.random.Generator) -> PolicyResult:
         """The excited CE input at step ``t``, drawing the excitation from ``rng``."""
-        xa = _check_x(x, self.cost.n)
-        _check_belief(belief, self.cost)
+        xa = check_state(x, self.cost.n)
+        check_belief(belief, self.cost)
         r = CEPolicy(self.cost).solve_model(xa, belief.A, belief.B)
         xi = _rng(rng).standard_normal(r.u.shape)
         return PolicyResult(u=self.excite(r.u, xi, t), U=r.U, qp=r.qp)
@@ -125,8 +125,8 @@ class ThompsonPolicy:
 
     def __call__(self, x: ArrayLike, belief: Belief, *, rng: np.random.Generator) -> PolicyResult:
         """The first input planned with one posterior sample per item, drawn from ``rng``."""
-        xa = _check_x(x, self.cost.n)
-        _check_belief(belief, self.cost)
+        xa = check_state(x, self.cost.n)
+        check_belief(belief, self.cost)
         theta = np.asarray(belief.theta)
         xi = _rng(rng).standard_normal(np.broadcast_shapes(theta.shape, (*xa.shape[:-1], theta.shape[-1])))
         return self.solve_sample(xa, theta, np.asarray(belief.Sigma), xi)

@@ -50,9 +50,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
-from dualmpc.model.belief import Belief, _phi_m, _sigma_phi_t
-from dualmpc.model.information import _info_weight
-from dualmpc.policies.base import DualPolicy, MPCCost, PolicyResult, _check_belief, _check_x
+from dualmpc.model.belief import Belief, phi_times, sigma_phi_t
+from dualmpc.model.information import info_weight_unchecked
+from dualmpc.policies.base import DualPolicy, MPCCost, PolicyResult, check_belief, check_state
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense_stages, predict_states
 
@@ -109,8 +109,8 @@ def predict_covariances(Sigma: F64, Z: F64, sigma_w2: float, n: int) -> tuple[F6
     for k in range(N):
         S = Sig[..., k, :, :]
         z = Z[..., k, :]
-        sp = _sigma_phi_t(S, z, n)
-        innov = sigma_w2 * eye + _phi_m(sp, z, n)
+        sp = sigma_phi_t(S, z, n)
+        innov = sigma_w2 * eye + phi_times(sp, z, n)
         gain = np.swapaxes(np.linalg.solve(innov, np.swapaxes(sp, -1, -2)), -1, -2)  # Sigma Phi' N^{-1}
         new = S - gain @ np.swapaxes(sp, -1, -2)
         Sig[..., k + 1, :, :] = 0.5 * (new + np.swapaxes(new, -1, -2))
@@ -153,14 +153,14 @@ def horizon_objective(
     Ub = np.broadcast_to(U, (*X.shape[:-2], N, U.shape[-1]))
     Z = np.concatenate([X[..., :N, :], Ub], axis=-1)
     Sig, SPt = predict_covariances(Sigma, Z, sigma_w2, n)
-    W = _info_weight(Sig[..., :N, :, :], sigma_w2, n)  # (..., N, d, d)
+    W = info_weight_unchecked(Sig[..., :N, :, :], sigma_w2, n)  # (..., N, d, d)
     Lk = cost.stage - alpha * W
     xN = X[..., N, :]
     J = np.einsum("...ki,...kij,...kj->...", Z, Lk, Z) + np.einsum("...i,ij,...j->...", xN, cost.P, xN)
     if not grad:
         return J, None, Sig
     # T(Sigma_k Phi_k' Phi_k Sigma_k) / sigma_w^4, summed over k > j: the covariance's share of the gradient
-    Tk = _info_weight(SPt @ np.swapaxes(SPt, -1, -2), sigma_w2 * sigma_w2, n)  # (..., N, d, d)
+    Tk = info_weight_unchecked(SPt @ np.swapaxes(SPt, -1, -2), sigma_w2 * sigma_w2, n)  # (..., N, d, d)
     later = np.zeros_like(Tk)
     if N > 1:
         later[..., :-1, :, :] = np.flip(np.cumsum(np.flip(Tk[..., 1:, :, :], axis=-3), axis=-3), axis=-3)
@@ -262,8 +262,8 @@ class HorizonDualPolicy:
 
     def __call__(self, x: ArrayLike, belief: Belief) -> PolicyResult:
         """First input for each state and belief of the batch (the :class:`~dualmpc.policies.base.Policy` protocol)."""
-        xa = _check_x(x, self.cost.n)
-        _check_belief(belief, self.cost)
+        xa = check_state(x, self.cost.n)
+        check_belief(belief, self.cost)
         res = self.solve_model(xa, belief.A, belief.B, belief.Sigma)
         return PolicyResult(u=res.u, U=res.U)
 
@@ -369,7 +369,7 @@ class HorizonDualPolicy:
         """
         cost, N, m = self.cost, self.cost.N, self.cost.m
         if self.hessian == "frozen":
-            W = _info_weight(Sig[:, :N], self.sigma_w2, cost.n)
+            W = info_weight_unchecked(Sig[:, :N], self.sigma_w2, cost.n)
             A_b, B_b, x_b = model
             return condense_stages(A_b[idx], B_b[idx], x_b[idx], cost.stage - self.alpha * W, cost.P, N).H
         k = N * m

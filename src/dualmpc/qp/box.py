@@ -37,7 +37,19 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from dualmpc import _codes as C
 from dualmpc import _validate as v
+from dualmpc._codes import (
+    MAX_ENUM_SIZE_LIMIT,
+    PATH_ACTIVE_SET,
+    PATH_ENUMERATION,
+    PATH_FALLBACK,
+    PATH_NAMES,
+    STATUS_FAILED,
+    STATUS_GLOBAL,
+    STATUS_NAMES,
+    STATUS_OPTIMAL,
+)
 from dualmpc.exceptions import (
     InvalidTypeError,
     NonConvexError,
@@ -63,24 +75,6 @@ __all__ = [
 ]
 
 F64 = NDArray[np.float64]
-
-STATUS_OPTIMAL = 0
-"""Convex problem, KKT conditions certified to ``tol``: the unique global minimiser."""
-STATUS_GLOBAL = 1
-"""Non-convex (or forced) problem solved by face enumeration: a global minimiser, KKT certified."""
-STATUS_FAILED = -1
-"""No certified solution (only returned with ``on_failure="flag"``)."""
-STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_FAILED: "failed"}
-
-PATH_ACTIVE_SET = 0
-"""Convex path: batched primal-dual active-set iteration."""
-PATH_FALLBACK = 1
-"""Convex path: primal active-set method with Bland's rule (problems the first path left unsettled)."""
-PATH_ENUMERATION = 2
-"""Exact face enumeration (non-convex problems, or ``method="enumerate"``)."""
-PATH_NAMES = {PATH_ACTIVE_SET: "active_set", PATH_FALLBACK: "fallback", PATH_ENUMERATION: "enumeration"}
-
-MAX_ENUM_SIZE_LIMIT = 16
 
 
 @dataclass(frozen=True, eq=False)
@@ -425,7 +419,7 @@ def solve_box_qp(
     ubf = _flat(uba, (*batch, k), 1)
     nb = ff.shape[0]
 
-    from dualmpc.study.closed_loop import resolve_backend
+    from dualmpc._runtime import resolve_backend
 
     if (
         resolve_backend(backend, work=nb, small=20_000) == "numba"
@@ -549,7 +543,7 @@ def _solve_numba(
     nothing is sliced, copied or scanned here afterwards.
     """
     from dualmpc._numba import boxqp as FK
-    from dualmpc.study.closed_loop import _run_split, default_threads
+    from dualmpc._runtime import default_threads, run_split
 
     nb = ff.shape[0]
     if warm_start is not None:
@@ -591,12 +585,12 @@ def _solve_numba(
         )  # fmt: skip
 
     nthreads = default_threads() if threads is None else threads
-    _run_split(work, nb, nthreads, block=_block_size(nb, nthreads, k))
+    run_split(work, nb, nthreads, block=_block_size(nb, nthreads, k))
     seen = 0
     for fl in flags:
         seen |= fl
-    if seen & FK.FLAG_NONCONVEX:
-        i = int(np.flatnonzero(code == FK.CODE_NONCONVEX)[0])
+    if seen & C.FLAG_NONCONVEX:
+        i = int(np.flatnonzero(code == C.ERR_NONCONVEX)[0])
         lam_i = lam[i]
         if np.isnan(lam_i):  # convexity was decided by Cholesky: the eigenvalue for the message
             lam_i = float(np.linalg.eigvalsh(Hc[i])[0]) if np.all(np.isfinite(Hc[i])) else np.nan
@@ -604,14 +598,14 @@ def _solve_numba(
             f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam_i:.6g} "
             f"for problem {np.unravel_index(i, batch) if batch else ()}"
         )
-    if seen & FK.FLAG_TOO_LARGE:
+    if seen & C.FLAG_TOO_LARGE:
         raise ProblemTooLargeError(
             f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
             f"(3^k faces), found k = {k}"
         )
     return _finish(
         Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure,
-        objective=objective, any_failed=bool(seen & FK.FLAG_FAILED),
+        objective=objective, any_failed=bool(seen & C.FLAG_FAILED),
     )  # fmt: skip
 
 
@@ -679,13 +673,6 @@ _SINGLE_SIGNATURE = "(float64[:, ::1], float64[::1], float64[::1], float64[::1],
 _SINGLE_KERNEL: list[Any] = []
 # slots of a workspace's float64 array, as dualmpc._numba.closed_loop.W_* (spelled out so that importing this module does not
 # import numba; tests/test_boxqp_single.py checks that they agree)
-_W_WARM = 6
-_W_STATUS = 8
-_W_PATH = 9
-_W_KKT = 10
-_W_LAM = 11
-_W_ITERS = 12
-_W_OBJECTIVE = 13
 
 
 def _single_kernel() -> Any:
@@ -814,17 +801,17 @@ class BoxQPWorkspace:
         self._check = bool(check)
         size, _o_int, o_byte = K.single_layout(k)
         work = np.zeros(size)
-        work[K.W_PD_TOL] = pd_tol
-        work[K.W_TOL] = tol
-        work[K.W_MAX_ITER] = mi
-        work[K.W_MAX_ENUM] = max_enum_size
-        work[K.W_WANT_LAM] = float(bool(compute_lambda_min))
-        work[K.W_NONCONVEX_RAISE] = float(nonconvex == "raise")
-        work[K.W_K] = k
+        work[C.W_PD_TOL] = pd_tol
+        work[C.W_TOL] = tol
+        work[C.W_MAX_ITER] = mi
+        work[C.W_MAX_ENUM] = max_enum_size
+        work[C.W_WANT_LAM] = float(bool(compute_lambda_min))
+        work[C.W_NONCONVEX_RAISE] = float(nonconvex == "raise")
+        work[C.W_K] = k
         # before the first solve: no solution
-        work[K.W_STATUS] = STATUS_FAILED
-        work[K.W_PATH] = -1
-        work[K.W_KKT] = work[K.W_LAM] = work[K.W_OBJECTIVE] = np.nan
+        work[C.W_STATUS] = STATUS_FAILED
+        work[C.W_PATH] = -1
+        work[C.W_KKT] = work[C.W_LAM] = work[C.W_OBJECTIVE] = np.nan
         self._work = work
         self._active = work.view(np.int8)[o_byte : o_byte + k]  # the kernel's warm start and active set
 
@@ -875,7 +862,7 @@ class BoxQPWorkspace:
         if warm_start is not None:
             if warm_start is not self._active:
                 self._set_warm_start(warm_start)
-            self._work[_W_WARM] = 1.0  # the kernel reads and clears it
+            self._work[C.W_WARM] = 1.0  # the kernel reads and clears it
         if self._check:
             H, f, lb, ub = self._validated(H, f, lb, ub)
         try:
@@ -896,32 +883,32 @@ class BoxQPWorkspace:
     @property
     def status(self) -> int:
         """:data:`STATUS_OPTIMAL`, :data:`STATUS_GLOBAL` or :data:`STATUS_FAILED` (also before the first solve)."""
-        return int(self._work[_W_STATUS])
+        return int(self._work[C.W_STATUS])
 
     @property
     def path(self) -> int:
         """Which path produced the solution (:data:`PATH_NAMES`); -1 before the first solve."""
-        return int(self._work[_W_PATH])
+        return int(self._work[C.W_PATH])
 
     @property
     def kkt(self) -> float:
         """Relative KKT residual of the solution (:func:`kkt_residual`)."""
-        return float(self._work[_W_KKT])
+        return float(self._work[C.W_KKT])
 
     @property
     def lambda_min(self) -> float:
         """Smallest eigenvalue of ``H``; NaN unless ``compute_lambda_min=True``."""
-        return float(self._work[_W_LAM])
+        return float(self._work[C.W_LAM])
 
     @property
     def iterations(self) -> int:
         """Active-set iterations (0 for enumeration)."""
-        return int(self._work[_W_ITERS])
+        return int(self._work[C.W_ITERS])
 
     @property
     def objective(self) -> float:
         """``1/2 u'Hu + f'u`` at the solution."""
-        return float(self._work[_W_OBJECTIVE])
+        return float(self._work[C.W_OBJECTIVE])
 
     @property
     def active(self) -> NDArray[np.int8]:
@@ -979,7 +966,7 @@ class BoxQPWorkspace:
             if np.any(lba == np.inf) or np.any(uba == -np.inf):
                 raise OutOfRangeError("lb, ub: expected lb < +inf and ub > -inf, found an empty box")
         except Exception:
-            self._work[_W_WARM] = 0.0  # no solve: drop a pending warm start
+            self._work[C.W_WARM] = 0.0  # no solve: drop a pending warm start
             raise
         return Ha, fa, lba, uba
 
@@ -1002,7 +989,7 @@ class BoxQPWorkspace:
                     raise InvalidTypeError(f"{name}: expected dtype float64, found {arr.dtype}")
                 args.append(arr)
         except Exception:
-            self._work[_W_WARM] = 0.0  # no solve: drop a pending warm start
+            self._work[C.W_WARM] = 0.0  # no solve: drop a pending warm start
             raise
         Hc, fc, lbc, ubc = (np.array(a, dtype=np.float64, order="C") for a in args[:4])  # writeable copies
         u = np.empty(k)
@@ -1012,10 +999,9 @@ class BoxQPWorkspace:
 
     def _raise(self, code: int, H: Any, f: Any, lb: Any, ub: Any, out: Any) -> None:
         """Raise the exception for a nonzero kernel return code (none for a flagged uncertified solution)."""
-        from dualmpc._numba import closed_loop as K
 
         k = self._k
-        if code == K.ERR_UNCERTIFIED:
+        if code == C.ERR_UNCERTIFIED:
             if self._on_failure == "flag":
                 return
             raise UncertifiedSolutionError(
@@ -1023,26 +1009,26 @@ class BoxQPWorkspace:
                 f"found residual {self.kkt:.3g} (lambda_min(H) = {self.lambda_min:.3g}, "
                 f"path {PATH_NAMES[self.path]})"
             )
-        if code == K.ERR_NONCONVEX:
+        if code == C.ERR_NONCONVEX:
             lam = self.lambda_min
             if np.isnan(lam):  # convexity was decided by Cholesky: the eigenvalue for the message
                 lam = float(np.linalg.eigvalsh(np.asarray(H, dtype=np.float64))[0])  # finite: the kernel checked
             raise NonConvexError(
                 f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam:.6g}"
             )
-        if code == K.ERR_TOO_LARGE:
+        if code == C.ERR_TOO_LARGE:
             raise ProblemTooLargeError(
-                f"H: expected at most max_enum_size = {int(self._work[K.W_MAX_ENUM])} variables for the exact "
+                f"H: expected at most max_enum_size = {int(self._work[C.W_MAX_ENUM])} variables for the exact "
                 f"non-convex path (3^k faces), found k = {k}"
             )
-        if code == K.ERR_INVALID:  # the kernel's checks found bad data: the message of the full validation
+        if code == C.ERR_INVALID:  # the kernel's checks found bad data: the message of the full validation
             self._validated(H, f, lb, ub, symmetric=False)
             raise OutOfRangeError("H, f, lb, ub: expected finite H and f and lb <= ub, found otherwise")
-        if code == K.ERR_INFINITE_BOUND:
+        if code == C.ERR_INFINITE_BOUND:
             raise NonConvexError(
                 "lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf"
             )
-        bad = {K.ERR_SHAPE_H: ("H", H), K.ERR_SHAPE_F: ("f", f), K.ERR_SHAPE_LB: ("lb", lb), K.ERR_SHAPE_UB: ("ub", ub)}
+        bad = {C.ERR_SHAPE_H: ("H", H), C.ERR_SHAPE_F: ("f", f), C.ERR_SHAPE_LB: ("lb", lb), C.ERR_SHAPE_UB: ("ub", ub)}
         name, arr = bad.get(code, ("out", out))
         shape = (k, k) if name == "H" else (k,)
         raise ShapeError(f"{name}: expected shape {shape}, found {getattr(arr, 'shape', None)}")

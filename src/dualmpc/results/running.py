@@ -34,14 +34,14 @@ STATS = ("mean", "std", "min", "max", "q05", "q25", "q50", "q75", "q95")
 _DECADES = (-12.0, 12.0)
 _PER_DECADE = 40
 _NSIDE = int((_DECADES[1] - _DECADES[0]) * _PER_DECADE)
-_NBINS = 2 * _NSIDE + 1  # negative side (most negative first), zero, positive side
+NBINS = 2 * _NSIDE + 1  # negative side (most negative first), zero, positive side
 _EDGES = np.linspace(_DECADES[0], _DECADES[1], _NSIDE + 1)  # log10 edges of one side
 
 
 _EDGE_VALUES = 10.0**_EDGES  # |v| edges of one side's bins: bin j holds _EDGE_VALUES[j] <= |v| < _EDGE_VALUES[j + 1]
 
 
-def _bin_index(v: F64) -> NDArray[np.int64]:
+def bin_index(v: F64) -> NDArray[np.int64]:
     """Histogram bin of each value (NaN values get -1 and are not counted).
 
     The bin is found from ``log10 |v|`` and then corrected by one comparison each way with
@@ -70,7 +70,7 @@ def _bin_bounds(b: NDArray[np.int64]) -> tuple[F64, F64]:
 
 
 def _compiled() -> bool:
-    from dualmpc.study.closed_loop import numba_available
+    from dualmpc._runtime import numba_available
 
     return numba_available()
 
@@ -92,7 +92,7 @@ class RunningSummary:
         self.m2 = np.zeros(cells)
         self.min = np.full(cells, np.inf)
         self.max = np.full(cells, -np.inf)
-        self.hist = np.zeros((cells, _NBINS), dtype=np.int64)
+        self.hist = np.zeros((cells, NBINS), dtype=np.int64)
 
     def update(self, values: F64, *, episode_axis: int = 0) -> None:
         """Add a chunk of episodes (NaN entries are skipped).
@@ -127,7 +127,7 @@ class RunningSummary:
         v3 = np.ascontiguousarray(arr).reshape(groups, e, inner)  # a view when the array is contiguous
         if _compiled():
             from dualmpc._numba.summary import summary_update
-            from dualmpc.study.closed_loop import _run_split, default_threads
+            from dualmpc._runtime import run_split, default_threads
 
             bits = v3.view(np.int64)
 
@@ -138,7 +138,7 @@ class RunningSummary:
 
             cells = groups * v3.shape[2]
             threads = default_threads() if v3.size >= 1 << 20 else 1  # a thread pool costs more than a small chunk
-            _run_split(work, cells, threads, block=-(-cells // threads))
+            run_split(work, cells, threads, block=-(-cells // threads))
             return
         self._update_numpy(np.moveaxis(v3, 1, 0).reshape(e, -1))
 
@@ -159,10 +159,10 @@ class RunningSummary:
         self.count = n
         self.min = np.minimum(self.min, np.where(ok, v, np.inf).min(axis=0))
         self.max = np.maximum(self.max, np.where(ok, v, -np.inf).max(axis=0))
-        b = _bin_index(v)
+        b = bin_index(v)
         cells = v.shape[1]
-        flat = (b + _NBINS * np.arange(cells)[None, :])[b >= 0]
-        self.hist += np.bincount(flat, minlength=cells * _NBINS).reshape(cells, _NBINS)
+        flat = (b + NBINS * np.arange(cells)[None, :])[b >= 0]
+        self.hist += np.bincount(flat, minlength=cells * NBINS).reshape(cells, NBINS)
 
     def quantile(self, q: float) -> F64:
         """Histogram estimate of the ``q`` quantile per cell (see the module note on accuracy)."""
@@ -244,7 +244,7 @@ def _rankdata(a: F64) -> F64:
     """
     if a.size >= _RANK_COMPILED_SIZE and _compiled():
         from dualmpc._numba.summary import rank_rows
-        from dualmpc.study.closed_loop import _run_split, default_threads
+        from dualmpc._runtime import run_split, default_threads
 
         a2 = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, a.shape[-1])
         out2 = np.empty(a2.shape)
@@ -254,7 +254,7 @@ def _rankdata(a: F64) -> F64:
 
         rows = a2.shape[0]
         threads = default_threads()
-        _run_split(work, rows, threads, block=-(-rows // threads))
+        run_split(work, rows, threads, block=-(-rows // threads))
         return out2.reshape(a.shape)
     order = np.argsort(a, axis=-1, kind="stable")
     s = np.take_along_axis(a, order, axis=-1)

@@ -42,80 +42,29 @@ merges them).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import os
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from dualmpc import _codes as C
+from dualmpc._runtime import Backend, default_threads, resolve_backend, run_split
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
-from dualmpc.model.belief import _phi_m, _sigma_phi_t, _update, mat
-from dualmpc.model.information import _info_weight
+from dualmpc.model.belief import blr_update_unchecked, mat, phi_times, sigma_phi_t
+from dualmpc.model.information import info_weight_unchecked
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import CEPolicy, DualPolicy, MPCCost, OraclePolicy
+from dualmpc.study.methods import ALL_METHODS, KERNEL_METHODS
 
 __all__ = [
-    "ALL_METHODS",
-    "EVAL_PHASE",
-    "EXCITE_STREAM",
-    "KERNEL_METHODS",
-    "THOMPSON_STREAM",
-    "LEARN_PHASE",
     "LearningSpec",
-    "PAPER_METHODS",
-    "default_threads",
-    "episode_noise",
-    "method_draws",
-    "numba_available",
-    "resolve_backend",
     "simulate_learning",
     "simulate_post_learning",
 ]
 
 F64 = NDArray[np.float64]
-LEARN_PHASE = 0
-EVAL_PHASE = 1
-EXCITE_STREAM = 2
-"""``spawn_key`` prefix of the excitation draws of ``ce_excite``."""
-THOMPSON_STREAM = 3
-"""``spawn_key`` prefix of the posterior-sample draws of ``thompson``."""
-
-PAPER_METHODS = ("dual", "ce", "oracle")
-"""The paper's applied methods (Algorithm 1)."""
-KERNEL_METHODS = (*PAPER_METHODS, "ce_excite", "thompson")
-"""The applied methods the compiled kernels implement (``dual_horizon`` runs on numpy)."""
-ALL_METHODS = (*KERNEL_METHODS, "dual_horizon")
-"""Every applied method a study can run (module docstring)."""
-
-Backend = Literal["auto", "numba", "numpy"]
-_METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2, "ce_excite": 3, "thompson": 4}
-_NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}
-
-
-@functools.cache
-def numba_available() -> bool:
-    """Whether the compiled kernels (numba) can be used (looked up once per process)."""
-    import importlib.util
-
-    # looked up, not imported: importing numba costs about 0.3 s, paid only when a kernel runs
-    return importlib.util.find_spec("numba") is not None
-
-
-SMALL_WORK = 50_000
-"""With ``backend="auto"``, jobs below this size run on the numpy reference path.
-
-Size is item-steps for a study (applied methods x episodes x steps of the whole study, not
-of a chunk) and problems for :func:`~dualmpc.qp.box.solve_box_qp`. The compiled kernels take
-10-20 s to compile the first time (then they are cached on disk); below this size the numpy
-path finishes sooner than that. The choice depends on the job's size only, never on the
-state of a cache, so the same configuration always runs the same arithmetic.
-"""
-
-
 SPECIALIZE_WORK = 10_000_000
 """Jobs of at least this many item-steps run closed-loop kernels compiled for the system's sizes.
 
@@ -128,41 +77,6 @@ same numbers, bit for bit. It is compiled once per size, which takes about 35 s 
 size the saving (estimated from the per-step times: about 6 s on 2 cores) pays for the first
 compilation within a few runs.
 """
-
-
-def resolve_backend(
-    backend: str, *, belief_form: str = "covariance", work: int | None = None, small: int = SMALL_WORK
-) -> Literal["numba", "numpy"]:
-    """``"numba"`` or ``"numpy"`` for a requested backend.
-
-    ``"auto"`` picks the compiled kernels when numba is importable, except for small jobs
-    (``work`` below ``small``, default :data:`SMALL_WORK`), which run on numpy. The two paths
-    agree to rounding (about 1e-12). The compiled kernels implement the
-    covariance and Joseph forms of the belief update; the information form always runs on
-    the numpy reference path.
-    """
-    if backend not in ("auto", "numba", "numpy"):
-        raise OutOfRangeError(f"backend: expected 'auto', 'numba' or 'numpy', found {backend!r}")
-    if backend == "numpy" or belief_form == "information":
-        return "numpy"
-    if not numba_available():
-        if backend == "numba":
-            raise OutOfRangeError("backend: expected numba to be importable for backend='numba', found it missing")
-        return "numpy"
-    if backend == "auto" and work is not None and work < small:
-        return "numpy"
-    return "numba"
-
-
-def default_threads() -> int:
-    """Worker threads for the compiled kernels: ``DUALMPC_THREADS`` or the number of usable cores."""
-    env = os.environ.get("DUALMPC_THREADS")
-    if env:
-        return max(1, int(env))
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not on Linux
-        return max(1, os.cpu_count() or 1)
 
 
 def _c(a: Any, dtype: Any = np.float64) -> NDArray[Any]:
@@ -199,74 +113,6 @@ def resolve_specialize(specialize: bool | None, work: int) -> bool:
     if not isinstance(specialize, (bool, np.bool_)):
         raise InvalidTypeError(f"specialize: expected a bool or None, found {type(specialize).__name__}")
     return bool(specialize)
-
-
-def _run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block: int = 1024) -> None:
-    """Call ``fn(start, stop)`` on contiguous blocks of ``range(total)`` on ``threads`` threads.
-
-    Each item (a pair or a problem) is computed independently of the others, so neither the
-    block size nor the thread count changes any number. The main thread waits with a timeout,
-    so Ctrl-C is handled within one block: pending blocks are cancelled, running ones finish,
-    and ``KeyboardInterrupt`` propagates.
-    """
-    threads = max(1, min(threads, total))
-    starts = list(range(0, total, max(1, block)))
-    if threads == 1 or len(starts) <= 1:
-        # no pool for a single block or thread (a pool costs ~0.2 ms to start); Ctrl-C is
-        # handled between blocks
-        for a in starts:
-            fn(a, min(total, a + block))
-        return
-    pool = ThreadPoolExecutor(max_workers=threads)
-    futures = [pool.submit(fn, a, min(total, a + block)) for a in starts]
-    try:
-        for fut in futures:
-            while True:
-                try:
-                    fut.result(timeout=0.2)
-                    break
-                except TimeoutError:
-                    continue
-    except BaseException:
-        for fut in futures:
-            fut.cancel()
-        pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    pool.shutdown(wait=True)
-
-
-def episode_noise(
-    seed: int, episodes: Sequence[int] | NDArray[np.integer], steps: int, n: int, sigma_w2: float, *, phase: int
-) -> F64:
-    """Process noise ``w`` of shape (len(episodes), steps, n) for the given episode indices (decision 5)."""
-    out = np.empty((len(episodes), steps, n))
-    scale = np.sqrt(sigma_w2)
-    for i, e in enumerate(episodes):
-        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(phase, int(e))))
-        out[i] = scale * rng.standard_normal((steps, n))
-    return out
-
-
-def method_draws(
-    seed: int, episodes: Sequence[int] | NDArray[np.integer], steps: int, m: int, p: int, methods: Sequence[str]
-) -> dict[str, F64]:
-    """The standard-normal draws of the randomised methods among ``methods`` (module docstring).
-
-    Returns ``{"excite": (E, T, m)}`` when ``ce_excite`` is among them and
-    ``{"thompson": (E, T, p)}`` when ``thompson`` is.
-    """
-    out: dict[str, F64] = {}
-    for name, method, stream, width in (
-        ("excite", "ce_excite", EXCITE_STREAM, m),
-        ("thompson", "thompson", THOMPSON_STREAM, p),
-    ):
-        if method in methods:
-            arr = np.empty((len(episodes), steps, width))
-            for i, e in enumerate(episodes):
-                rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, int(e))))
-                arr[i] = rng.standard_normal((steps, width))
-            out[name] = arr
-    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,9 +352,9 @@ def _simulate_learning_numpy(
         out["stage_cost"][:, :, t] = np.einsum("...i,ij,...j->...", x, cost.Q, x) + np.einsum(
             "...i,ij,...j->...", u, cost.R, u
         )
-        Nmat = s2 * np.eye(n) + _phi_m(_sigma_phi_t(Sigma, z, n), z, n)
+        Nmat = s2 * np.eye(n) + phi_times(sigma_phi_t(Sigma, z, n), z, n)
         out["info_gain"][:, :, t] = np.linalg.slogdet(Nmat / s2)[1]
-        W = _info_weight(Sigma, s2, n)
+        W = info_weight_unchecked(Sigma, s2, n)
         out["info_gain_approx"][:, :, t] = np.einsum("...i,...ij,...j->...", z, W, z)
         out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
         out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
@@ -517,7 +363,7 @@ def _simulate_learning_numpy(
         out["qp_path_dual"][:, :, t] = r_du.qp.path
         out["qp_path_dual_eps"][:, :, t] = r_de.qp.path
 
-        theta, Sigma = _update(theta, Sigma, z, x_next, s2, spec.belief_form)
+        theta, Sigma = blr_update_unchecked(theta, Sigma, z, x_next, s2, spec.belief_form)
         x = x_next
         if progress is not None:
             progress(t + 1, T)
@@ -544,22 +390,21 @@ _SCALAR_NAMES = (
 
 
 def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec) -> None:
-    from dualmpc._numba import closed_loop as K
     from dualmpc.exceptions import NonConvexError, ProblemTooLargeError, UncertifiedSolutionError
 
-    codes = set(np.unique(err).tolist()) - {K.ERR_NONE}
+    codes = set(np.unique(err).tolist()) - {C.ERR_NONE}
     if not codes:
         return
-    if K.ERR_NONCONVEX in codes:
+    if C.ERR_NONCONVEX in codes:
         raise NonConvexError(
             f"alpha: expected alpha below the largest value that keeps the dual QP convex (nonconvex='raise'), "
             f"found alpha = {spec.alpha:g} with a non-convex dual QP; use nonconvex='global' (exact) or 'clip'"
         )
-    if K.ERR_TOO_LARGE in codes:
+    if C.ERR_TOO_LARGE in codes:
         raise ProblemTooLargeError(
             f"N * m: expected at most 12 decision variables for the exact non-convex path, found {spec.cost.N * spec.cost.m}"
         )
-    if K.ERR_BELIEF in codes:
+    if C.ERR_BELIEF in codes:
         raise UncertifiedSolutionError(
             "Sigma: expected positive definite covariances (the innovation's, and the posterior's for thompson's "
             "samples), found a failed Cholesky factorisation"
@@ -595,7 +440,7 @@ def _simulate_learning_numba(
     E, T = noise.shape[0], noise.shape[1]
     M = len(spec.methods)
     npairs = M * E
-    method_code = np.repeat([_METHOD_CODES[mth] for mth in spec.methods], E).astype(np.int64)
+    method_code = np.repeat([C.METHOD_CODES[mth] for mth in spec.methods], E).astype(np.int64)
     episode_idx = np.tile(np.arange(E), M).astype(np.int64)
     xs = np.empty((npairs, T + 1, n))
     us = np.empty((npairs, T, m))
@@ -603,7 +448,7 @@ def _simulate_learning_numba(
     ths = np.empty((npairs, T + 1, p)) if store_belief else np.empty((npairs, 1, p))
     Sigs = np.empty((npairs, T + 1, p, p)) if store_belief else np.empty((npairs, 1, p, p))
     trS = np.empty((npairs, T + 1))
-    scal = np.empty((K.N_SCAL, npairs, T))  # one contiguous (pairs, T) block per scalar
+    scal = np.empty((C.N_SCAL, npairs, T))  # one contiguous (pairs, T) block per scalar
     fe = np.empty(npairs)
     ft = np.empty((npairs, p))
     err = np.zeros(npairs, dtype=np.int8)
@@ -617,7 +462,7 @@ def _simulate_learning_numba(
         _c(spec.Sigma0, dtype=np.float64),
         _c(spec.x0, dtype=np.float64),
         spec.belief_form == "joseph",
-        _NONCONVEX_CODES[spec.nonconvex],
+        C.NONCONVEX_CODES[spec.nonconvex],
         0.9,
         bool(store_belief),
         _c(draws["excite"]) if "excite" in draws else np.zeros((1, 1, 1)),
@@ -633,7 +478,7 @@ def _simulate_learning_numba(
             xs, us, uce, udu, ude, uor, ths, Sigs, trS, scal, fe, ft, err,
         )  # fmt: skip
 
-    _run_split(work, npairs, default_threads() if threads is None else threads)
+    run_split(work, npairs, default_threads() if threads is None else threads)
     _raise_kernel_error(err, spec)
     if progress is not None:
         progress(T, T)
@@ -657,8 +502,8 @@ def _simulate_learning_numba(
         out["Sigma"] = r(Sigs)
     for name, idx in _SCALAR_NAMES:
         out[name] = r(scal[getattr(K, idx)])  # views of scal: no copies
-    out["qp_path_dual"] = r(scal[K.I_PATH_DU].astype(np.int8))
-    out["qp_path_dual_eps"] = r(scal[K.I_PATH_DE].astype(np.int8))
+    out["qp_path_dual"] = r(scal[C.I_PATH_DU].astype(np.int8))
+    out["qp_path_dual_eps"] = r(scal[C.I_PATH_DE].astype(np.int8))
     return out
 
 
@@ -754,8 +599,8 @@ def _post_numba(
     def work(a: int, b: int) -> None:
         kernel(a, b, Am, Bm, episode_idx, noise_c, *consts, xs, us, stage, err)  # type: ignore[call-arg]
 
-    _run_split(work, npairs, default_threads() if threads is None else threads)
-    if np.any(err != K.ERR_NONE):
+    run_split(work, npairs, default_threads() if threads is None else threads)
+    if np.any(err != C.ERR_NONE):
         raise UncertifiedSolutionError("post-learning: expected certified CE QP solutions, found a failure")
     return {
         "x": xs.reshape(nK, E, T + 1, n),

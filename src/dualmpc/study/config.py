@@ -32,7 +32,7 @@ from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutO
 from dualmpc.model.belief import vec
 from dualmpc.model.systems import SYSTEMS, LinearSystem, double_integrator
 from dualmpc.policies.base import MPCCost
-from dualmpc.study.closed_loop import ALL_METHODS
+from dualmpc.study.methods import ALL_METHODS
 
 __all__ = [
     "ALL_METHODS",
@@ -196,7 +196,7 @@ class RunConfig:
     horizon_tol: float = 1e-8
 
 
-_SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
+SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
 
 
 @dataclass(frozen=True)
@@ -221,11 +221,11 @@ class StudyConfig:
         if not isinstance(data, dict):
             raise InvalidTypeError(f"config: expected a table, found {type(data).__name__}")
         data = _over_preset(data, base)
-        unknown = sorted(set(data) - set(_SECTIONS))
+        unknown = sorted(set(data) - set(SECTIONS))
         if unknown:
-            raise UnknownKeywordError(f"config: expected tables among {sorted(_SECTIONS)}, found unknown {unknown}")
+            raise UnknownKeywordError(f"config: expected tables among {sorted(SECTIONS)}, found unknown {unknown}")
         parts: dict[str, Any] = {}
-        for name, klass in _SECTIONS.items():
+        for name, klass in SECTIONS.items():
             section = data.get(name, {})
             if not isinstance(section, dict):
                 raise InvalidTypeError(f"[{name}]: expected a table, found {type(section).__name__}")
@@ -255,7 +255,7 @@ class StudyConfig:
     def to_dict(self) -> dict[str, Any]:
         """Nested plain mapping (``None`` entries dropped, as TOML has no null)."""
         out: dict[str, Any] = {}
-        for name in _SECTIONS:
+        for name in SECTIONS:
             sec = dataclasses.asdict(getattr(self, name))
             out[name] = {k: _listify(val) for k, val in sec.items() if val is not None}
         return out
@@ -269,7 +269,7 @@ class StudyConfig:
             lines.append(f"# {_SECTION_DOC[name]}")
             lines.append(f"[{name}]")
             for key, val in table.items():
-                lines.append(f"{key} = {_toml_value(val)}")
+                lines.append(f"{key} = {toml_value(val)}")
         return "\n".join(lines) + "\n"
 
     # ---- derived objects -----------------------------------------------------------------
@@ -322,7 +322,7 @@ _SECTION_DOC = {
 }
 
 
-def _toml_value(val: Any) -> str:
+def toml_value(val: Any) -> str:
     if isinstance(val, bool):
         return "true" if val else "false"
     if isinstance(val, (int, float)):
@@ -330,9 +330,9 @@ def _toml_value(val: Any) -> str:
     if isinstance(val, str):
         return json.dumps(val)
     if isinstance(val, list):
-        return "[" + ", ".join(_toml_value(x) for x in val) + "]"
+        return "[" + ", ".join(toml_value(x) for x in val) + "]"
     if isinstance(val, dict):  # an inline table (sweep grids)
-        return "{ " + ", ".join(f"{json.dumps(k)} = {_toml_value(x)}" for k, x in val.items()) + " }"
+        return "{ " + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in val.items()) + " }"
     raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
 
 

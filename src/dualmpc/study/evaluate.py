@@ -25,10 +25,10 @@ from numpy.typing import NDArray
 
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, ShapeError
-from dualmpc.model.belief import Belief, _update
+from dualmpc.model.belief import Belief, blr_update_unchecked
 from dualmpc.policies.base import CEPolicy, OraclePolicy, PolicyResult, as_policy
-from dualmpc.study.closed_loop import LEARN_PHASE, episode_noise
 from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.noise import LEARN_PHASE, episode_noise
 
 __all__ = ["evaluate_policy"]
 
@@ -125,7 +125,9 @@ def evaluate_policy(
         scal["M_orc"][:, t] = np.linalg.norm(u - u_o, axis=-1)  # eq:Morc
         scal["stage_cost"][:, t] = np.einsum("ei,ij,ej->e", x, cost.Q, x) + np.einsum("ei,ij,ej->e", u, cost.R, u)
         x_next = x @ system.A.T + u @ system.B.T + noise[:, t]
-        theta, Sigma = _update(theta, Sigma, np.concatenate([x, u], axis=-1), x_next, system.sigma_w2, s.belief_form)
+        theta, Sigma = blr_update_unchecked(
+            theta, Sigma, np.concatenate([x, u], axis=-1), x_next, system.sigma_w2, s.belief_form
+        )
         x = x_next
     J = np.cumsum(np.nan_to_num(scal["stage_cost"]), axis=-1)
     J[:, T] = nan

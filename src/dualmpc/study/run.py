@@ -23,23 +23,14 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc import _validate as v
+from dualmpc._runtime import Backend, resolve_backend
 from dualmpc.exceptions import InvalidTypeError
 from dualmpc.model.belief import mat
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.running import RunningSummary, episode_statistics
-from dualmpc.study.closed_loop import (
-    EVAL_PHASE,
-    LEARN_PHASE,
-    Backend,
-    LearningSpec,
-    episode_noise,
-    method_draws,
-    resolve_backend,
-    resolve_specialize,
-    simulate_learning,
-    simulate_post_learning,
-)
+from dualmpc.study.closed_loop import LearningSpec, resolve_specialize, simulate_learning, simulate_post_learning
 from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_draws
 
 __all__ = ["run_study", "SUMMARY_THRESHOLD"]
 
@@ -196,7 +187,7 @@ def run_study(
     backend : {"auto", "numba", "numpy"}
         Compiled kernels or the numpy reference path; they agree to rounding (about 1e-12,
         checked by the tests). ``"auto"`` uses numpy for studies of fewer than
-        :data:`dualmpc.study.closed_loop.SMALL_WORK` item-steps (methods x episodes x steps; the paper's
+        :data:`dualmpc._runtime.SMALL_WORK` item-steps (methods x episodes x steps; the paper's
         study is 6,000) and the compiled kernels above.
     threads : int, optional
         Threads for the compiled kernels (default: the usable cores, or ``DUALMPC_THREADS``).

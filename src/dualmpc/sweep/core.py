@@ -129,6 +129,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc import _validate as v
+from dualmpc._runtime import Backend
 from dualmpc.exceptions import (
     ConfigError,
     DualMPCError,
@@ -138,9 +139,8 @@ from dualmpc.exceptions import (
     UnknownKeywordError,
 )
 from dualmpc.results.dataset import SUMMARY_VARIABLES, VARIABLES, write_results
-from dualmpc.results.running import _NBINS, EPISODE_VARIABLES, STATS, RunningSummary, _bin_index
-from dualmpc.study.closed_loop import Backend
-from dualmpc.study.config import _SECTIONS, StudyConfig, _toml_value, paper_config
+from dualmpc.results.running import EPISODE_VARIABLES, NBINS, STATS, RunningSummary, bin_index
+from dualmpc.study.config import SECTIONS, StudyConfig, paper_config, toml_value
 
 __all__ = [
     "DEFAULT_CHUNK_EPISODES",
@@ -201,7 +201,7 @@ class SweepIncompleteError(SweepError):
 
 
 def _known_paths() -> list[str]:
-    return [f"{t}.{f.name}" for t, klass in _SECTIONS.items() for f in fields(klass)] + list(_SECTIONS)
+    return [f"{t}.{f.name}" for t, klass in SECTIONS.items() for f in fields(klass)] + list(SECTIONS)
 
 
 def _check_path(where: str, path: Any) -> str:
@@ -216,12 +216,12 @@ def _check_path(where: str, path: Any) -> str:
     table = path.partition(".")[0]
     close = difflib.get_close_matches(path, known, n=1)
     hint = f"; did you mean {close[0]!r}?" if close else ""
-    if table not in _SECTIONS:
+    if table not in SECTIONS:
         raise UnknownKeywordError(
-            f"{where}: unknown field {path!r}: expected 'table.key' with table among {sorted(_SECTIONS)}, "
+            f"{where}: unknown field {path!r}: expected 'table.key' with table among {sorted(SECTIONS)}, "
             f"found table {table!r}{hint}"
         )
-    keys = sorted(f.name for f in fields(_SECTIONS[table]))
+    keys = sorted(f.name for f in fields(SECTIONS[table]))
     raise UnknownKeywordError(f"{where}: unknown field {path!r}: expected a key of [{table}] among {keys}{hint}")
 
 
@@ -266,7 +266,7 @@ def _flatten_grid(where: str, grid: dict[str, Any]) -> dict[str, Any]:
     """Accept both ``"study.alpha" = ...`` and TOML's dotted ``study.alpha = ...`` (a nested table)."""
     out: dict[str, Any] = {}
     for key, val in grid.items():
-        if key in _SECTIONS and isinstance(val, dict) and not ({"log", "lin"} & set(val)):
+        if key in SECTIONS and isinstance(val, dict) and not ({"log", "lin"} & set(val)):
             for sub, x in val.items():
                 out[f"{key}.{sub}"] = x
         else:
@@ -596,14 +596,14 @@ class SweepConfig:
         lines = [self.base.to_toml().rstrip("\n"), "", "# parameter sweep (see dualmpc.sweep.core)", "[sweep]"]
         sw = can["sweep"]
         for key in ("mode", "chunk_episodes", "traces", "backend"):
-            lines.append(f"{key} = {_toml_value(sw[key])}")
+            lines.append(f"{key} = {toml_value(sw[key])}")
         if self.mode == "grid":
             lines += ["", "[sweep.grid]"]
-            lines += [f"{json.dumps(f)} = {_toml_value(vals)}" for f, vals in sw["grid"].items()]
+            lines += [f"{json.dumps(f)} = {toml_value(vals)}" for f, vals in sw["grid"].items()]
         else:
             for entry in sw["list"]:
                 lines += ["", "[[sweep.list]]"]
-                lines += [f"{json.dumps(f)} = {_toml_value(x)}" for f, x in entry.items()]
+                lines += [f"{json.dumps(f)} = {toml_value(x)}" for f, x in entry.items()]
         return "\n".join(lines) + "\n"
 
     def config_hash(self) -> str:
@@ -778,8 +778,8 @@ def _compute_unit(task: _Task) -> dict[str, Any]:
     ok = ~np.isnan(values)
     out["min"] = np.where(ok, values, np.inf).min(axis=0)
     out["max"] = np.where(ok, values, -np.inf).max(axis=0)
-    b = _bin_index(values)
-    keys = (b + _NBINS * np.arange(cells, dtype=np.int64)[None, :])[b >= 0]
+    b = bin_index(values)
+    keys = (b + NBINS * np.arange(cells, dtype=np.int64)[None, :])[b >= 0]
     out["hist_key"], out["hist_count"] = np.unique(keys, return_counts=True)
     out["hist_count"] = out["hist_count"].astype(np.int64)
     for name in _episode_names(cfg):
@@ -968,7 +968,7 @@ def _default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _check_scheduler(scheduler: Any) -> str:
+def check_scheduler(scheduler: Any) -> str:
     if not isinstance(scheduler, str):
         raise InvalidTypeError(f"scheduler: expected a string, found {type(scheduler).__name__}")
     if scheduler in ("processes", "serial"):
@@ -1122,7 +1122,7 @@ def run_sweep(
     """
     if not isinstance(sweep, SweepConfig):
         raise InvalidTypeError(f"sweep: expected a SweepConfig, found {type(sweep).__name__}")
-    scheduler = _check_scheduler(scheduler)
+    scheduler = check_scheduler(scheduler)
     nworkers = _default_workers() if workers is None else v.integer("workers", workers, low=1)
     say = log if log is not None else logger.info
     folder = Path(out if out is not None else (sweep.out or Path("results") / "sweep"))
@@ -1262,7 +1262,7 @@ def _merge_point(
     K = M + 1
     nodes: dict[tuple[int, int], Moments] = {}
     vmin, vmax = np.full(cells, np.inf), np.full(cells, -np.inf)
-    hist = np.zeros(cells * _NBINS, dtype=np.int64)
+    hist = np.zeros(cells * NBINS, dtype=np.int64)
     ep: dict[str, F64] = {
         name: np.full((K if name in _EP_MODEL_VARIABLES else M, E), np.nan) for name in _episode_names(cfg)
     }
@@ -1296,7 +1296,7 @@ def _merge_point(
     count, mean, m2 = _combine(nodes, cells)
     rs = RunningSummary((cells,))
     rs.count, rs.mean, rs.m2, rs.min, rs.max = count, mean, m2, vmin, vmax
-    rs.hist = hist.reshape(cells, _NBINS)
+    rs.hist = hist.reshape(cells, NBINS)
     stats = rs.result()
     out: dict[str, Any] = {"stats": {}, "ep": ep, "traces": {}, "episodes_done": int(done.sum()),
                            "units_done": units_done, "units_total": len(units), "backends": backends}  # fmt: skip
@@ -1480,7 +1480,7 @@ def compare_methods(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "d
     interval of the mean of ``d_e``), ``wins`` (episodes with ``d_e < 0``), ``n`` (finite ``d_e``),
     and ``median_a``, ``median_b``.
     """
-    from dualmpc.analysis.report import _t_interval
+    from dualmpc.analysis.report import t_interval
 
     dim = "model" if "model" in ds[variable].dims else "method"
     x = ds[variable].sel({dim: a}).transpose(..., "episode")
@@ -1491,7 +1491,7 @@ def compare_methods(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "d
     for idx in np.ndindex(*pshape):
         row = d[idx]
         row = row[np.isfinite(row)]
-        res["mean"][idx], res["ci_low"][idx], res["ci_high"][idx] = _t_interval(row)
+        res["mean"][idx], res["ci_low"][idx], res["ci_high"][idx] = t_interval(row)
         res["wins"][idx] = float(np.sum(row < 0))
         res["n"][idx] = float(row.size)
         with np.errstate(all="ignore"):

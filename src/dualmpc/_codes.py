@@ -1,0 +1,107 @@
+"""The one definition of every integer code, array slot and default tolerance shared by the solvers.
+
+The numpy reference path, the compiled kernels (:mod:`dualmpc._numba`) and the public API all read
+these names; nothing else defines them. This module imports nothing, so every layer may use it.
+"""
+
+from __future__ import annotations
+
+# ----------------------------------------------------------------------------------------------------------------------
+# box-QP solution status and path
+STATUS_OPTIMAL = 0
+"""Convex problem, KKT conditions certified to ``tol``: the unique global minimiser."""
+STATUS_GLOBAL = 1
+"""Non-convex (or forced) problem solved by face enumeration: a global minimiser, KKT certified."""
+STATUS_FAILED = -1
+"""No certified solution (only returned with ``on_failure="flag"``)."""
+STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_FAILED: "failed"}
+
+PATH_ACTIVE_SET = 0
+"""Convex path: primal-dual active-set iteration."""
+PATH_FALLBACK = 1
+"""Convex path: primal active-set method with Bland's rule (problems the first path left unsettled)."""
+PATH_ENUMERATION = 2
+"""Exact face enumeration (non-convex problems, or ``method="enumerate"``)."""
+PATH_NAMES = {PATH_ACTIVE_SET: "active_set", PATH_FALLBACK: "fallback", PATH_ENUMERATION: "enumeration"}
+
+# ----------------------------------------------------------------------------------------------------------------------
+# default tolerances and limits
+CERTIFY_TOL = 1e-10
+"""A solution is certified when its relative KKT residual is at most this (decision D-CERTIFIED)."""
+PD_TOL = 1e-12
+"""A Hessian counts as positive definite when its smallest eigenvalue exceeds this."""
+FEAS_TOL = 1e-9
+"""Feasibility slack of a face's stationary point in the exact enumeration."""
+MAX_ENUM_SIZE = 12
+"""Default largest number of variables of the exact non-convex enumeration (3^k faces)."""
+MAX_ENUM_SIZE_LIMIT = 16
+"""Largest ``max_enum_size`` a caller may ask for."""
+
+# ----------------------------------------------------------------------------------------------------------------------
+# per-problem error codes of the compiled solvers and kernels
+ERR_NONE = 0
+ERR_NONCONVEX = 1
+"""``nonconvex = "raise"`` met a non-convex QP."""
+ERR_UNCERTIFIED = 2
+"""A QP failed its certificate."""
+ERR_TOO_LARGE = 3
+"""A non-convex QP above the enumeration size limit."""
+ERR_BELIEF = 4
+"""The innovation covariance was not positive definite."""
+ERR_INFINITE_BOUND = 5
+"""A non-convex QP with an infinite bound (it may be unbounded)."""
+ERR_SHAPE_H = -1
+"""An argument of the single-problem solver does not have the workspace's size (H, f, lb, ub, out)."""
+ERR_SHAPE_F = -2
+ERR_SHAPE_LB = -3
+ERR_SHAPE_UB = -4
+ERR_SHAPE_OUT = -5
+ERR_INVALID = -6
+"""H or f not finite, a bound NaN, lb > ub or an empty box (nothing solved)."""
+
+# bits of the summary a compiled batch block returns
+FLAG_NONCONVEX = 1
+FLAG_TOO_LARGE = 2
+FLAG_FAILED = 4
+
+# ----------------------------------------------------------------------------------------------------------------------
+# slots of the float64 work array of the single-problem solver: options (set once), results (of the last solve), scratch
+W_PD_TOL = 0
+W_TOL = 1
+W_MAX_ITER = 2
+W_MAX_ENUM = 3
+W_WANT_LAM = 4
+W_NONCONVEX_RAISE = 5
+W_WARM = 6
+"""1: start from the active set in the work array (every solve resets it to 0); 0: cold start (all free)."""
+W_K = 7
+W_STATUS = 8
+W_PATH = 9
+W_KKT = 10
+W_LAM = 11
+W_ITERS = 12
+W_OBJECTIVE = 13
+W_SCRATCH = 16
+
+# ----------------------------------------------------------------------------------------------------------------------
+# per-step scalar outputs of the closed-loop kernel (first axis of its `scal` array)
+I_S = 0
+I_G = 1
+I_EPAR = 2
+I_MORC = 3
+I_STAGE = 4
+I_INFO = 5
+I_INFO_APX = 6
+I_LAM_L = 7
+I_LAM_H = 8
+I_LAM_HE = 9
+I_KKT = 10
+I_PATH_DU = 11
+I_PATH_DE = 12
+I_ALPHA = 13
+N_SCAL = 14
+
+# ----------------------------------------------------------------------------------------------------------------------
+# applied methods and non-convexity options as the compiled kernels number them
+METHOD_CODES = {"dual": 0, "ce": 1, "oracle": 2, "ce_excite": 3, "thompson": 4}
+NONCONVEX_CODES = {"global": 0, "raise": 1, "clip": 2}

@@ -1,0 +1,104 @@
+"""Backend choice, thread count and splitting work over threads (the runtime of the compiled kernels)."""
+
+from __future__ import annotations
+
+import functools
+import os
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Literal
+
+from dualmpc.exceptions import OutOfRangeError
+
+__all__ = ["SMALL_WORK", "Backend", "default_threads", "numba_available", "resolve_backend", "run_split"]
+
+Backend = Literal["auto", "numba", "numpy"]
+
+
+@functools.cache
+def numba_available() -> bool:
+    """Whether the compiled kernels (numba) can be used (looked up once per process)."""
+    import importlib.util
+
+    # looked up, not imported: importing numba costs about 0.3 s, paid only when a kernel runs
+    return importlib.util.find_spec("numba") is not None
+
+
+SMALL_WORK = 50_000
+"""With ``backend="auto"``, jobs below this size run on the numpy reference path.
+
+Size is item-steps for a study (applied methods x episodes x steps of the whole study, not
+of a chunk) and problems for :func:`~dualmpc.qp.box.solve_box_qp`. The compiled kernels take
+10-20 s to compile the first time (then they are cached on disk); below this size the numpy
+path finishes sooner than that. The choice depends on the job's size only, never on the
+state of a cache, so the same configuration always runs the same arithmetic.
+"""
+
+
+def resolve_backend(
+    backend: str, *, belief_form: str = "covariance", work: int | None = None, small: int = SMALL_WORK
+) -> Literal["numba", "numpy"]:
+    """``"numba"`` or ``"numpy"`` for a requested backend.
+
+    ``"auto"`` picks the compiled kernels when numba is importable, except for small jobs
+    (``work`` below ``small``, default :data:`SMALL_WORK`), which run on numpy. The two paths
+    agree to rounding (about 1e-12). The compiled kernels implement the
+    covariance and Joseph forms of the belief update; the information form always runs on
+    the numpy reference path.
+    """
+    if backend not in ("auto", "numba", "numpy"):
+        raise OutOfRangeError(f"backend: expected 'auto', 'numba' or 'numpy', found {backend!r}")
+    if backend == "numpy" or belief_form == "information":
+        return "numpy"
+    if not numba_available():
+        if backend == "numba":
+            raise OutOfRangeError("backend: expected numba to be importable for backend='numba', found it missing")
+        return "numpy"
+    if backend == "auto" and work is not None and work < small:
+        return "numpy"
+    return "numba"
+
+
+def default_threads() -> int:
+    """Worker threads for the compiled kernels: ``DUALMPC_THREADS`` or the number of usable cores."""
+    env = os.environ.get("DUALMPC_THREADS")
+    if env:
+        return max(1, int(env))
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block: int = 1024) -> None:
+    """Call ``fn(start, stop)`` on contiguous blocks of ``range(total)`` on ``threads`` threads.
+
+    Each item (a pair or a problem) is computed independently of the others, so neither the
+    block size nor the thread count changes any number. The main thread waits with a timeout,
+    so Ctrl-C is handled within one block: pending blocks are cancelled, running ones finish,
+    and ``KeyboardInterrupt`` propagates.
+    """
+    threads = max(1, min(threads, total))
+    starts = list(range(0, total, max(1, block)))
+    if threads == 1 or len(starts) <= 1:
+        # no pool for a single block or thread (a pool costs ~0.2 ms to start); Ctrl-C is
+        # handled between blocks
+        for a in starts:
+            fn(a, min(total, a + block))
+        return
+    pool = ThreadPoolExecutor(max_workers=threads)
+    futures = [pool.submit(fn, a, min(total, a + block)) for a in starts]
+    try:
+        for fut in futures:
+            while True:
+                try:
+                    fut.result(timeout=0.2)
+                    break
+                except TimeoutError:
+                    continue
+    except BaseException:
+        for fut in futures:
+            fut.cancel()
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
