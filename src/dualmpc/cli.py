@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
 import shlex
 import sys
 import time
@@ -12,7 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from dualmpc.exceptions import ConfigError, DualMPCError
+from dualmpc._files import check_writable_folder, write_text_atomic
+from dualmpc.exceptions import DualMPCError
 
 __all__ = ["main"]
 
@@ -135,32 +134,6 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _check_out_dir(out: Path) -> None:
-    """Fail before any work if the output folder cannot be created or written."""
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
-    probe = out / f".dualmpc-write-test-{os.getpid()}"
-    try:
-        probe.write_bytes(b"")
-    except OSError as exc:
-        raise ConfigError(f"--out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
-    finally:
-        with contextlib.suppress(OSError):
-            probe.unlink()
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-
-
 def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from dualmpc.study.config import load_config, paper_config, preset_config
 
@@ -178,7 +151,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if changes:
         cfg = cfg.replace(**changes)
     out: Path = args.out
-    _check_out_dir(out)
+    check_writable_folder(out)
 
     from dualmpc.results.dataset import write_results
     from dualmpc.study.run import SUMMARY_THRESHOLD, run_study
@@ -212,7 +185,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         wait_figures = start_figures(ds, out)  # rendered in forked processes while the files below are written
     try:
         res_path = write_results(ds, out / "results.nc")
-        _write_text_atomic(out / "config.toml", cfg.to_toml())
+        write_text_atomic(out / "config.toml", cfg.to_toml())
         report_path = _write_report(ds, out, command)
     finally:
         figures = wait_figures() if wait_figures is not None else []
@@ -242,7 +215,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         sweep = sweep.replace(chunk_episodes=args.chunk_episodes, **changes)
     check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made
     out: Path = args.out if args.out is not None else Path(sweep.out or Path("results") / "sweep")
-    _check_out_dir(out)
+    check_writable_folder(out)
     command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
     units = len(sweep.units())
     print(f"sweep: {len(sweep.points)} points x {sweep.base.study.episodes} episodes, {units} units -> {out}",
@@ -284,7 +257,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     t_sweep = time.perf_counter()
     written = [out / (RESULT_FILE if ds.attrs["complete"] else "sweep_partial.nc")]
     report = out / "sweep_report.md"
-    _write_text_atomic(report, render_sweep_report(ds, command=command))
+    write_text_atomic(report, render_sweep_report(ds, command=command))
     written.append(report)
     if not args.no_figures and is_alpha_sweep(ds):
         written += save_alpha_figure(ds, out)
@@ -314,7 +287,7 @@ def _write_report(ds: Any, out: Path, command: str | None) -> Path:
     from dualmpc.analysis.report import render_markdown
 
     path = out / "report.md"
-    _write_text_atomic(path, render_markdown(ds, command=command))
+    write_text_atomic(path, render_markdown(ds, command=command))
     return path
 
 
@@ -344,7 +317,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
-    _check_out_dir(out)
+    check_writable_folder(out)
     for path in save_figures(ds, out):
         print(f"wrote {path}")
     return 0
@@ -355,7 +328,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
-    _check_out_dir(out)
+    check_writable_folder(out)
     path = _write_report(ds, out, ds.attrs.get("command"))
     _print_tables(ds)
     print(f"wrote {path}")

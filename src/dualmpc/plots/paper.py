@@ -34,7 +34,6 @@ curve. Nothing is dropped silently. A panel with no positive value keeps a linea
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 import tomllib
@@ -52,6 +51,7 @@ from matplotlib.patches import Patch, Rectangle
 from matplotlib.ticker import FuncFormatter
 from numpy.typing import NDArray
 
+from dualmpc._files import write_with
 from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError
 from dualmpc.results.dataset import ResultsError
 
@@ -841,13 +841,7 @@ _FIGURES: dict[str, Callable[[xr.Dataset], Figure]] = {
 
 def save_figure_atomic(fig: Figure, target: Path, fmt: str) -> None:
     """Save ``fig`` to a temporary file beside ``target``, then rename it onto ``target``."""
-    tmp = target.parent / f".{target.name}.{os.getpid()}.tmp"
-    try:
-        fig.savefig(tmp, format=fmt, dpi=_DPI, metadata=FORMATS[fmt])
-        os.replace(tmp, target)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+    write_with(target, lambda tmp: fig.savefig(tmp, format=fmt, dpi=_DPI, metadata=FORMATS[fmt]))
 
 
 def _output_target(out_dir: str | Path, formats: Sequence[str]) -> tuple[Path, list[str]]:

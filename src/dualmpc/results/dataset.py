@@ -25,6 +25,7 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
+from dualmpc._files import write_with
 from dualmpc.exceptions import ConfigError, DualMPCError
 from dualmpc.results.running import EPISODE_VARIABLES, STATS
 
@@ -298,13 +299,7 @@ def write_results(ds: xr.Dataset, path: str | Path) -> Path:
             raise ConfigError(f"out: expected a writable folder, found {exc.strerror}: {folder}") from None
     if not os.access(folder, os.W_OK):
         raise ConfigError(f"out: expected a writable folder, found no write permission: {folder}")
-    tmp = folder / f".{target.name}.{os.getpid()}.tmp"
-    try:
-        ds.to_netcdf(tmp, engine="h5netcdf")
-        os.replace(tmp, target)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+    write_with(target, lambda tmp: ds.to_netcdf(tmp, engine="h5netcdf"))
     return target
 
 

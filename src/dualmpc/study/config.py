@@ -20,7 +20,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -28,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from dualmpc import _validate as v
+from dualmpc._files import read_toml
 from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
 from dualmpc.model.belief import vec
 from dualmpc.model.systems import SYSTEMS, LinearSystem, double_integrator
@@ -386,15 +386,7 @@ def load_config(path: str | Path, *, base: StudyConfig | None = None) -> StudyCo
     Or those of a registered benchmark named by its ``[system] name``, or those of ``base``
     (see :meth:`StudyConfig.from_dict`).
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"config file: expected a readable TOML file, found {exc.strerror}: {p}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"config file {p}: expected valid TOML, found a syntax error: {exc}") from None
+    data = read_toml(path, what="config file")
     return StudyConfig.from_dict(data, base=base)
 
 
