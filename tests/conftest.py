@@ -1,7 +1,13 @@
-"""Shared fixtures: the paper's numerical setup (Section "Numerical results") and small helpers."""
+"""Shared fixtures: the paper's numerical setup (Section "Numerical results").
+
+Helper functions live in :mod:`tests.helpers`; this file holds fixtures only. It also keys numba's
+on-disk cache on a hash of the compiled sources (see ``tests.helpers.numba_cache_dir``): numba's own
+cache does not notice an edit to a compiled function that lives in another file than its caller.
+"""
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import numpy as np
@@ -9,9 +15,13 @@ import pytest
 from numpy.typing import NDArray
 
 import dualmpc as dm
-from dualmpc.study.config import StudyConfig
+from tests.helpers import numba_cache_dir
+from tests.helpers import random_spd as _random_spd
 
 F64 = NDArray[np.float64]
+
+# before anything imports numba, in this process and in every subprocess a test starts
+os.environ.setdefault("NUMBA_CACHE_DIR", str(numba_cache_dir()))
 
 
 @dataclass(frozen=True)
@@ -68,71 +78,7 @@ def paper() -> PaperSetup:
     )
 
 
-def _random_spd(rng: np.random.Generator, p: int, *, batch: tuple[int, ...] = (), scale: float = 1.0) -> F64:
-    """A random symmetric positive definite matrix with eigenvalues in [0.1, 2] * scale."""
-    G = rng.standard_normal((*batch, p, p))
-    Qm, _ = np.linalg.qr(G)
-    lam = rng.uniform(0.1, 2.0, (*batch, p)) * scale
-    S = (Qm * lam[..., None, :]) @ np.swapaxes(Qm, -1, -2)
-    return 0.5 * (S + np.swapaxes(S, -1, -2))
-
-
 @pytest.fixture(scope="session")
 def random_spd():
     """``random_spd(rng, p, batch=(), scale=1.0)``: random SPD matrices (eigenvalues in [0.1, 2] * scale)."""
     return _random_spd
-
-
-def _indefinite_box_qps(rng: np.random.Generator, nb: int, k: int) -> tuple[F64, F64, F64, F64]:
-    """nb random symmetric (mostly indefinite) box QPs of size k with finite bounds."""
-    G = rng.standard_normal((nb, k, k))
-    H = 0.5 * (G + np.swapaxes(G, -1, -2)) + rng.uniform(-1.0, 1.0, (nb, 1, 1)) * np.eye(k)
-    f = rng.standard_normal((nb, k))
-    lb = -rng.uniform(0.1, 1.0, (nb, k))
-    ub = rng.uniform(0.1, 1.0, (nb, k))
-    return H, f, lb, ub
-
-
-def daqp_box_qp(H: F64, f: F64, lb: F64, ub: F64) -> F64:
-    """DAQP's minimiser of one box QP (the tests' independent solver; DAQP exit flag 1 = optimal).
-
-    ``primal_tol = 1e-10``: with DAQP's default 1e-6 a near-degenerate bound can be left violated by
-    ~1e-6 (bench/boxqp.py), which would fail the tests' 1e-8 comparisons.
-    """
-    import daqp
-
-    k = f.shape[0]
-    x, _fval, exitflag, _info = daqp.solve(
-        np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(f, dtype=np.float64), np.zeros((0, k)),
-        np.array(ub, dtype=np.float64), np.array(lb, dtype=np.float64), np.zeros(k, np.int32), primal_tol=1e-10,
-    )  # fmt: skip
-    assert exitflag == 1, exitflag
-    return np.asarray(x)
-
-
-def three_state_two_input_config(**study: object) -> StudyConfig:
-    """A 3-state, 2-input system with a non-diagonal prior offset (N = 2: four decision variables)."""
-    return StudyConfig.from_dict(
-        {
-            "system": {
-                "name": "custom",
-                "A": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]],
-                "B": [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
-                "sigma_w2": 1e-3,
-                "Ts": 0.1,
-            },
-            "cost": {
-                "Q": np.eye(3).tolist(),
-                "R": np.eye(2).tolist(),
-                "N": 2,
-                "u_min": [-1.0, -2.0],
-                "u_max": [1.0, 2.0],
-            },
-            "prior": {
-                "A_offset": (0.1 * np.eye(3)).tolist(),
-                "B_offset": [[0.0, 0.1], [0.0, 0.0], [0.1, 0.0]],
-                "Sigma0_scale": 0.5,
-            },
-            "study": {"x0": [1.0, 0.0, -0.5], **study},
-        }
-    )

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
-from conftest import _indefinite_box_qps as _indefinite_batch  # one generator for both modules
-from conftest import daqp_box_qp as _daqp
+from tests.helpers import daqp_box_qp as _daqp
+from tests.helpers import indefinite_box_qps as _indefinite_batch  # one generator for both modules
 
 
 def _natural_residual(H, f, lb, ub, u):

@@ -12,14 +12,14 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
-from conftest import _indefinite_box_qps
 from dualmpc.qp import box as boxqp
+from tests.helpers import indefinite_box_qps as _indefinite_box_qps
 
 pytest.importorskip("numba")
 
-from conftest import daqp_box_qp as _daqp
 from dualmpc._numba import boxqp as FK
 from dualmpc._numba import closed_loop as K
+from tests.helpers import daqp_box_qp as _daqp
 
 ROOT_SEED = 20_250_4  # issue #4
 FIELDS = ("u", "status", "path", "kkt", "lambda_min", "iterations", "active")

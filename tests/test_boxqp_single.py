@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
-from conftest import _indefinite_box_qps as _indefinite
-from conftest import daqp_box_qp as _daqp
 from dualmpc.qp import box as boxqp
+from tests.helpers import daqp_box_qp as _daqp
+from tests.helpers import indefinite_box_qps as _indefinite
 
 pytest.importorskip("numba")
 

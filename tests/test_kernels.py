@@ -14,12 +14,12 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from conftest import _indefinite_box_qps as _indefinite  # one generator for both modules
-from conftest import three_state_two_input_config as _custom_config
 from dualmpc.study.closed_loop import LearningSpec, simulate_learning
 from dualmpc.study.config import paper_config
 from dualmpc.study.noise import LEARN_PHASE, episode_noise
 from dualmpc.study.run import run_study
+from tests.helpers import indefinite_box_qps as _indefinite  # one generator for both modules
+from tests.helpers import three_state_two_input_config as _custom_config
 
 pytest.importorskip("numba")
 

@@ -9,9 +9,9 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from conftest import daqp_box_qp, three_state_two_input_config
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.run import run_study
+from tests.helpers import daqp_box_qp, three_state_two_input_config
 
 STEPS = 40
 EPISODES = 3

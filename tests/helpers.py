@@ -1,0 +1,98 @@
+"""Helpers shared by the tests (imported as ``tests.helpers``; conftest holds fixtures only)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dualmpc.study.config import StudyConfig
+
+F64 = NDArray[np.float64]
+
+SRC = Path(__file__).resolve().parents[1] / "src" / "dualmpc"
+
+
+def numba_cache_dir() -> Path:
+    """A numba cache folder keyed on a hash of every compiled source file (``dualmpc/_numba/*.py``).
+
+    numba's cache checks the time stamp of the file of the function it loads, not of the functions that
+    one calls in other files, so after an edit of a shared compiled helper it could load a stale caller.
+    A folder per source hash makes every edit compile afresh.
+    """
+    import dualmpc
+
+    root = Path(dualmpc.__file__).resolve().parent / "_numba"
+    digest = hashlib.sha256()
+    for f in sorted(root.glob("*.py")):
+        digest.update(f.name.encode())
+        digest.update(f.read_bytes())
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "dualmpc-numba"
+    return base / digest.hexdigest()[:16]
+
+
+def random_spd(rng: np.random.Generator, p: int, *, batch: tuple[int, ...] = (), scale: float = 1.0) -> F64:
+    """A random symmetric positive definite matrix with eigenvalues in [0.1, 2] * scale."""
+    G = rng.standard_normal((*batch, p, p))
+    Qm, _ = np.linalg.qr(G)
+    lam = rng.uniform(0.1, 2.0, (*batch, p)) * scale
+    S = (Qm * lam[..., None, :]) @ np.swapaxes(Qm, -1, -2)
+    return 0.5 * (S + np.swapaxes(S, -1, -2))
+
+
+def indefinite_box_qps(rng: np.random.Generator, nb: int, k: int) -> tuple[F64, F64, F64, F64]:
+    """nb random symmetric (mostly indefinite) box QPs of size k with finite bounds."""
+    G = rng.standard_normal((nb, k, k))
+    H = 0.5 * (G + np.swapaxes(G, -1, -2)) + rng.uniform(-1.0, 1.0, (nb, 1, 1)) * np.eye(k)
+    f = rng.standard_normal((nb, k))
+    lb = -rng.uniform(0.1, 1.0, (nb, k))
+    ub = rng.uniform(0.1, 1.0, (nb, k))
+    return H, f, lb, ub
+
+
+def daqp_box_qp(H: F64, f: F64, lb: F64, ub: F64) -> F64:
+    """DAQP's minimiser of one box QP (the tests' independent solver; DAQP exit flag 1 = optimal).
+
+    ``primal_tol = 1e-10``: with DAQP's default 1e-6 a near-degenerate bound can be left violated by
+    ~1e-6 (bench/boxqp.py), which would fail the tests' 1e-8 comparisons.
+    """
+    import daqp
+
+    k = f.shape[0]
+    x, _fval, exitflag, _info = daqp.solve(
+        np.ascontiguousarray(H, dtype=np.float64), np.ascontiguousarray(f, dtype=np.float64), np.zeros((0, k)),
+        np.array(ub, dtype=np.float64), np.array(lb, dtype=np.float64), np.zeros(k, np.int32), primal_tol=1e-10,
+    )  # fmt: skip
+    assert exitflag == 1, exitflag
+    return np.asarray(x)
+
+
+def three_state_two_input_config(**study: object) -> StudyConfig:
+    """A 3-state, 2-input system with a non-diagonal prior offset (N = 2: four decision variables)."""
+    return StudyConfig.from_dict(
+        {
+            "system": {
+                "name": "custom",
+                "A": [[1.0, 0.1, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 0.95]],
+                "B": [[0.0, 0.0], [0.1, 0.0], [0.0, 0.1]],
+                "sigma_w2": 1e-3,
+                "Ts": 0.1,
+            },
+            "cost": {
+                "Q": np.eye(3).tolist(),
+                "R": np.eye(2).tolist(),
+                "N": 2,
+                "u_min": [-1.0, -2.0],
+                "u_max": [1.0, 2.0],
+            },
+            "prior": {
+                "A_offset": (0.1 * np.eye(3)).tolist(),
+                "B_offset": [[0.0, 0.1], [0.0, 0.0], [0.1, 0.0]],
+                "Sigma0_scale": 0.5,
+            },
+            "study": {"x0": [1.0, 0.0, -0.5], **study},
+        }
+    )
