@@ -18,7 +18,11 @@ __all__ = [
     "NotSymmetricError",
     "OutOfRangeError",
     "ProblemTooLargeError",
+    "ResultsError",
     "ShapeError",
+    "SweepConfigChangedError",
+    "SweepError",
+    "SweepIncompleteError",
     "UncertifiedSolutionError",
     "UnknownKeywordError",
 ]
@@ -73,3 +77,19 @@ class UncertifiedSolutionError(DualMPCError, ArithmeticError):
 
     Raised instead of handing back an answer whose optimality is not shown.
     """
+
+
+class ResultsError(DualMPCError, ValueError):
+    """A results file is missing, unreadable or not a dualmpc results file."""
+
+
+class SweepError(DualMPCError, ValueError):
+    """A sweep cannot run or be collected (a failed unit, a locked or foreign output folder)."""
+
+
+class SweepConfigChangedError(SweepError):
+    """The output folder holds a sweep of another configuration; the message lists what changed."""
+
+
+class SweepIncompleteError(SweepError):
+    """Units are missing and a partial result was not asked for."""

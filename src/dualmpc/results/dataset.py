@@ -26,7 +26,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc._files import write_with
-from dualmpc.exceptions import ConfigError, DualMPCError
+from dualmpc.exceptions import ConfigError, DualMPCError, ResultsError
 from dualmpc.results.running import EPISODE_VARIABLES, STATS
 
 __all__ = ["SCHEMA_VERSION", "VARIABLES", "ResultsError", "build_dataset", "read_results", "write_results"]
@@ -131,10 +131,6 @@ SUMMARY_VARIABLES: dict[str, tuple[tuple[str, ...], str]] = {
     "post_J_reg": (("stat", "model", "time"), "post-learning cumulative cost"),
 }
 """Variables of the summary form: statistics over episodes (``stat`` = mean, std, min, max, q05 .. q95)."""
-
-
-class ResultsError(DualMPCError, ValueError):
-    """A results file is missing, unreadable or not a dualmpc results file."""
 
 
 def _pad(a: NDArray[Any], axis: int, fill: float) -> NDArray[Any]:

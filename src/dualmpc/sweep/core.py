@@ -136,6 +136,9 @@ from dualmpc.exceptions import (
     InvalidTypeError,
     NonFiniteError,
     OutOfRangeError,
+    SweepConfigChangedError,
+    SweepError,
+    SweepIncompleteError,
     UnknownKeywordError,
 )
 from dualmpc.results.dataset import SUMMARY_VARIABLES, VARIABLES, write_results
@@ -181,18 +184,6 @@ _SWEEP_KEYS = ("mode", "grid", "list", "chunk_episodes", "traces", "backend", "o
 _NOT_SWEPT = {"study.methods": "every point must have the same applied methods (one `method` dimension)"}
 _RESERVED_DIMS = {"stat", "method", "model", "episode", "time", "state", "input", "point"}
 _EP_MODEL_VARIABLES = ("post_E_par", "ep_post_J_final")
-
-
-class SweepError(DualMPCError, ValueError):
-    """A sweep cannot run or be collected (a failed unit, a locked or foreign output folder)."""
-
-
-class SweepConfigChangedError(SweepError):
-    """The output folder holds a sweep of another configuration; the message lists what changed."""
-
-
-class SweepIncompleteError(SweepError):
-    """Units are missing and a partial result was not asked for."""
 
 
 # ---------------------------------------------------------------------------------------------
