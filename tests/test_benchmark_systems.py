@@ -10,7 +10,7 @@ from scipy.signal import cont2discrete
 import dualmpc as dm
 from dualmpc.cli import main
 from dualmpc.model.systems import SYSTEMS, Benchmark, mass_spring_damper, scalar_unstable, two_input
-from dualmpc.results.dataset import read_results
+from dualmpc.results.io import read_results
 from dualmpc.study.config import StudyConfig, SystemConfig, load_config, paper_config, preset_config
 from dualmpc.study.run import run_study
 

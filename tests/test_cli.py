@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from dualmpc.cli import main
-from dualmpc.results.dataset import read_results
+from dualmpc.results.io import read_results
 from dualmpc.study.config import load_config, paper_config
 
 

@@ -11,8 +11,8 @@ import xarray as xr
 from matplotlib.figure import Figure
 
 import dualmpc as dm
+from dualmpc.exceptions import ResultsError
 from dualmpc.plots.information import fig_information, information_totals, save_information_figure
-from dualmpc.results.dataset import ResultsError
 from dualmpc.study.config import paper_config, preset_config
 from dualmpc.study.run import run_study
 

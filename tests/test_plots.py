@@ -20,7 +20,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
 
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ResultsError
 from dualmpc.plots.paper import (
     FIGURE_NAMES,
     METHOD_COLORS,
@@ -30,7 +30,7 @@ from dualmpc.plots.paper import (
     fig_sep_time,
     save_figures,
 )
-from dualmpc.results.dataset import ResultsError, read_results, write_results
+from dualmpc.results.io import read_results, write_results
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.run import run_study
 

@@ -11,11 +11,13 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from dualmpc.results.dataset import VARIABLES, ResultsError, read_results, write_results
+from dualmpc.exceptions import ResultsError
+from dualmpc.results.io import read_results, write_results
+from dualmpc.results.schema import SCHEMA, VARIABLES, markdown_table
 from dualmpc.study.config import load_config, paper_config
 from dualmpc.study.run import run_study
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "results.md"
 
 
 @pytest.fixture(scope="module")
@@ -23,34 +25,39 @@ def ds() -> xr.Dataset:
     return run_study(paper_config().replace(steps=12, episodes=2))
 
 
-def test_every_contract_variable_is_present_and_documented(ds):
-    design = {
-        "x",
-        "u",
-        "u_ce",
-        "u_dual",
-        "u_dual_eps",
-        "u_oracle",
-        "theta_hat",
-        "Sigma",
-        "S",
-        "G",
-        "E_par",
-        "M_orc",
-        "stage_cost",
-        "J_reg",
-        "tr_Sigma",
-        "lambda_min_L",
-        "lambda_min_H",
-        "qp_path_dual",
-    }
-    assert design <= set(ds.data_vars)
-    for name, (dims, desc, eq) in VARIABLES.items():
-        assert ds[name].dims == dims
-        assert ds[name].attrs["description"] == desc and ds[name].attrs["equation"] == eq
-    readme = README.read_text()
-    for name in ds.data_vars:
-        assert re.search(rf"\| `{re.escape(str(name))}` \|", readme), f"README does not document {name}"
+def test_every_contract_variable_is_present_with_its_schema_attributes(ds):
+    # the paper's variables (Algorithm 1's outputs and the validation metrics) are all there
+    paper = {"x", "u", "u_ce", "u_dual", "u_dual_eps", "u_oracle", "theta_hat", "Sigma", "S", "G", "E_par",
+             "M_orc", "stage_cost", "J_reg", "tr_Sigma", "lambda_min_L", "lambda_min_H", "qp_path_dual"}  # fmt: skip
+    assert paper <= set(ds.data_vars)
+    for name, var in VARIABLES.items():
+        assert ds[name].dims == var.dims, name
+        assert ds[name].attrs == var.attrs(), name
+    assert set(ds.data_vars) <= set(VARIABLES)  # nothing outside the contract
+
+
+@pytest.mark.parametrize("form", ["full", "summary", "episode"])
+def test_the_docs_tables_are_the_schema(form):
+    """docs/results.md shows each form's table exactly as :func:`markdown_table` makes it from the schema."""
+    page = DOCS.read_text(encoding="utf-8")
+    found = re.search(rf"<!-- schema:{form}:start -->\n(.*?)\n<!-- schema:{form}:end -->", page, re.S)
+    assert found, f"docs/results.md: no schema:{form} markers"
+    want = markdown_table(form)
+    assert found.group(1).strip() == want, (
+        f"docs/results.md's {form} table differs from the schema; it should be:\n{want}"
+    )
+
+
+def test_schema_references_resolve():
+    # every reference renders (paper label with a printed number, a named section, or a decision id that
+    # docs/decisions.md defines)
+    decisions = (DOCS.parent / "decisions.md").read_text(encoding="utf-8")
+    for form in SCHEMA:
+        markdown_table(form)  # raises on an unknown reference
+        for var in SCHEMA[form].values():
+            for ref in var.refs:
+                if ref.startswith("D-"):
+                    assert f"{{#{ref.lower()}}}" in decisions, ref
 
 
 def test_attributes_say_how_the_file_was_made(ds, tmp_path):

@@ -14,13 +14,9 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from dualmpc.analysis.sensitivity import (
-    SENSITIVITY_VARIABLES,
-    _face_derivative,
-    add_exact_sensitivity,
-    dual_sensitivity,
-)
+from dualmpc.analysis.sensitivity import _face_derivative, add_exact_sensitivity, dual_sensitivity
 from dualmpc.model.belief import mat
+from dualmpc.results.schema import SENSITIVITY_VARIABLES
 from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 
@@ -293,7 +289,7 @@ def test_add_exact_sensitivity_rejects_other_input(study):
     with pytest.raises(dm.InvalidTypeError, match=r"config: expected a StudyConfig, found dict"):
         add_exact_sensitivity(ds, {})  # type: ignore[arg-type]
     summary = xr.Dataset({"S": (("stat", "method", "time"), np.zeros((1, 1, 2)))})
-    from dualmpc.results.dataset import ResultsError
+    from dualmpc.exceptions import ResultsError
 
     with pytest.raises(ResultsError, match=r"expected the full results form"):
         add_exact_sensitivity(summary, cfg)

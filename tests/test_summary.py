@@ -8,8 +8,10 @@ import pytest
 import dualmpc as dm
 from dualmpc.analysis.report import evaluate_claims
 from dualmpc.cli import main
-from dualmpc.results.dataset import read_results
-from dualmpc.results.running import STATS, RunningSummary, episode_statistics
+from dualmpc.results.episodes import episode_statistics
+from dualmpc.results.io import read_results
+from dualmpc.results.running import RunningSummary
+from dualmpc.results.schema import STATS
 from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 
@@ -194,17 +196,17 @@ def test_bins_are_defined_by_the_edge_values():
 def test_rankdata_equals_scipy():
     import scipy.stats
 
-    from dualmpc.results.running import _rankdata
+    from dualmpc.results.episodes import rankdata
 
     rng = np.random.default_rng(np.random.SeedSequence(13))
     for shape in [(1, 1), (6, 9), (3, 4, 100)]:
         ties = rng.integers(0, 4, shape).astype(float)  # many ties
         cont = rng.normal(size=shape)
         for a in (ties, cont):
-            np.testing.assert_array_equal(_rankdata(a), scipy.stats.rankdata(a, axis=-1))
+            np.testing.assert_array_equal(rankdata(a), scipy.stats.rankdata(a, axis=-1))
     a = rng.normal(size=(3, 5))
     a[1, 2] = np.nan
-    np.testing.assert_array_equal(_rankdata(a), scipy.stats.rankdata(a, axis=-1))  # NaN rows give NaN
+    np.testing.assert_array_equal(rankdata(a), scipy.stats.rankdata(a, axis=-1))  # NaN rows give NaN
 
 
 def test_compiled_summary_update_on_threads_equals_the_numpy_path():
@@ -252,9 +254,9 @@ def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
     a[1, 7, 3] = np.nan  # a NaN row
     a[2, 9] = 1.5  # a constant row
     assert a.size >= SM._RANK_COMPILED_SIZE
-    got = SM._rankdata(a)
+    got = SM.rankdata(a)
     monkeypatch.setattr(SM, "_compiled", lambda: False)
-    want = SM._rankdata(a)
+    want = SM.rankdata(a)
     np.testing.assert_array_equal(got, want)
     assert np.isnan(got[1, 7]).all() and not np.isnan(got[1, 8]).any()
     np.testing.assert_array_equal(got[2, 9], np.full(100, 50.5))

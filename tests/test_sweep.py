@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 from dualmpc.cli import main
 from dualmpc.exceptions import ConfigError, NonFiniteError, OutOfRangeError, UnknownKeywordError
 from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
-from dualmpc.results.running import EPISODE_VARIABLES, STATS
+from dualmpc.results.schema import EPISODE_VARIABLES, STATS
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.run import run_study
 from dualmpc.sweep.core import (

@@ -153,7 +153,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     out: Path = args.out
     check_writable_folder(out)
 
-    from dualmpc.results.dataset import write_results
+    from dualmpc.results.io import write_results
     from dualmpc.study.run import SUMMARY_THRESHOLD, run_study
 
     summary = args.summary or (not args.full and cfg.study.episodes > SUMMARY_THRESHOLD)
@@ -313,7 +313,7 @@ def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | Non
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from dualmpc.plots.paper import save_figures
-    from dualmpc.results.dataset import read_results
+    from dualmpc.results.io import read_results
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent
@@ -324,7 +324,7 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from dualmpc.results.dataset import read_results
+    from dualmpc.results.io import read_results
 
     ds = read_results(args.file)
     out = args.out if args.out is not None else args.file.parent

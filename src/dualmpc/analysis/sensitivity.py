@@ -58,54 +58,19 @@ import xarray as xr
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ResultsError, ShapeError
 from dualmpc.model.belief import mat
 from dualmpc.model.information import info_weight_unchecked, max_alpha_pencil
 from dualmpc.policies.base import MPCCost
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense
-from dualmpc.results.dataset import ResultsError
+from dualmpc.results.schema import SENSITIVITY_VARIABLES
 from dualmpc.study.config import StudyConfig
 
-__all__ = ["SENSITIVITY_VARIABLES", "DualSensitivity", "add_exact_sensitivity", "dual_sensitivity"]
+__all__ = ["DualSensitivity", "add_exact_sensitivity", "dual_sensitivity"]
 
 F64 = NDArray[np.float64]
 B8 = NDArray[np.bool_]
-
-M_E_T = ("method", "episode", "time")
-SENSITIVITY_VARIABLES: dict[str, tuple[tuple[str, ...], str, str]] = {
-    # name: (dims, description, paper equation)
-    "G_exact": (
-        M_E_T,
-        "exact covariance sensitivity ||d u_dual / d eps||_2 / ||Sigma_t||_F at eps = 0 along Sigma -> (1 + eps) "
-        "Sigma_t, from the QP's optimality conditions on its active set (post hoc; NaN where undefined)",
-        "eq:Gt (eps -> 0), Prop. 2",
-    ),
-    "active_set_change": (
-        M_E_T,
-        "1 where the dual QP's active set at Sigma_t differs from the one at (1 + eps) Sigma_t (the study's eps); "
-        "-1 at t = T",
-        "eq:Gt, Prop. 2",
-    ),
-    "weakly_active": (
-        M_E_T,
-        "1 where a bound is weakly active (|multiplier| <= tol) or a free input is within tol of a bound: "
-        "strict complementarity fails; -1 at t = T",
-        "Prop. 2",
-    ),
-    "nonconvex": (
-        M_E_T,
-        "1 where the dual QP's condensed Hessian is not positive definite (Assumption 1 (iii) fails); -1 at t = T",
-        "eq:dual_mpc, design 3.4",
-    ),
-    "sensitivity_regular": (
-        M_E_T,
-        "1 where Proposition 2 applies: convex QP, active set unchanged up to (1 + eps) Sigma_t, no weakly active "
-        "bound (then G -> G_exact as eps -> 0); -1 at t = T",
-        "Prop. 2",
-    ),
-}
-"""The variables :func:`add_exact_sensitivity` adds: ``name -> (dims, description, paper equation)``."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -453,8 +418,9 @@ def add_exact_sensitivity(
     }
     new = {}
     for name, arr in values.items():
-        vdims, desc, eq = SENSITIVITY_VARIABLES[name]
-        new[name] = xr.Variable(vdims, arr, attrs={"long_name": name, "description": desc, "equation": eq})
+        svar = SENSITIVITY_VARIABLES[name]
+        vdims = svar.dims
+        new[name] = xr.Variable(vdims, arr, attrs=svar.attrs())
     out = ds.assign(new)
     out.attrs = dict(ds.attrs)
     out.attrs["sensitivity_eps"] = float(s.eps)

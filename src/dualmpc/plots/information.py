@@ -37,6 +37,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
+from dualmpc.exceptions import ResultsError
 from dualmpc.plots.paper import (
     _BAND_ALPHA,
     _METHOD_LABELS,
@@ -56,7 +57,6 @@ from dualmpc.plots.paper import (
     _valid_steps,
     save_figure_atomic,
 )
-from dualmpc.results.dataset import ResultsError
 
 __all__ = ["INFORMATION_FIGURE", "fig_information", "information_totals", "save_information_figure"]
 

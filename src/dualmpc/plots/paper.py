@@ -52,8 +52,7 @@ from matplotlib.ticker import FuncFormatter
 from numpy.typing import NDArray
 
 from dualmpc._files import write_with
-from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError
-from dualmpc.results.dataset import ResultsError
+from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError, ResultsError
 
 __all__ = [
     "METHOD_COLORS",

@@ -27,7 +27,8 @@ from dualmpc._runtime import Backend, resolve_backend
 from dualmpc.exceptions import InvalidTypeError
 from dualmpc.model.belief import mat
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
-from dualmpc.results.running import RunningSummary, episode_statistics
+from dualmpc.results.episodes import episode_statistics
+from dualmpc.results.running import RunningSummary
 from dualmpc.study.closed_loop import LearningSpec, resolve_specialize, simulate_learning, simulate_post_learning
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_draws

@@ -141,8 +141,9 @@ from dualmpc.exceptions import (
     SweepIncompleteError,
     UnknownKeywordError,
 )
-from dualmpc.results.dataset import SUMMARY_VARIABLES, VARIABLES, write_results
-from dualmpc.results.running import EPISODE_VARIABLES, NBINS, STATS, RunningSummary, bin_index
+from dualmpc.results.io import write_results
+from dualmpc.results.running import NBINS, RunningSummary, bin_index
+from dualmpc.results.schema import EPISODE_VARIABLES, STATS, SUMMARY_VARIABLES, VARIABLES
 from dualmpc.study.config import SECTIONS, StudyConfig, paper_config, toml_value
 
 __all__ = [
@@ -715,7 +716,8 @@ def _layout(cfg: StudyConfig) -> list[tuple[str, tuple[int, ...]]]:
     system = cfg.system.build()
     M, K, T = len(cfg.study.methods), len(cfg.study.methods) + 1, cfg.study.steps
     out = []
-    for name, (dims, _desc) in SUMMARY_VARIABLES.items():
+    for name, svar in SUMMARY_VARIABLES.items():
+        dims = svar.dims
         if dims[1] == "model" and not cfg.study.post_learning:
             continue
         shape = [M if dims[1] == "method" else K, T + 1]
@@ -753,7 +755,7 @@ def _compute_unit(task: _Task) -> dict[str, Any]:
             q = ds["qp_path_dual"].transpose("method", "episode", ...).values
             arr = np.where(q < 0, np.nan, (q == 2).astype(np.float64))
         else:
-            first = SUMMARY_VARIABLES[name][0][1]
+            first = SUMMARY_VARIABLES[name].dims[1]
             arr = ds[name].transpose(first, "episode", ...).values.astype(np.float64)
         blocks.append(np.moveaxis(arr, 1, 0).reshape(e, -1))
     values = np.ascontiguousarray(np.concatenate(blocks, axis=1))
@@ -1337,7 +1339,8 @@ def _merge_folder(folder: Path, sweep: SweepConfig, *, allow_partial: bool, comm
     methods = list(cfg0.study.methods)
     models = [*methods, "true"]
     data: dict[str, Any] = {}
-    for name, (dims, desc) in SUMMARY_VARIABLES.items():
+    for name, svar in SUMMARY_VARIABLES.items():
+        dims, desc = svar.dims, svar.meaning
         per = [m["stats"].get(name) for m in merged]
         if all(a is None for a in per):
             continue
@@ -1357,10 +1360,7 @@ def _merge_folder(folder: Path, sweep: SweepConfig, *, allow_partial: bool, comm
         per = [m["ep"].get(name) for m in merged]
         if all(a is None for a in per):
             continue
-        dims, desc, eq = VARIABLES[name]
-        data[name] = xr.Variable(
-            (*pdims, *dims), grid(_stack(per)), attrs={"long_name": name, "description": desc, "equation": eq}
-        )
+        data[name] = xr.Variable((*pdims, *VARIABLES[name].dims), grid(_stack(per)), attrs=VARIABLES[name].attrs())
     P = len(sweep.points)
 
     def per_point(vals: list[Any], dtype: Any) -> NDArray[Any]:
