@@ -73,3 +73,35 @@ def test_trace_cov_batched():
     Sigma = np.stack([np.eye(6), np.diag(np.arange(6.0))])
     np.testing.assert_array_equal(dm.trace_cov(Sigma), [6.0, 15.0])  # exact integer sums
     np.testing.assert_array_equal(dm.trace_cov(np.eye(6)), 6.0)
+
+
+def test_the_study_logs_exactly_these_metrics():
+    """The numpy closed loop computes every metric with these functions: recomputing them from the logged traces
+    gives the logged values bit for bit (the compiled kernels are held to the numpy path in tests/_numba)."""
+    from dualmpc.study.config import paper_config
+    from dualmpc.study.run import run_study
+
+    cfg = paper_config().replace(steps=15, episodes=3)
+    ds = run_study(cfg, backend="numpy")
+    T = cfg.study.steps
+    s = {
+        k: ds[k].isel(time=slice(0, T)).values
+        for k in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle", "x", "Sigma", "theta_hat")
+    }
+    system, cost = cfg.system.build(), cfg.cost.build()
+    z = np.concatenate([s["x"], s["u"]], axis=-1)
+    want = {
+        "S": dm.separation_gap(s["u_dual"], s["u_ce"]),
+        "G": dm.covariance_sensitivity(s["u_dual_eps"], s["u_dual"], s["Sigma"], eps=cfg.study.eps),
+        "E_par": dm.model_error(s["theta_hat"], system.theta, n=system.n),
+        "M_orc": dm.oracle_mismatch(s["u"], s["u_oracle"]),
+        "stage_cost": dm.stage_cost(s["x"], s["u"], Q=cost.Q, R=cost.R),
+        "info_gain": dm.information_gain(s["Sigma"], z, sigma_w2=system.sigma_w2, n=system.n),
+        "info_gain_approx": dm.information_gain_approx(s["Sigma"], z, sigma_w2=system.sigma_w2, n=system.n),
+        "tr_Sigma": dm.trace_cov(s["Sigma"]),
+    }
+    for name, value in want.items():
+        np.testing.assert_array_equal(ds[name].isel(time=slice(0, T)).values, value, err_msg=name)
+    np.testing.assert_array_equal(
+        ds["J_reg"].isel(time=slice(0, T)).values, dm.cumulative_cost(want["stage_cost"], axis=-1)
+    )

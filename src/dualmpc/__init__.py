@@ -26,8 +26,6 @@ from dualmpc.exceptions import (
 from dualmpc.model.belief import (
     Belief,
     blr_update,
-    information_gain,
-    information_gain_approx,
     mahalanobis2,
     mat,
     regressor,
@@ -37,6 +35,8 @@ from dualmpc.model.information import info_weight, max_alpha_hessian, max_alpha_
 from dualmpc.model.metrics import (
     covariance_sensitivity,
     cumulative_cost,
+    information_gain,
+    information_gain_approx,
     model_error,
     oracle_mismatch,
     separation_gap,

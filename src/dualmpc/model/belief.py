@@ -22,8 +22,6 @@ __all__ = [
     "Belief",
     "UpdateForm",
     "blr_update",
-    "information_gain",
-    "information_gain_approx",
     "mahalanobis2",
     "mat",
     "regressor",
@@ -164,35 +162,6 @@ def blr_update(
     th = v.array("theta", theta, (p,))
     S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
     return blr_update_unchecked(th, S, za, xn, s2, form)
-
-
-def information_gain(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, n: int) -> F64:
-    """Exact one-step information gain ``log det(Sigma_{t+1}^{-1}) - log det(Sigma_t^{-1})`` (eq:exact_info_gain).
-
-    Uses the determinant lemma: ``log det(I_p + Sigma (z z' kron I_n) / sigma_w2)
-    = log det(N_t / sigma_w2)`` with ``N_t`` of eq:S, an ``n x n`` determinant.
-
-    Returns
-    -------
-    ndarray, shape (...)
-    """
-    s2 = v.scalar("sigma_w2", sigma_w2, low=0.0, low_open=True)
-    n = v.integer("n", n, low=1)
-    za = v.array("z", z, (None,))
-    p = n * za.shape[-1]
-    S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
-    Nmat = _sym(s2 * np.eye(n) + phi_times(sigma_phi_t(S, za, n), za, n)) / s2
-    _, logdet = np.linalg.slogdet(Nmat)
-    return np.asarray(logdet)
-
-
-def information_gain_approx(Sigma: ArrayLike, z: ArrayLike, *, sigma_w2: float, n: int) -> F64:
-    """First-order approximation ``tr(Sigma (z z' kron I_n)) / sigma_w2 = z' W(Sigma) z`` (eq:approx_info_gain)."""
-    from dualmpc.model.information import info_weight
-
-    za = v.array("z", z, (None,))
-    W = info_weight(Sigma, sigma_w2=sigma_w2, n=n)
-    return np.einsum("...i,...ij,...j->...", za, W, za)
 
 
 def mahalanobis2(theta_true: ArrayLike, theta: ArrayLike, Sigma: ArrayLike) -> F64:

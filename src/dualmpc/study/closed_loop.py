@@ -52,8 +52,16 @@ from numpy.typing import NDArray
 from dualmpc import _codes as C
 from dualmpc._runtime import Backend, default_threads, resolve_backend, run_split
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
-from dualmpc.model.belief import blr_update_unchecked, mat, phi_times, sigma_phi_t
-from dualmpc.model.information import info_weight_unchecked
+from dualmpc.model.belief import blr_update_unchecked, mat
+from dualmpc.model.metrics import (
+    covariance_sensitivity,
+    information_gain_approx_unchecked,
+    information_gain_unchecked,
+    model_error_unchecked,
+    oracle_mismatch,
+    separation_gap,
+    stage_cost,
+)
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import CEPolicy, DualPolicy, MPCCost, OraclePolicy
 from dualmpc.study.methods import ALL_METHODS, KERNEL_METHODS
@@ -345,17 +353,13 @@ def _simulate_learning_numpy(
         out["u_dual"][:, :, t] = r_du.u
         out["u_dual_eps"][:, :, t] = r_de.u
         out["u_oracle"][:, :, t] = r_or.u
-        out["S"][:, :, t] = np.linalg.norm(r_du.u - r_ce.u, axis=-1)
-        out["G"][:, :, t] = np.linalg.norm(r_de.u - r_du.u, axis=-1) / (spec.eps * np.linalg.norm(Sigma, axis=(-2, -1)))
-        out["E_par"][:, :, t] = np.linalg.norm(theta - theta_star, axis=-1)
-        out["M_orc"][:, :, t] = np.linalg.norm(u - r_or.u, axis=-1)
-        out["stage_cost"][:, :, t] = np.einsum("...i,ij,...j->...", x, cost.Q, x) + np.einsum(
-            "...i,ij,...j->...", u, cost.R, u
-        )
-        Nmat = s2 * np.eye(n) + phi_times(sigma_phi_t(Sigma, z, n), z, n)
-        out["info_gain"][:, :, t] = np.linalg.slogdet(Nmat / s2)[1]
-        W = info_weight_unchecked(Sigma, s2, n)
-        out["info_gain_approx"][:, :, t] = np.einsum("...i,...ij,...j->...", z, W, z)
+        out["S"][:, :, t] = separation_gap(r_du.u, r_ce.u)
+        out["G"][:, :, t] = covariance_sensitivity(r_de.u, r_du.u, Sigma, eps=spec.eps)
+        out["E_par"][:, :, t] = model_error_unchecked(theta, theta_star)
+        out["M_orc"][:, :, t] = oracle_mismatch(u, r_or.u)
+        out["stage_cost"][:, :, t] = stage_cost(x, u, Q=cost.Q, R=cost.R)
+        out["info_gain"][:, :, t] = information_gain_unchecked(Sigma, z, s2, n)
+        out["info_gain_approx"][:, :, t] = information_gain_approx_unchecked(Sigma, z, s2, n)
         out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
         out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
         out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
@@ -369,7 +373,7 @@ def _simulate_learning_numpy(
             progress(t + 1, T)
     out["x"][:, :, T] = x
     record_belief(T)
-    out["E_par_final"] = np.linalg.norm(theta - theta_star, axis=-1)
+    out["E_par_final"] = model_error_unchecked(theta, theta_star)
     out["theta_final"] = theta
     return out
 
@@ -559,7 +563,7 @@ def simulate_post_learning(
         ws = r.qp.active
         u = r.u
         us[:, :, t] = u
-        stage[:, :, t] = np.einsum("...i,ij,...j->...", x, cost.Q, x) + np.einsum("...i,ij,...j->...", u, cost.R, u)
+        stage[:, :, t] = stage_cost(x, u, Q=cost.Q, R=cost.R)
         x = x @ system.A.T + u @ system.B.T + noise[:, t][None]
     xs[:, :, T] = x
     return {"x": xs, "u": us, "stage_cost": stage}
