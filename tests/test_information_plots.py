@@ -11,8 +11,9 @@ import xarray as xr
 from matplotlib.figure import Figure
 
 import dualmpc as dm
+from dualmpc.analysis.information import information_totals
 from dualmpc.exceptions import ResultsError
-from dualmpc.plots.information import fig_information, information_totals, save_information_figure
+from dualmpc.plots.information import fig_information, save_information_figure
 from dualmpc.study.config import paper_config, preset_config
 from dualmpc.study.run import run_study
 

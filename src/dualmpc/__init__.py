@@ -8,6 +8,9 @@ and oracle MPC solved as batched box QPs, and the separation and validation metr
 
 from __future__ import annotations
 
+import importlib
+from typing import Any
+
 from dualmpc._version import __version__
 from dualmpc.exceptions import (
     ConfigError,
@@ -79,7 +82,81 @@ from dualmpc.qp.box import (
 )
 from dualmpc.qp.condense import CondensedQP, condense, condense_stages, mpc_cost, predict_states, prediction_matrices
 
+# The study layer (configs, studies, results files, figures, reports, sweeps) is loaded on first use, so that
+# ``import dualmpc`` for the core library does not import xarray, matplotlib or Dask.
+_LAZY: dict[str, str] = {
+    # study
+    "StudyConfig": "dualmpc.study.config",
+    "load_config": "dualmpc.study.config",
+    "paper_config": "dualmpc.study.config",
+    "preset_config": "dualmpc.study.config",
+    "ALL_METHODS": "dualmpc.study.methods",
+    "PAPER_METHODS": "dualmpc.study.methods",
+    "run_study": "dualmpc.study.run",
+    "evaluate_policy": "dualmpc.study.evaluate",
+    # results
+    "read_results": "dualmpc.results.io",
+    "write_results": "dualmpc.results.io",
+    "VARIABLES": "dualmpc.results.schema",
+    # analysis
+    "evaluate_claims": "dualmpc.analysis.report",
+    "render_markdown": "dualmpc.analysis.report",
+    "compare_methods": "dualmpc.analysis.report",
+    "add_exact_sensitivity": "dualmpc.analysis.sensitivity",
+    "dual_sensitivity": "dualmpc.analysis.sensitivity",
+    "information_totals": "dualmpc.analysis.information",
+    # figures
+    "save_figures": "dualmpc.plots.paper",
+    "save_information_figure": "dualmpc.plots.information",
+    # sweeps
+    "SweepConfig": "dualmpc.sweep.core",
+    "load_sweep_config": "dualmpc.sweep.core",
+    "alpha_preset": "dualmpc.sweep.core",
+    "run_sweep": "dualmpc.sweep.core",
+    "read_sweep": "dualmpc.sweep.core",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Load a name of the study layer on first use (PEP 562)."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dualmpc' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
+
 __all__ = [
+    # the study layer (loaded on first use)
+    "StudyConfig",
+    "load_config",
+    "paper_config",
+    "preset_config",
+    "ALL_METHODS",
+    "PAPER_METHODS",
+    "run_study",
+    "evaluate_policy",
+    "read_results",
+    "write_results",
+    "VARIABLES",
+    "evaluate_claims",
+    "render_markdown",
+    "compare_methods",
+    "add_exact_sensitivity",
+    "dual_sensitivity",
+    "information_totals",
+    "save_figures",
+    "save_information_figure",
+    "SweepConfig",
+    "load_sweep_config",
+    "alpha_preset",
+    "run_sweep",
+    "read_sweep",
     "__version__",
     # systems
     "LinearSystem",

@@ -20,7 +20,7 @@ thousands and the approximation overstates the information by orders of magnitud
 :func:`fig_information` draws the cumulative exact information ``sum_{i<=t} info_gain_i =
 log det(Sigma_0) - log det(Sigma_{t+1})`` and the cumulative trace approximation per applied
 method, the per-step approximation error and the per-step ratio exact / approximation;
-:func:`information_totals` gives the totals per method and episode; :func:`save_information_figure`
+:func:`dualmpc.analysis.information.information_totals` gives the totals per method and episode; :func:`save_information_figure`
 writes the figure atomically (as :func:`dualmpc.plots.paper.save_figures`, whose helpers it reuses).
 Full-form Datasets only (cumulative sums need every trace).
 """
@@ -37,17 +37,15 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from numpy.typing import NDArray
 
-from dualmpc.exceptions import ResultsError
+from dualmpc.analysis.information import check_full_information, cumulative, per_step
 from dualmpc.plots.paper import (
     _BAND_ALPHA,
     _METHOD_LABELS,
-    _check_dataset,
     _color,
     _episode_stats,
     _figure_legend,
     _finish,
     _grid,
-    _is_summary,
     _log_floor,
     _names,
     _new_figure,
@@ -58,67 +56,12 @@ from dualmpc.plots.paper import (
     save_figure_atomic,
 )
 
-__all__ = ["INFORMATION_FIGURE", "fig_information", "information_totals", "save_information_figure"]
+__all__ = ["INFORMATION_FIGURE", "fig_information", "save_information_figure"]
 
 F64 = NDArray[np.float64]
 
 INFORMATION_FIGURE = "fig_information"
 """File stem written by :func:`save_information_figure`."""
-
-_NEEDED = ("info_gain", "info_gain_approx")
-
-
-def _check_full(ds: object, where: str) -> xr.Dataset:
-    checked = _check_dataset(ds, _NEEDED, where)
-    if _is_summary(checked):
-        raise ResultsError(
-            f"{where}: ds: expected the full results form (cumulative sums need every trace), found the summary form"
-        )
-    return checked
-
-
-def _per_step(ds: xr.Dataset, name: str) -> F64:
-    """``ds[name]`` as (method, episode, time) floats."""
-    return np.asarray(ds[name].transpose("method", "episode", "time").values, dtype=float)
-
-
-def _cumulative(a: F64) -> F64:
-    """Cumulative sum over time of per-step values ``a`` (..., T+1) whose entry at ``t = T`` is NaN."""
-    out = np.full_like(a, np.nan)
-    out[..., :-1] = np.cumsum(a[..., :-1], axis=-1)
-    return out
-
-
-def information_totals(ds: xr.Dataset) -> xr.Dataset:
-    """Total information of each episode: exact, trace approximation, their difference and ratio.
-
-    Returns
-    -------
-    xarray.Dataset
-        Variables over (method, episode): ``I_exact = sum_t info_gain_t = log det(Sigma_0) - log
-        det(Sigma_T)``, ``I_approx = sum_t info_gain_approx_t``, ``I_error = I_approx - I_exact``
-        (>= 0) and ``I_ratio = I_exact / I_approx`` (in (0, 1]); plus ``step_error_max``, the largest
-        per-step error ``info_gain_approx_t - info_gain_t`` of the episode.
-    """
-    ds = _check_full(ds, "information_totals")
-    exact = _per_step(ds, "info_gain")[..., :-1]
-    approx = _per_step(ds, "info_gain_approx")[..., :-1]
-    tot_e, tot_a = exact.sum(axis=-1), approx.sum(axis=-1)
-    dims = ("method", "episode")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = tot_e / tot_a
-    data = {
-        "I_exact": (dims, tot_e, {"description": "sum_t info_gain_t = log det Sigma_0 - log det Sigma_T"}),
-        "I_approx": (dims, tot_a, {"description": "sum_t info_gain_approx_t (eq:approx_info_gain)"}),
-        "I_error": (dims, tot_a - tot_e, {"description": "I_approx - I_exact (>= 0: log det(I + X) <= tr X)"}),
-        "I_ratio": (dims, ratio, {"description": "I_exact / I_approx"}),
-        "step_error_max": (
-            dims,
-            (approx - exact).max(axis=-1),
-            {"description": "largest per-step error info_gain_approx_t - info_gain_t"},
-        ),
-    }
-    return xr.Dataset(data, coords={"method": ds["method"].values, "episode": ds["episode"].values})
 
 
 def _band_line(
@@ -153,13 +96,13 @@ def fig_information(ds: xr.Dataset) -> Figure:
     -------
     matplotlib.figure.Figure
     """
-    ds = _check_full(ds, "fig_information")
+    ds = check_full_information(ds, "fig_information")
     t, tlabel = _time_axis(ds)
     methods = _names(ds, "method")
     labels = {m: _METHOD_LABELS.get(m, m) for m in methods}
-    exact = _per_step(ds, "info_gain")
-    approx = _per_step(ds, "info_gain_approx")
-    cum_e, cum_a = _cumulative(exact), _cumulative(approx)
+    exact = per_step(ds, "info_gain")
+    approx = per_step(ds, "info_gain_approx")
+    cum_e, cum_a = cumulative(exact), cumulative(approx)
     fig = _new_figure(1, 3, width=3 * 5.0, height=4.3)
     axes = _grid(fig, 3, 3)
 
@@ -231,7 +174,7 @@ def save_information_figure(
     InvalidTypeError, OutOfRangeError, ConfigError, ResultsError
         As :func:`dualmpc.plots.paper.save_figures`; ``ResultsError`` also for a summary-form Dataset.
     """
-    ds = _check_full(ds, "save_information_figure")
+    ds = check_full_information(ds, "save_information_figure")
     folder, fmts = _output_target(out_dir, formats)
     fig = fig_information(ds)
     written = []
