@@ -212,8 +212,8 @@ def study():
 def test_add_exact_sensitivity_variables_and_attributes(study):
     cfg, ds, out = study
     assert "G_exact" not in ds  # the input is not modified
-    for name, (dims, desc, eq) in SENSITIVITY_VARIABLES.items():
-        assert out[name].dims == dims and out[name].attrs["description"] == desc and out[name].attrs["equation"] == eq
+    for name, var in SENSITIVITY_VARIABLES.items():
+        assert out[name].dims == var.dims and out[name].attrs == var.attrs()
     assert np.all(np.isnan(out["G_exact"].values[:, :, -1]))
     for name in ("active_set_change", "weakly_active", "nonconvex", "sensitivity_regular"):
         assert out[name].dtype == np.int8 and np.all(out[name].values[:, :, -1] == -1)

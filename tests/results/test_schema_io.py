@@ -17,7 +17,7 @@ from dualmpc.results.schema import SCHEMA, VARIABLES, markdown_table
 from dualmpc.study.config import load_config, paper_config
 from dualmpc.study.run import run_study
 
-DOCS = Path(__file__).resolve().parents[1] / "docs" / "results.md"
+DOCS = Path(__file__).resolve().parents[2] / "docs" / "results.md"
 
 
 @pytest.fixture(scope="module")

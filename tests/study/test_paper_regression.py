@@ -18,7 +18,7 @@ import pytest
 from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 
-REFERENCE = Path(__file__).resolve().parent / "data" / "paper_reference.npz"
+REFERENCE = Path(__file__).resolve().parents[1] / "data" / "paper_reference.npz"
 
 
 @pytest.fixture(scope="module")

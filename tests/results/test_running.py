@@ -226,7 +226,7 @@ def test_update_with_episodes_on_axis_1_equals_episodes_first(compiled, monkeypa
     """A study's (methods, episodes, time, ...) output goes in as it lies: the same numbers as episodes first."""
     import dualmpc.results.running as SM
 
-    monkeypatch.setattr(SM, "_compiled", lambda: compiled)
+    monkeypatch.setattr(SM, "numba_available", lambda: compiled)
     rng = np.random.default_rng(np.random.SeedSequence(15))
     pool = _hard_values(rng).reshape(-1)
     a, b = RunningSummary((3, 13, 2)), RunningSummary((3, 13, 2))  # 26 inner cells: blocks of 8 end mid-row
@@ -246,7 +246,7 @@ def test_update_with_episodes_on_axis_1_equals_episodes_first(compiled, monkeypa
 
 
 def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
-    import dualmpc.results.running as SM
+    import dualmpc.results.episodes as SM
 
     rng = np.random.default_rng(np.random.SeedSequence(16))
     a = rng.normal(size=(3, 1000, 100))  # above _RANK_COMPILED_SIZE: ranked compiled
@@ -255,7 +255,7 @@ def test_compiled_rankdata_equals_the_numpy_path(monkeypatch):
     a[2, 9] = 1.5  # a constant row
     assert a.size >= SM._RANK_COMPILED_SIZE
     got = SM.rankdata(a)
-    monkeypatch.setattr(SM, "_compiled", lambda: False)
+    monkeypatch.setattr(SM, "numba_available", lambda: False)
     want = SM.rankdata(a)
     np.testing.assert_array_equal(got, want)
     assert np.isnan(got[1, 7]).all() and not np.isnan(got[1, 8]).any()
