@@ -1,4 +1,4 @@
-"""Bad input: every checked argument raises a package exception that names it (design note, section 6).
+"""Bad input: every checked argument raises a package exception that names it (docs/architecture.md, conventions).
 
 Each case is one callable that must raise; the exception must subclass :class:`dualmpc.DualMPCError` and
 :class:`ValueError` or :class:`TypeError`, and its message must name the argument.

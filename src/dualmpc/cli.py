@@ -109,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     sw = sub.add_parser(
         "sweep",
         help="run (or resume) a parameter sweep: a grid or list over config fields, each point a study",
-        description="Run or resume a parameter sweep (see the README, 'Parameter sweeps'). Finished units are kept "
+        description="Run or resume a parameter sweep (see docs/sweeps.md). Finished units are kept "
         "in the output folder; the same command again computes only what is missing.",
     )
     what = sw.add_mutually_exclusive_group(required=True)

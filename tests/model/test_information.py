@@ -103,7 +103,7 @@ def test_max_alpha_stage_paper_value_and_threshold(paper):
     np.testing.assert_allclose(a, 1 / 4000, rtol=1e-12, atol=0)
     W = dm.info_weight(paper.Sigma0, sigma_w2=paper.sigma_w2, n=2)
     _check_threshold(float(a), lambda al: _is_pd(dm.stage_matrix(paper.Q, paper.R, W, al)))
-    # the paper's alpha = 1 is 4000 times too large for L > 0 (design note, decision 4)
+    # the paper's alpha = 1 is 4000 times too large for L > 0 (D-NONCONVEX)
     assert paper.alpha > a
 
 

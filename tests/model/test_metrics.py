@@ -20,7 +20,7 @@ def test_covariance_sensitivity_by_hand():
     # ||u_eps - u|| = sqrt(2), ||Sigma||_F = ||2 I_2||_F = 2 sqrt(2), eps = 0.5: G = sqrt(2) / (0.5 * 2 sqrt(2)) = 1
     G = dm.covariance_sensitivity(np.array([1.0, 1.0]), np.zeros(2), 2.0 * np.eye(2), eps=0.5)
     assert G == 1.0 or abs(G - 1.0) <= 4e-16  # a few roundings of sqrt(2)
-    # batched, with the Frobenius norm of the whole Sigma (design decision 8), not of a block
+    # batched, with the Frobenius norm of the whole Sigma (D-G-SCALING), not of a block
     Sigma = np.stack([np.eye(3), np.diag([3.0, 4.0, 0.0])])  # ||.||_F = sqrt(3), 5
     u_eps = np.array([[0.3], [1.0]])
     u = np.array([[0.0], [0.5]])

@@ -111,7 +111,7 @@ def test_ce_condensed_hessian_is_positive_definite_and_paper_dual_is_not(paper):
     assert np.linalg.eigvalsh(H_ce)[0] > 0  # R > 0 makes the CE Hessian PD
     W = dm.info_weight(paper.Sigma0, sigma_w2=paper.sigma_w2, n=2)
     H_d = dm.condense(paper.A0, paper.B0, paper.x0, dm.stage_matrix(paper.Q, paper.R, W, 1.0), paper.P, paper.N).H
-    assert np.linalg.eigvalsh(H_d)[-1] < 0  # design note, decision 4: negative definite at the paper's numbers
+    assert np.linalg.eigvalsh(H_d)[-1] < 0  # D-NONCONVEX: negative definite at the paper's numbers
 
 
 def test_k0_term_is_included(paper):

@@ -1,4 +1,4 @@
-"""The reproduction report (design note section 5): each claim of the paper, its statistic, a verdict.
+"""The reproduction report (D-CLAIM-STATS): each claim of the paper, its statistic, a verdict.
 
 Every claim is tested on paired episode statistics ``d_e`` (the same noise drives every
 method in an episode, so differences are paired). The report gives the mean of ``d_e`` with
@@ -464,7 +464,7 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
     if "lambda_min_L_t0" in diag:
         lines.append(
             f"- smallest eigenvalue of L(Sigma_0): {diag['lambda_min_L_t0']:.6g} "
-            "(the paper asks for L > 0; its alpha = 1 violates it: design note, decision 4)"
+            "(the paper asks for L > 0; its alpha = 1 violates it: decision D-NONCONVEX)"
         )
     if "nonconvex_fraction" in diag:
         frac = ", ".join(f"{k}: {100 * val:.1f}%" for k, val in diag["nonconvex_fraction"].items())

@@ -1,7 +1,7 @@
 """Exact covariance sensitivity of the dual MPC (beyond the paper: the ``eps -> 0`` limit of eq:Gt).
 
 The paper's ``G_t`` (eq:Gt) is a forward difference along the ray ``Sigma -> (1 + eps) Sigma``
-with ``eps = 0.05``; Proposition 2 ("Dependence on covariance") says it tends to the directional
+with ``eps = 0.05``; Proposition 5.2 ("Dependence on covariance") says it tends to the directional
 derivative of ``u_dual(x_t, theta_hat_t, Sigma)`` along that ray as ``eps -> 0`` when the active
 set of eq:dual_mpc is locally constant and LICQ holds. This module computes that derivative
 exactly, from the optimality conditions of the QP on its active set, and says where the
@@ -34,8 +34,8 @@ Where it holds (the flags)
   |bound|)`` of a bound. Strict complementarity fails there, the active set changes for
   arbitrarily small ``eps`` and the derivative is one-sided: ``G_exact`` is the derivative on
   the face of the returned minimiser, not necessarily the limit of eq:Gt.
-* ``nonconvex``: the condensed Hessian is not positive definite (design decision 4; the paper's
-  own ``alpha = 1`` early on). Assumption 1 (iii) fails; the returned minimiser is the exact
+* ``nonconvex``: the condensed Hessian is not positive definite (D-NONCONVEX; the paper's
+  own ``alpha = 1`` early on). Assumption 5.1 (iii) fails; the returned minimiser is the exact
   global one over the box (face enumeration) and ``G_exact`` is the derivative of the
   stationary point of its face when ``H_FF`` is positive definite (``face_pd``; the global
   minimiser stays on that face for small ``eps`` unless another face ties). Where ``H_FF`` is
@@ -182,7 +182,7 @@ def dual_sensitivity(
     clip_fraction: float | None = None,
     backend: Literal["auto", "numba", "numpy"] = "auto",
 ) -> DualSensitivity:
-    """Exact derivative of the dual policy's first input along ``Sigma -> (1 + eps) Sigma`` (eq:Gt, Prop. 2).
+    """Exact derivative of the dual policy's first input along ``Sigma -> (1 + eps) Sigma`` (eq:Gt, Prop. 5.2).
 
     Batched over leading dimensions (they broadcast). See the module notes for the formula
     and the flags.
@@ -336,7 +336,7 @@ def add_exact_sensitivity(
     weak_tol: float = 1e-7,
     backend: Literal["auto", "numba", "numpy"] = "auto",
 ) -> xr.Dataset:
-    """A copy of the full results ``ds`` with the exact covariance sensitivity and Proposition 2's flags.
+    """A copy of the full results ``ds`` with the exact covariance sensitivity and Proposition 5.2's flags.
 
     **Post hoc**: recomputes the dual shadow QP (eq:dual_mpc) at every logged belief ``(x_t,
     theta_hat_t, Sigma_t)``, ``t < T``, of every applied method and episode in one vectorised batch

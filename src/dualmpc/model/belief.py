@@ -1,6 +1,6 @@
 """Gaussian belief over ``theta = vec([A B])`` and its Bayesian linear regression update.
 
-Conventions (design note, decision 1): ``theta = vec([A B])`` column-wise, so
+Conventions (decision D-THETA-VEC): ``theta = vec([A B])`` column-wise, so
 ``theta[j * n + i] = Theta[i, j]``; the regressor is ``Phi(z) = z' kron I_n`` with
 ``z = [x; u]``, and ``x_{t+1} = Phi(z_t) theta + w_t`` (eq:regression).
 

@@ -1,7 +1,7 @@
 """The information weight ``W(Sigma)`` (eq:W), the dual stage matrix ``L(Sigma)`` (eq:L) and convexity limits.
 
 With the paper's numbers (``Sigma_0 = I_6``, ``sigma_w^2 = 5e-4``, ``alpha = 1``) ``W = 4000 I_3``
-and ``L(Sigma_0)`` is indefinite (design note, decision 4): :func:`max_alpha_stage` and
+and ``L(Sigma_0)`` is indefinite (decision D-NONCONVEX): :func:`max_alpha_stage` and
 :func:`max_alpha_hessian` give the largest exploration weights for which ``L`` and the
 condensed Hessian stay positive definite.
 """

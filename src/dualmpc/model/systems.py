@@ -1,7 +1,7 @@
 """Linear systems with additive Gaussian noise (paper eq:true_sys), and a small library of benchmarks.
 
 Besides the paper's double integrator (:func:`double_integrator`) the module holds benchmark
-systems for studies beyond the paper (issue 6): a scalar unstable system
+systems for studies beyond the paper: a scalar unstable system
 (:func:`scalar_unstable`), a two-state, two-input system (:func:`two_input`) and a two-mass
 spring-damper chain discretised by a zero-order hold (:func:`mass_spring_damper`).
 
@@ -15,8 +15,8 @@ full :class:`~dualmpc.study.config.StudyConfig`.
 For the three new benchmarks ``alpha`` is half of the largest exploration weight that keeps
 the dual stage matrix ``L(Sigma_0) = blkdiag(Q, R) - alpha W(Sigma_0)`` (eq:L) positive definite,
 rounded down. As ``Sigma_t`` only shrinks (``Sigma_{t+1} <= Sigma_t``), ``W(Sigma_t) <= W(Sigma_0)``
-and every dual QP of such a study is strictly convex: the regime the paper's Assumption 1 (iii)
-asks for, unlike the paper's own ``alpha = 1`` (design decision 4).
+and every dual QP of such a study is strictly convex: the regime the paper's Assumption 5.1 (iii)
+asks for, unlike the paper's own ``alpha = 1`` (D-NONCONVEX, D-PRESET-ALPHA).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The paper's figures from a results Dataset (design note section 2: ``results -> plots``).
+"""The paper's figures from a results Dataset (figures only read results; docs/architecture.md).
 
 Every function here reads a results :class:`xarray.Dataset` (the data contract of
 :mod:`dualmpc.results.dataset`) and computes nothing but statistics over episodes: the mean, the
@@ -18,7 +18,7 @@ Figures
     Fig. ``alpha``: the post-learning evaluation (``alpha = 0``) of every learned model and
     of the true model.
 :func:`fig_convexity`
-    The convexity diagnostics of the dual QP (design decision 3.4), not in the paper.
+    The convexity diagnostics of the dual QP (D-NONCONVEX), not in the paper.
 
 Log scales and zeros
 --------------------
@@ -636,7 +636,7 @@ def fig_alpha(ds: xr.Dataset) -> Figure:
     """The paper's Fig. ``alpha``: post-learning Monte Carlo evaluation with ``alpha = 0``.
 
     Each model (coordinate ``model``: every applied method's final learned model, frozen,
-    and the true model as the yardstick, design decision 3.9) drives CE MPC from ``x_0``.
+    and the true model as the yardstick, D-POST-LEARNING) drives CE MPC from ``x_0``.
     Panels: (a) the post-learning cumulative regulation cost over time, mean +/- one std
     over episodes; (b) the final post-learning cost (``t = T - 1``) of every episode per
     model, a box plot with the episodes joined across models (same noise, paired); (c) the
@@ -726,7 +726,7 @@ def _symlog_threshold(arrays: Sequence[NDArray[np.float64]]) -> float:
 
 
 def fig_convexity(ds: xr.Dataset) -> Figure:
-    """Convexity diagnostics of the dual QP over time (design decision 3.4).
+    """Convexity diagnostics of the dual QP over time (D-NONCONVEX).
 
     Panels: (a) ``lambda_min(L(Sigma_t))`` (eq:L) and (b) ``lambda_min`` of the condensed
     Hessian of the dual QP (eq:dual_mpc), each as the mean over episodes with the band from

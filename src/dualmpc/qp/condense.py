@@ -3,7 +3,7 @@
 For a model ``x_{k+1} = A x_k + B u_k`` and input sequence ``U = [u_0; ...; u_{N-1}]``
 (stacked time-major, shape ``N m``), the predicted states ``X = [x_0; ...; x_N]`` are
 ``X = Omega x_0 + Gamma U``. With a stage matrix ``L = [[Lxx, Lxu], [Lux, Luu]]`` on
-``z_k = [x_k; u_k]`` for ``k = 0..N-1`` (decision 2: the ``k = 0`` term is included) and a
+``z_k = [x_k; u_k]`` for ``k = 0..N-1`` (D-STAGE-K0: the ``k = 0`` term is included) and a
 terminal cost ``x_N' P x_N``, the MPC cost is
 
     J(U) = 1/2 U' H U + f' U + c.

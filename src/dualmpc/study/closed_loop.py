@@ -7,10 +7,10 @@ At each step ``t`` and for every applied method and episode (a batch of shape (M
    -> ``u_dual_eps``;
 3. oracle solve (eq:ce_mpc with the true model) -> ``u_oracle``;
 4. apply the method's input, propagate the true system with the episode's noise (the same
-   noise for every method: design decision 5);
+   noise for every method: D-NOISE-STREAMS);
 5. record ``S_t`` (eq:St), ``G_t`` (eq:Gt), ``E_par`` (eq:Ecr), ``M_orc`` (eq:Morc), the stage
    cost, the exact and approximate information gain of the step and the convexity diagnostics,
-   all at the belief before the update (decision 6);
+   all at the belief before the update (D-INDEXING);
 6. update the belief with ``x_{t+1}`` (eq:S -- eq:Sigma_update).
 
 Noise: episode ``e`` of phase ``k`` (0 learning, 1 post-learning) draws from
@@ -523,7 +523,7 @@ def simulate_post_learning(
     threads: int | None = None,
     specialize: bool | None = None,
 ) -> dict[str, F64]:
-    """Post-learning evaluation (decision 9): CE MPC (alpha = 0) with frozen models, no belief update.
+    """Post-learning evaluation (D-POST-LEARNING): CE MPC (alpha = 0) with frozen models, no belief update.
 
     Parameters
     ----------

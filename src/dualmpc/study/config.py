@@ -172,7 +172,7 @@ class PriorConfig:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Closed-loop and Monte Carlo settings (Algorithm 1, design decisions 5-9).
+    """Closed-loop and Monte Carlo settings (Algorithm 1; decisions D-NOISE-STREAMS, D-INDEXING, D-ORACLE-BELIEF, D-G-SCALING, D-POST-LEARNING).
 
     ``excitation_var`` and ``excitation_decay`` set the excitation of ``ce_excite``
     (variance ``excitation_var * (t + 1)^(-excitation_decay)``); ``horizon_max_iter`` and

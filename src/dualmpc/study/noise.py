@@ -30,7 +30,7 @@ THOMPSON_STREAM = 3
 def episode_noise(
     seed: int, episodes: Sequence[int] | NDArray[np.integer], steps: int, n: int, sigma_w2: float, *, phase: int
 ) -> F64:
-    """Process noise ``w`` of shape (len(episodes), steps, n) for the given episode indices (decision 5)."""
+    """Process noise ``w`` of shape (len(episodes), steps, n) for the given episode indices (D-NOISE-STREAMS)."""
     out = np.empty((len(episodes), steps, n))
     scale = np.sqrt(sigma_w2)
     for i, e in enumerate(episodes):

@@ -1,6 +1,6 @@
 """The paper's study: learning phase (Algorithm 1, Monte Carlo) and post-learning evaluation.
 
-Two result forms (design note section 4):
+Two result forms (docs/results.md):
 
 * **full** (default): every trace of every episode (:func:`dualmpc.results.dataset.build_dataset`);
 * **summary** (large studies): episodes are computed in chunks and reduced on the fly to
@@ -177,7 +177,7 @@ def run_study(
 
     Learning phase: every applied method of ``config.study.methods`` in closed loop over
     ``episodes`` episodes of ``steps`` steps with shared noise (Algorithm 1). Post-learning
-    (design decision 9): each method's final posterior mean, and the true model, drive CE MPC
+    (D-POST-LEARNING): each method's final posterior mean, and the true model, drive CE MPC
     (``alpha = 0``) from ``x0`` for ``steps`` steps with fresh noise shared across models.
 
     Parameters
