@@ -14,7 +14,8 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from dualmpc.study.closed_loop import LearningSpec, simulate_learning
+from dualmpc.study.closed_loop import simulate_learning
+from dualmpc.study.spec import LearningSpec
 from dualmpc.study.config import paper_config
 from dualmpc.study.noise import LEARN_PHASE, episode_noise
 from dualmpc.study.run import run_study

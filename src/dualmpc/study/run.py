@@ -29,9 +29,12 @@ from dualmpc.model.belief import mat
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
 from dualmpc.results.running import RunningSummary
-from dualmpc.study.closed_loop import LearningSpec, resolve_specialize, simulate_learning, simulate_post_learning
+from dualmpc.study.closed_loop import simulate_learning
 from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.kernels import resolve_specialize
 from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_draws
+from dualmpc.study.post_learning import simulate_post_learning
+from dualmpc.study.spec import LearningSpec
 
 __all__ = ["run_study", "SUMMARY_THRESHOLD"]
 

@@ -1,0 +1,35 @@
+"""What the learning closed loop needs besides the noise: the system, the MPC cost, the prior and the options."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dualmpc.model.systems import LinearSystem
+from dualmpc.policies.base import MPCCost
+
+__all__ = ["LearningSpec"]
+
+F64 = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class LearningSpec:
+    """Everything the learning closed loop needs besides the noise."""
+
+    system: LinearSystem
+    cost: MPCCost
+    theta0: F64
+    Sigma0: F64
+    x0: F64
+    alpha: float
+    eps: float
+    methods: tuple[str, ...] = ("dual", "ce", "oracle")
+    belief_form: str = "covariance"
+    nonconvex: str = "global"
+    excitation_var: float = 0.25
+    excitation_decay: float = 0.0
+    horizon_max_iter: int = 50
+    horizon_tol: float = 1e-8
