@@ -130,6 +130,7 @@ def _assert_labelled(fig: Figure) -> None:
 
 
 # ---- save_figures: files, signatures, determinism -----------------------------------------------
+@pytest.mark.slow
 def test_save_figures_files_and_byte_identical_replot(ds_paper: xr.Dataset, tmp_path: Path) -> None:
     paths = save_figures(ds_paper, tmp_path / "a")
     expected = [tmp_path / "a" / f"{stem}.{fmt}" for stem in FIGURE_NAMES for fmt in ("png", "pdf")]
@@ -151,6 +152,7 @@ def test_save_figures_files_and_byte_identical_replot(ds_paper: xr.Dataset, tmp_
         assert p.read_bytes() == q.read_bytes(), f"{p.name} differs after a netCDF round trip"
 
 
+@pytest.mark.slow
 def test_start_figures_renders_in_the_background_the_same_files(
     ds_paper: xr.Dataset, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -193,6 +195,7 @@ def test_save_figures_overwrites_atomically(
     assert [p.name for p in tmp_path.iterdir()] == ["fig_mc.png"]  # and no temporary file is left
 
 
+@pytest.mark.slow
 def test_save_figures_svg_and_validation(ds_one: xr.Dataset, tmp_path: Path) -> None:
     paths = save_figures(ds_one, tmp_path, formats=["svg"])
     assert all(p.suffix == ".svg" and p.read_bytes().lstrip().startswith(b"<?xml") for p in paths)
@@ -325,6 +328,7 @@ def test_colours_are_consistent_across_figures(ds_paper: xr.Dataset) -> None:
 
 
 # ---- other systems, subsets, one episode -----------------------------------------------------
+@pytest.mark.slow
 def test_custom_three_state_two_input_system(ds_custom: xr.Dataset, tmp_path: Path) -> None:
     fig = fig_mc(ds_custom)
     axes = _visible_axes(fig)
@@ -339,6 +343,7 @@ def test_custom_three_state_two_input_system(ds_custom: xr.Dataset, tmp_path: Pa
     assert len(save_figures(ds_custom, tmp_path, formats=("png",))) == 4
 
 
+@pytest.mark.slow
 def test_one_episode_two_methods(ds_one: xr.Dataset, tmp_path: Path) -> None:
     for func in FIGURE_FUNCTIONS:
         fig = func(ds_one)
@@ -363,7 +368,7 @@ def test_no_pyplot_state(ds_one: xr.Dataset, tmp_path: Path) -> None:
     # ... and, in a fresh interpreter, drawing and saving figures opens no pyplot figure
     nc = write_results(ds_one, tmp_path / "one.nc")
     code = (
-        "from dualmpc.results.dataset import read_results\n"
+        "from dualmpc.results.io import read_results\n"
         "from dualmpc.plots import paper as plots\n"
         f"ds = read_results({str(nc)!r})\n"
         "for fig in (plots.fig_mc(ds), plots.fig_alpha(ds)):\n"  # fig_alpha has box plots, which touch rcParams

@@ -130,6 +130,7 @@ def test_episode_statistics_by_hand(runs):
     assert np.isnan(stats["ep_corr_S_trSigma"][0, 0])  # constant series: no rank correlation
 
 
+@pytest.mark.slow
 def test_cli_summary_flag_and_auto_switch(tmp_path, capsys):
     out = tmp_path / "s"
     assert main(["paper", "--episodes", "6", "--steps", "12", "--summary", "--out", str(out)]) == 0
