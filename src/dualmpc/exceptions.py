@@ -17,6 +17,7 @@ __all__ = [
     "NotPositiveDefiniteError",
     "NotSymmetricError",
     "OutOfRangeError",
+    "PolicyCheckError",
     "ProblemTooLargeError",
     "ResultsError",
     "ShapeError",
@@ -76,6 +77,14 @@ class UncertifiedSolutionError(DualMPCError, ArithmeticError):
     """A QP solution could not be certified by its KKT residuals.
 
     Raised instead of handing back an answer whose optimality is not shown.
+    """
+
+
+class PolicyCheckError(DualMPCError, ValueError):
+    """A policy does not honour the :class:`~dualmpc.policies.base.Policy` protocol.
+
+    Raised by :func:`~dualmpc.policies.check.check_policy`; the message names the check that failed,
+    what it expected and what it found.
     """
 
 
