@@ -10,9 +10,9 @@ from dualmpc.analysis.report import BASELINES, compare_methods, render_markdown
 from dualmpc.exceptions import OutOfRangeError
 from dualmpc.model.belief import mat
 from dualmpc.model.systems import SYSTEMS
-from dualmpc.policies.base import DualPolicy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
 from dualmpc.policies.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
+from dualmpc.policies.mpc import DualPolicy
 from dualmpc.study.config import StudyConfig, load_config, paper_config, preset_config
 from dualmpc.study.methods import ALL_METHODS, PAPER_METHODS
 from dualmpc.study.noise import method_draws

@@ -52,19 +52,10 @@ from dualmpc.model.systems import (
     scalar_unstable,
     two_input,
 )
-from dualmpc.policies.base import (
-    CEPolicy,
-    DualPolicy,
-    FunctionPolicy,
-    MPCCost,
-    OraclePolicy,
-    Policy,
-    PolicyResult,
-    as_policy,
-    make_policy,
-)
+from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
+from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
 from dualmpc.qp.box import (
     PATH_ACTIVE_SET,
     PATH_ENUMERATION,

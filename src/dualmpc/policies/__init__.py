@@ -1,1 +1,34 @@
-"""policies."""
+"""Policies: the :class:`Policy` protocol and the built-in policies.
+
+One concept per module:
+
+* :mod:`dualmpc.policies.base`: :class:`MPCCost`, :class:`PolicyResult`, the :class:`Policy`
+  protocol, :class:`FunctionPolicy` / :func:`as_policy` and the shared argument checks;
+* :mod:`dualmpc.policies.mpc`: CE (eq. (10)), dual (eq. (22)) and oracle MPC, :func:`make_policy`;
+* :mod:`dualmpc.policies.exploration`: CE with excitation and Thompson sampling (``D-BASELINES``);
+* :mod:`dualmpc.policies.horizon`: the dual MPC with the covariance propagated over the horizon
+  (``D-HORIZON-SQP``);
+"""
+
+from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy, is_randomized
+from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
+from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult
+from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
+
+__all__ = [
+    "CEPolicy",
+    "DualPolicy",
+    "ExcitedCEPolicy",
+    "FunctionPolicy",
+    "HorizonDualPolicy",
+    "HorizonResult",
+    "MPCCost",
+    "OraclePolicy",
+    "Policy",
+    "PolicyResult",
+    "ThompsonPolicy",
+    "as_policy",
+    "is_randomized",
+    "make_policy",
+    "posterior_sample",
+]

@@ -1,53 +1,60 @@
-"""CE, dual and oracle MPC as batched policies, and the :class:`Policy` protocol.
+"""The policy protocol: the MPC cost, what a policy returns, and any callable made a policy.
 
-A policy maps a batch of states ``x`` (..., n) and a :class:`~dualmpc.model.belief.Belief`
-to a :class:`PolicyResult` holding the first input ``u_0`` (..., m), the planned
-sequence and the QP diagnostics. Any callable ``(x, belief) -> u`` becomes a policy
-through :func:`as_policy`.
+A policy maps a batch of states ``x`` (..., n) and a :class:`~dualmpc.model.belief.Belief` to a
+:class:`PolicyResult` holding the input to apply ``u`` (..., m), optionally the planned sequence,
+the QP certificate and diagnostics. Every policy is called as
+
+    ``policy(x, belief, *, t=0, rng=None)``
+
+where ``t`` is the time step and ``rng`` a :class:`numpy.random.Generator`, the one source of a
+randomised policy's draws (:class:`Policy`). Any callable ``(x, belief) -> u`` becomes a policy
+through :func:`as_policy`. The built-in policies live in :mod:`dualmpc.policies.mpc` (CE, dual,
+oracle), :mod:`dualmpc.policies.exploration` and :mod:`dualmpc.policies.horizon`;
+:func:`dualmpc.policies.check.check_policy` checks any policy against the protocol.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, runtime_checkable
+from types import MappingProxyType
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import (
-    InvalidTypeError,
-    NonConvexError,
-    OutOfRangeError,
-    ShapeError,
-    UnknownKeywordError,
-)
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError, UnknownKeywordError
 from dualmpc.model.belief import Belief
-from dualmpc.model.information import info_weight_unchecked, max_alpha_pencil, stage_matrix
-from dualmpc.model.systems import LinearSystem
-from dualmpc.qp.box import BoxQPSolution, solve_box_qp
-from dualmpc.qp.condense import condense
+from dualmpc.model.information import stage_matrix
+from dualmpc.qp.box import BoxQPSolution
 
 __all__ = [
-    "CEPolicy",
-    "DualPolicy",
     "FunctionPolicy",
     "MPCCost",
-    "OraclePolicy",
     "Policy",
     "PolicyResult",
     "as_policy",
-    "make_policy",
+    "check_belief",
+    "check_call",
+    "check_cost",
+    "check_rng",
+    "check_state",
+    "check_step",
+    "is_randomized",
+    "require_rng",
 ]
 
 F64 = NDArray[np.float64]
-NonConvexMode = Literal["global", "raise", "clip"]
+
+CALL_KEYWORDS = ("t", "rng")
+"""The keywords of the :class:`Policy` protocol, in the order they are documented."""
 
 
 @dataclass(frozen=True, eq=False)
 class MPCCost:
-    """The MPC problem data shared by all policies (eq:ce_mpc, eq:dual_mpc).
+    """The MPC problem data shared by all policies: the weights and box of eq. (10) and eq. (22).
 
     Parameters
     ----------
@@ -56,11 +63,18 @@ class MPCCost:
     R : array_like, shape (m, m)
         Input weight, symmetric positive definite.
     P : array_like, shape (n, n)
-        Terminal weight, symmetric positive definite (the paper uses ``P = Q``).
+        Terminal weight, symmetric positive definite (the paper uses ``P = Q``,
+        ``D-STAGE-K0``).
     N : int
         Prediction horizon, ``N >= 1``.
     u_min, u_max : array_like, shape (m,)
-        Input bounds, ``u_min <= u_max`` elementwise (finite).
+        Input bounds, ``u_min <= u_max`` elementwise (finite); a scalar stands for every input.
+
+    Raises
+    ------
+    ShapeError, NotSymmetricError, NotPositiveDefiniteError, OutOfRangeError, InvalidTypeError
+        For an argument of the wrong shape, an asymmetric or indefinite weight, ``N < 1`` or
+        ``u_min > u_max``, a string where a number is expected.
     """
 
     Q: F64
@@ -112,13 +126,19 @@ class MPCCost:
 
     @property
     def stage(self) -> F64:
-        """``blkdiag(Q, R)``."""
+        """``blkdiag(Q, R)``, the stage matrix of eq. (10) (``L`` of eq. (20) at ``alpha = 0``)."""
         return stage_matrix(self.Q, self.R)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> MPCCost:
-        """Build from a mapping with keys ``Q, R, P, N, u_min, u_max``; unknown keys raise."""
-        return cls(**_checked_keywords("MPCCost", data, ("Q", "R", "P", "N", "u_min", "u_max")))
+        """Build from a mapping with keys ``Q, R, P, N, u_min, u_max``.
+
+        Raises
+        ------
+        UnknownKeywordError
+            A key outside these six.
+        """
+        return cls(**checked_keywords("MPCCost", data, ("Q", "R", "P", "N", "u_min", "u_max")))
 
 
 def _matrix(name: str, value: Any) -> F64:
@@ -142,11 +162,16 @@ def _num(value: Any, name: str) -> F64:
     return v.as_float_array(name, value)
 
 
-def _checked_keywords(owner: str, data: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
+def checked_keywords(owner: str, data: Mapping[str, Any], allowed: tuple[str, ...]) -> dict[str, Any]:
+    """``dict(data)``, or :class:`UnknownKeywordError` naming the keys outside ``allowed``."""
     unknown = sorted(set(data) - set(allowed))
     if unknown:
         raise UnknownKeywordError(f"{owner}: expected keywords among {list(allowed)}, found unknown {unknown}")
     return dict(data)
+
+
+def _no_info() -> Mapping[str, Any]:
+    return MappingProxyType({})
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,16 +181,20 @@ class PolicyResult:
     Attributes
     ----------
     u : ndarray, shape (..., m)
-        The input to apply (the first planned input ``u_{0|t}``).
+        The input to apply (the first planned input ``u_{0|t}`` for the MPC policies).
     U : ndarray, shape (..., N, m) or None
         The planned input sequence, where the policy plans one.
     qp : BoxQPSolution or None
         The QP solution with its certificate (status, KKT residual, lambda_min(H), path).
     lambda_min_L : ndarray, shape (...) or None
-        Smallest eigenvalue of the stage matrix ``L`` (dual policy).
+        Smallest eigenvalue of the stage matrix ``L`` of eq. (20) (dual policy).
     alpha : ndarray, shape (...) or None
         The exploration weight actually used (differs from the requested one only with
-        ``nonconvex="clip"``).
+        ``nonconvex="clip"``, ``D-NONCONVEX``).
+    info : mapping of str to any
+        Further diagnostics of the policy, read-only (empty by default). The covariance-propagated
+        dual MPC puts its SQP diagnostics here (``iterations``, ``status``, ``residual``, ``J``,
+        ``J_start``, ``gradient_steps``; :class:`~dualmpc.policies.horizon.HorizonDualPolicy`).
     """
 
     u: F64
@@ -173,178 +202,239 @@ class PolicyResult:
     qp: BoxQPSolution | None = None
     lambda_min_L: F64 | None = None
     alpha: F64 | None = None
+    info: Mapping[str, Any] = field(default_factory=_no_info)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.info, Mapping):
+            raise InvalidTypeError(f"info: expected a mapping of diagnostics, found {type(self.info).__name__}")
+        object.__setattr__(self, "info", MappingProxyType(dict(self.info)))
 
 
 @runtime_checkable
 class Policy(Protocol):
-    """Anything that maps ``(x, belief)`` to a :class:`PolicyResult`."""
+    """Anything that maps ``(x, belief)`` to a :class:`PolicyResult`.
 
-    def __call__(self, x: F64, belief: Belief) -> PolicyResult:  # pragma: no cover - protocol
+    ``__call__(x, belief, *, t=0, rng=None) -> PolicyResult`` with
+
+    x : array_like, shape (..., n)
+        A state or a batch of states.
+    belief : Belief
+        The belief (batch shape broadcastable with ``x``'s).
+    t : int
+        The time step (``>= 0``); a policy whose law changes over time (a decaying excitation)
+        reads it, the others ignore it.
+    rng : numpy.random.Generator or None
+        The only source of a randomised policy's draws, so that its numbers follow from explicit
+        seeds (``numpy.random.default_rng(numpy.random.SeedSequence(...))``). A randomised policy
+        called without one raises :class:`~dualmpc.exceptions.InvalidTypeError`; a batched call
+        draws for its items in batch order (C order), so a batch draws what its items would draw
+        one after another from the same generator.
+
+    The result's ``u`` has shape ``(*batch, m)``, lies in the cost's input box and does not
+    depend on how the states are batched; the call leaves ``x`` and the belief's arrays unchanged
+    and rejects bad input with the exceptions of :mod:`dualmpc.exceptions`
+    (:func:`~dualmpc.policies.check.check_policy` checks all of this). A policy may declare
+    ``randomized = True`` or ``False`` (:func:`is_randomized`).
+    """
+
+    def __call__(
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+    ) -> PolicyResult:  # pragma: no cover - protocol
         ...
 
 
+def check_cost(cost: object) -> MPCCost:
+    """``cost`` if it is an :class:`MPCCost`.
+
+    Raises
+    ------
+    InvalidTypeError
+        Anything else.
+    """
+    if not isinstance(cost, MPCCost):
+        raise InvalidTypeError(f"cost: expected an MPCCost, found {type(cost).__name__}")
+    return cost
+
+
 def check_state(x: ArrayLike, n: int) -> F64:
+    """``x`` as a float array of shape (..., n), finite.
+
+    Raises
+    ------
+    ShapeError, NonFiniteError, InvalidTypeError
+    """
     return v.array("x", x, (n,))
 
 
-def _solve_mpc(
-    cost: MPCCost, x: F64, A: F64, B: F64, L: F64, *, nonconvex: str, warm_start: ArrayLike | None
-) -> tuple[PolicyResult, BoxQPSolution]:
-    qp = condense(A, B, x, L, cost.P, cost.N)
-    sol = solve_box_qp(
-        qp.H,
-        qp.f,
-        cost.lb,
-        cost.ub,
-        nonconvex="raise" if nonconvex == "raise" else "global",
-        warm_start=warm_start,
-        validate=False,
+def check_belief(belief: object, cost: MPCCost) -> Belief:
+    """``belief`` if it is a :class:`Belief` with the cost's ``n`` and ``m``.
+
+    Raises
+    ------
+    InvalidTypeError
+        Not a :class:`Belief`.
+    ShapeError
+        Another ``n`` or ``m`` than the cost's.
+    """
+    return _belief_of_size(belief, cost.n, cost.m, "from the cost")
+
+
+def _belief_of_size(belief: object, n: int | None, m: int, source: str) -> Belief:
+    if not isinstance(belief, Belief):
+        raise InvalidTypeError(f"belief: expected a Belief, found {type(belief).__name__}")
+    if (n is not None and belief.n != n) or belief.m != m:
+        want = f"n = {n}, m = {m}" if n is not None else f"m = {m}"
+        raise ShapeError(f"belief: expected {want} ({source}), found n = {belief.n}, m = {belief.m}")
+    return belief
+
+
+def check_step(t: object) -> int:
+    """The time step ``t`` of the :class:`Policy` protocol: an integer ``>= 0``.
+
+    Raises
+    ------
+    InvalidTypeError, OutOfRangeError
+    """
+    return v.integer("t", t, low=0)
+
+
+def check_rng(rng: object) -> np.random.Generator | None:
+    """The ``rng`` of the :class:`Policy` protocol for a policy that draws nothing: a generator or ``None``.
+
+    Raises
+    ------
+    InvalidTypeError
+        Anything else.
+    """
+    if rng is None:
+        return None
+    return require_rng(rng)
+
+
+def require_rng(rng: object, owner: str | None = None) -> np.random.Generator:
+    """The ``rng`` of a randomised policy: a :class:`numpy.random.Generator`, ``None`` refused.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    owner : str, optional
+        The randomised policy, named in the message.
+
+    Raises
+    ------
+    InvalidTypeError
+        ``rng`` is not a :class:`numpy.random.Generator`; the message says how to make one.
+    """
+    if isinstance(rng, np.random.Generator):
+        return rng
+    why = f" ({owner} draws random numbers, only from a generator it is given)" if owner else ""
+    raise InvalidTypeError(
+        "rng: expected a numpy.random.Generator, e.g. numpy.random.default_rng(numpy.random.SeedSequence(seed))"
+        f"{why}, found {type(rng).__name__}"
     )
-    U = sol.u.reshape(*sol.u.shape[:-1], cost.N, cost.m)
-    return PolicyResult(u=U[..., 0, :], U=U, qp=sol), sol
 
 
-@dataclass(frozen=True, eq=False)
-class CEPolicy:
-    """Certainty-equivalent MPC (eq:ce_mpc): plans with the posterior mean ``mat(theta_hat) = [A_hat B_hat]``.
+def check_call(cost: MPCCost, x: ArrayLike, belief: object, t: object, rng: object) -> tuple[F64, Belief, int]:
+    """The checked arguments of a built-in policy's call: ``x`` (..., n), the belief and ``t``.
 
-    Parameters
-    ----------
-    cost : MPCCost
+    ``rng`` is checked to be a generator or ``None``; a randomised policy then asks for one
+    with :func:`require_rng`.
+
+    Raises
+    ------
+    ShapeError, NonFiniteError, InvalidTypeError, OutOfRangeError
+        From :func:`check_state`, :func:`check_belief`, :func:`check_step` and :func:`check_rng`.
     """
-
-    cost: MPCCost
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
-
-    def __call__(self, x: ArrayLike, belief: Belief, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """First input of eq:ce_mpc for each state and belief of the batch."""
-        xa = check_state(x, self.cost.n)
-        check_belief(belief, self.cost)
-        return self.solve_model(xa, belief.A, belief.B, warm_start=warm_start)
-
-    def solve_model(self, x: F64, A: F64, B: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """eq:ce_mpc for given model matrices ``A`` (..., n, n), ``B`` (..., n, m)."""
-        res, _ = _solve_mpc(self.cost, x, A, B, self.cost.stage, nonconvex="global", warm_start=warm_start)
-        return res
+    xa = check_state(x, cost.n)
+    b = check_belief(belief, cost)
+    step = check_step(t)
+    check_rng(rng)
+    return xa, b, step
 
 
-@dataclass(frozen=True, eq=False)
-class DualPolicy:
-    """Information-weighted dual MPC (eq:dual_mpc) with stage matrix ``L(Sigma) = blkdiag(Q, R) - alpha W(Sigma)``.
+def call_keywords(fn: object) -> frozenset[str]:
+    """Which of the protocol's keywords (``t``, ``rng``) ``fn`` accepts, from its signature.
 
-    Parameters
-    ----------
-    cost : MPCCost
-    alpha : float
-        Exploration weight, ``alpha >= 0`` (the paper uses 1).
-    sigma_w2 : float
-        Noise variance in ``W`` (eq:W), ``> 0``.
-    nonconvex : {"global", "raise", "clip"}
-        When the condensed Hessian is not positive definite: the exact global minimiser
-        over the box (default, design decision 4); raise :class:`NonConvexError` naming
-        alpha, lambda_min and the largest safe alpha; or ``"clip"`` alpha to
-        ``clip_fraction`` times the largest alpha that keeps the Hessian positive definite.
-    clip_fraction : float
-        In (0, 1); used with ``nonconvex="clip"``.
+    A ``**kwargs`` parameter accepts both; a callable without an inspectable signature, neither.
     """
-
-    cost: MPCCost
-    alpha: float
-    sigma_w2: float
-    nonconvex: NonConvexMode = "global"
-    clip_fraction: float = 0.9
-    _alpha: float = field(init=False, repr=False, default=0.0)
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
-        object.__setattr__(self, "alpha", v.scalar("alpha", self.alpha, low=0.0))
-        object.__setattr__(self, "sigma_w2", v.scalar("sigma_w2", self.sigma_w2, low=0.0, low_open=True))
-        if self.nonconvex not in ("global", "raise", "clip"):
-            raise OutOfRangeError(f"nonconvex: expected 'global', 'raise' or 'clip', found {self.nonconvex!r}")
-        v.scalar("clip_fraction", self.clip_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
-
-    def __call__(self, x: ArrayLike, belief: Belief, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """First input of eq:dual_mpc for each state and belief of the batch."""
-        xa = check_state(x, self.cost.n)
-        check_belief(belief, self.cost)
-        return self.solve_model(xa, belief.A, belief.B, belief.Sigma, warm_start=warm_start)
-
-    def solve_model(self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """eq:dual_mpc for model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p)."""
-        cost = self.cost
-        W = info_weight_unchecked(Sigma, self.sigma_w2, cost.n)
-        M = cost.stage
-        alpha = np.full(W.shape[:-2], self.alpha)
-        if self.nonconvex == "clip" and self.alpha > 0.0:
-            qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
-            qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            amax = max_alpha_pencil(qp_ce.H, qp_w.H)
-            alpha = np.minimum(alpha, self.clip_fraction * amax)
-        L = M - alpha[..., None, None] * W
-        lam_L: F64 = np.asarray(np.linalg.eigvalsh(L)[..., 0], dtype=np.float64)
-        mode = "raise" if self.nonconvex == "raise" else "global"
-        try:
-            res, sol = _solve_mpc(cost, x, A, B, L, nonconvex=mode, warm_start=warm_start)
-        except NonConvexError as exc:
-            qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
-            qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            safe = float(np.min(max_alpha_pencil(qp_ce.H, qp_w.H)))
-            raise NonConvexError(
-                f"alpha: expected alpha below the largest value that keeps the dual QP convex "
-                f"(nonconvex='raise'), found alpha = {self.alpha:g} with lambda_min(L) = {np.min(lam_L):.6g}; "
-                f"largest safe alpha for this batch: {safe:.6g}. ({exc})"
-            ) from None
-        return PolicyResult(u=res.u, U=res.U, qp=sol, lambda_min_L=lam_L, alpha=alpha)
+    try:
+        params = inspect.signature(fn).parameters.values()  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return frozenset()
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return frozenset(CALL_KEYWORDS)
+    named = (p.name for p in params if p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD))
+    return frozenset(name for name in named if name in CALL_KEYWORDS)
 
 
-@dataclass(frozen=True, eq=False)
-class OraclePolicy:
-    """Oracle MPC: eq:ce_mpc with the true ``[A* B*]`` (``u^orc = pi_CE(x, theta*)``); ignores the belief."""
+def is_randomized(policy: object) -> bool:
+    """Whether ``policy`` draws random numbers from the ``rng`` it is given.
 
-    cost: MPCCost
-    system: LinearSystem
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
-        if not isinstance(self.system, LinearSystem):
-            raise InvalidTypeError(f"system: expected a LinearSystem, found {type(self.system).__name__}")
-        if (self.system.n, self.system.m) != (self.cost.n, self.cost.m):
-            raise ShapeError(
-                f"system: expected n = {self.cost.n}, m = {self.cost.m} to match the cost, "
-                f"found n = {self.system.n}, m = {self.system.m}"
-            )
-
-    def __call__(
-        self, x: ArrayLike, belief: Belief | None = None, *, warm_start: ArrayLike | None = None
-    ) -> PolicyResult:
-        """First input of eq:ce_mpc with the true model."""
-        xa = check_state(x, self.cost.n)
-        res, _ = _solve_mpc(
-            self.cost, xa, self.system.A, self.system.B, self.cost.stage, nonconvex="global", warm_start=warm_start
-        )
-        return res
+    Its ``randomized`` attribute where it has a boolean one (every built-in policy does);
+    otherwise whether it accepts an ``rng`` keyword. :func:`~dualmpc.study.evaluate.evaluate_policy`
+    calls a randomised policy once per episode, each with the episode's own generator.
+    """
+    flag = getattr(policy, "randomized", None)
+    if isinstance(flag, bool):
+        return flag
+    return "rng" in call_keywords(policy)
 
 
 @dataclass(frozen=True, eq=False)
 class FunctionPolicy:
-    """Wraps a user's callable ``fn(x, belief) -> u`` (or ``-> PolicyResult``) as a :class:`Policy`."""
+    """A user's callable ``fn(x, belief) -> u`` (or ``-> PolicyResult``) as a :class:`Policy`.
 
-    fn: Callable[[F64, Belief], Any]
+    Parameters
+    ----------
+    fn : callable
+        ``fn(x, belief)``, given the checked ``x`` (..., n) and the belief; it is also given ``t=``
+        and ``rng=`` where its signature accepts them (a named parameter or ``**kwargs``), so a
+        plain function of ``(x, belief)`` keeps working.
+    m : int
+        Input dimension; the output is checked against it and broadcast to the batch.
+    """
+
+    fn: Callable[..., Any]
     m: int
+    _keywords: frozenset[str] = field(init=False, repr=False, default=frozenset())
 
-    def __call__(self, x: ArrayLike, belief: Belief) -> PolicyResult:
-        """Call the wrapped function and check the shape of its input."""
-        xa = v.array("x", x, (None,))
-        out = self.fn(xa, belief)
+    def __post_init__(self) -> None:
+        if not callable(self.fn):
+            raise InvalidTypeError(f"fn: expected a callable (x, belief) -> u, found {type(self.fn).__name__}")
+        object.__setattr__(self, "m", v.integer("m", self.m, low=1))
+        object.__setattr__(self, "_keywords", call_keywords(self.fn))
+
+    @property
+    def randomized(self) -> bool:
+        """Whether the wrapped callable draws random numbers (:func:`is_randomized` of ``fn``)."""
+        return is_randomized(self.fn)
+
+    def __call__(
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+    ) -> PolicyResult:
+        """Call the wrapped function and check its output.
+
+        Returns
+        -------
+        PolicyResult
+            The function's own, or one holding its output ``u`` broadcast to the batch ``(..., m)``.
+
+        Raises
+        ------
+        InvalidTypeError
+            ``belief`` is not a :class:`Belief`, a bad ``t`` or ``rng``.
+        ShapeError
+            ``x`` not of the belief's width ``n``, a belief of another ``m``, or an output that does
+            not broadcast to ``(*batch, m)``.
+        """
+        b = _belief_of_size(belief, None, self.m, "the policy's input width")
+        xa = check_state(x, b.n)
+        given = {"t": check_step(t), "rng": check_rng(rng)}
+        out = self.fn(xa, b, **{k: val for k, val in given.items() if k in self._keywords})
         if isinstance(out, PolicyResult):
             return out
         u = v.array("policy output u", out, (self.m,))
-        batch = np.broadcast_shapes(xa.shape[:-1], belief.batch_shape)
+        batch = np.broadcast_shapes(xa.shape[:-1], b.batch_shape)
         if u.shape[:-1] != batch:
             try:
                 u = np.broadcast_to(u, (*batch, self.m)).copy()
@@ -353,37 +443,43 @@ class FunctionPolicy:
         return PolicyResult(u=u)
 
 
-def as_policy(fn: Callable[[F64, Belief], Any] | Policy, *, m: int) -> Policy:
-    """Make any callable ``(x, belief) -> u`` a :class:`Policy`; built-in policies pass through."""
-    if isinstance(fn, (CEPolicy, DualPolicy, OraclePolicy, FunctionPolicy)):
+def _builtin_policies() -> tuple[type, ...]:
+    """The built-in policy classes (imported here: their modules import this one)."""
+    from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
+    from dualmpc.policies.horizon import HorizonDualPolicy
+    from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
+
+    return (CEPolicy, DualPolicy, OraclePolicy, ExcitedCEPolicy, ThompsonPolicy, HorizonDualPolicy)
+
+
+def as_policy(fn: Callable[..., Any] | Policy, *, m: int) -> Policy:
+    """Make any callable ``(x, belief) -> u`` a :class:`Policy`.
+
+    Parameters
+    ----------
+    fn : callable or Policy
+        A built-in policy or a :class:`FunctionPolicy` passes through unchanged; anything else
+        callable is wrapped in a :class:`FunctionPolicy`.
+    m : int
+        Input dimension.
+
+    Raises
+    ------
+    InvalidTypeError
+        ``fn`` is not callable.
+    ShapeError
+        A built-in policy whose cost has another input dimension than ``m``.
+    """
+    m = v.integer("m", m, low=1)
+    if isinstance(fn, _builtin_policies()):
+        cost = fn.cost  # type: ignore[union-attr]
+        if cost.m != m:
+            raise ShapeError(
+                f"fn: expected a policy with m = {m} inputs, found a {type(fn).__name__} with m = {cost.m}"
+            )
+        return fn
+    if isinstance(fn, FunctionPolicy):
         return fn
     if not callable(fn):
         raise InvalidTypeError(f"fn: expected a callable (x, belief) -> u, found {type(fn).__name__}")
-    return FunctionPolicy(fn=fn, m=v.integer("m", m, low=1))
-
-
-def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePolicy:
-    """Build a built-in policy by name: ``"ce"``, ``"dual"`` or ``"oracle"``.
-
-    Keywords are those of :class:`CEPolicy`, :class:`DualPolicy` or :class:`OraclePolicy`;
-    an unknown keyword raises :class:`UnknownKeywordError` listing the valid ones.
-    """
-    table: dict[str, tuple[type, tuple[str, ...]]] = {
-        "ce": (CEPolicy, ("cost",)),
-        "dual": (DualPolicy, ("cost", "alpha", "sigma_w2", "nonconvex", "clip_fraction")),
-        "oracle": (OraclePolicy, ("cost", "system")),
-    }
-    if kind not in table:
-        raise OutOfRangeError(f"kind: expected one of {sorted(table)}, found {kind!r}")
-    cls, allowed = table[kind]
-    policy: CEPolicy | DualPolicy | OraclePolicy = cls(**_checked_keywords(f"make_policy({kind!r})", options, allowed))
-    return policy
-
-
-def check_belief(belief: Belief, cost: MPCCost) -> None:
-    if not isinstance(belief, Belief):
-        raise InvalidTypeError(f"belief: expected a Belief, found {type(belief).__name__}")
-    if belief.n != cost.n or belief.m != cost.m:
-        raise ShapeError(
-            f"belief: expected n = {cost.n}, m = {cost.m} (from the cost), found n = {belief.n}, m = {belief.m}"
-        )
+    return FunctionPolicy(fn=fn, m=m)

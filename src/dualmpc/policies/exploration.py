@@ -1,42 +1,39 @@
-"""Exploration baselines that dual control is usually compared with.
+"""Exploration baselines that dual control is usually compared with (``D-BASELINES``).
 
-* :class:`ExcitedCEPolicy`: certainty-equivalent MPC (eq:ce_mpc) plus additive Gaussian
+* :class:`ExcitedCEPolicy`: certainty-equivalent MPC (eq. (10)) plus additive Gaussian
   excitation, ``u_t = clip(pi_CE(x_t, theta_hat_t) + e_t, u_min, u_max)`` with
   ``e_t ~ N(0, var_t I_m)``, ``var_t = variance * (t + 1)^(-decay)`` (``decay = 0``: constant
   variance; ``decay = 1/2`` is the rate of the regret analyses of certainty equivalence with
   decaying excitation). The sum is clipped to the input box, so the applied input is feasible.
 * :class:`ThompsonPolicy`: Thompson-sampling MPC: every step, a model is drawn from the
   posterior, ``theta~ = theta_hat_t + C_t xi_t`` with ``C_t C_t' = Sigma_t`` (Cholesky) and
-  ``xi_t ~ N(0, I_p)``, and eq:ce_mpc is solved with ``[A~ B~] = mat(theta~)``.
+  ``xi_t ~ N(0, I_p)``, and eq. (10) is solved with ``[A~ B~] = mat(theta~)``.
 
 Both take their randomness as explicit standard-normal draws (``xi``), so that a study can give
-every episode its own stream (:func:`dualmpc.study.closed_loop.method_draws`); used directly, the
-``__call__`` form draws them from a ``numpy.random.Generator`` the caller passes.
+every episode its own stream (:func:`dualmpc.study.noise.method_draws`, ``D-NOISE-STREAMS``); the
+``__call__`` form of the :class:`~dualmpc.policies.base.Policy` protocol draws them from the
+``numpy.random.Generator`` the caller passes as ``rng`` and refuses to run without one. A batched
+call draws for its items in batch order, so a batch draws what its items would draw one after
+another from the same generator.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import InvalidTypeError, NotPositiveDefiniteError
+from dualmpc.exceptions import NotPositiveDefiniteError
 from dualmpc.model.belief import Belief, mat
-from dualmpc.policies.base import CEPolicy, MPCCost, PolicyResult, check_belief, check_state
+from dualmpc.policies.base import MPCCost, PolicyResult, check_call, check_cost, require_rng
+from dualmpc.policies.mpc import CEPolicy
 
 __all__ = ["ExcitedCEPolicy", "ThompsonPolicy", "posterior_sample"]
 
 F64 = NDArray[np.float64]
-
-
-def _rng(rng: object) -> np.random.Generator:
-    if not isinstance(rng, np.random.Generator):
-        raise InvalidTypeError(
-            f"rng: expected a numpy.random.Generator (e.g. numpy.random.default_rng(seed)), found {type(rng).__name__}"
-        )
-    return rng
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,15 +47,20 @@ class ExcitedCEPolicy:
         Excitation variance at ``t = 0`` (``>= 0``; 0 gives CE MPC).
     decay : float
         ``var_t = variance * (t + 1)^(-decay)``, ``decay >= 0``.
+
+    Raises
+    ------
+    InvalidTypeError, OutOfRangeError, NonFiniteError
+        A bad option, named in the message.
     """
 
     cost: MPCCost
     variance: float
     decay: float = 0.0
+    randomized: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
+        check_cost(self.cost)
         object.__setattr__(self, "variance", v.scalar("variance", self.variance, low=0.0))
         object.__setattr__(self, "decay", v.scalar("decay", self.decay, low=0.0))
 
@@ -71,13 +73,21 @@ class ExcitedCEPolicy:
         std = self.std(t)
         return np.asarray(np.clip(u_ce + std[..., None] * xi, self.cost.u_min, self.cost.u_max))
 
-    def __call__(self, x: ArrayLike, belief: Belief, *, t: int, rng: np.random.Generator) -> PolicyResult:
-        """The excited CE input at step ``t``, drawing the excitation from ``rng``."""
-        xa = check_state(x, self.cost.n)
-        check_belief(belief, self.cost)
-        r = CEPolicy(self.cost).solve_model(xa, belief.A, belief.B)
-        xi = _rng(rng).standard_normal(r.u.shape)
-        return PolicyResult(u=self.excite(r.u, xi, t), U=r.U, qp=r.qp)
+    def __call__(
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+    ) -> PolicyResult:
+        """The excited CE input at step ``t``: the :class:`~dualmpc.policies.base.Policy` call.
+
+        ``t`` sets the variance ``var_t``; ``standard_normal(u.shape)`` is drawn from ``rng``, which
+        is required (``None`` raises :class:`~dualmpc.exceptions.InvalidTypeError`; other bad
+        arguments raise as in :func:`~dualmpc.policies.base.check_call`). The result holds the
+        excited ``u`` with the ``U`` and ``qp`` of the CE plan it perturbs.
+        """
+        xa, b, step = check_call(self.cost, x, belief, t, rng)
+        gen = require_rng(rng, "ExcitedCEPolicy")
+        r = CEPolicy(self.cost).solve_model(xa, b.A, b.B)
+        xi = gen.standard_normal(r.u.shape)
+        return PolicyResult(u=self.excite(r.u, xi, step), U=r.U, qp=r.qp)
 
 
 def posterior_sample(theta: F64, Sigma: F64, xi: F64) -> F64:
@@ -107,26 +117,42 @@ def posterior_sample(theta: F64, Sigma: F64, xi: F64) -> F64:
 
 @dataclass(frozen=True, eq=False)
 class ThompsonPolicy:
-    """Thompson-sampling MPC: eq:ce_mpc with a model drawn from the posterior every step (module docstring)."""
+    """Thompson-sampling MPC: eq. (10) with a model drawn from the posterior every step (module docstring).
+
+    Parameters
+    ----------
+    cost : MPCCost
+        The problem each sampled model is planned with (an :class:`MPCCost`, else
+        :class:`~dualmpc.exceptions.InvalidTypeError`).
+    """
 
     cost: MPCCost
+    randomized: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
+        check_cost(self.cost)
 
     def solve_sample(
         self, x: F64, theta: F64, Sigma: F64, xi: F64, *, warm_start: ArrayLike | None = None
     ) -> PolicyResult:
-        """eq:ce_mpc with ``mat(posterior_sample(theta, Sigma, xi))`` for each item of the batch."""
+        """Eq. (10) with ``mat(posterior_sample(theta, Sigma, xi))`` for each item of the batch (unchecked arrays)."""
         n = self.cost.n
         Theta = mat(posterior_sample(theta, Sigma, xi), n)
         return CEPolicy(self.cost).solve_model(x, Theta[..., :n], Theta[..., n:], warm_start=warm_start)
 
-    def __call__(self, x: ArrayLike, belief: Belief, *, rng: np.random.Generator) -> PolicyResult:
-        """The first input planned with one posterior sample per item, drawn from ``rng``."""
-        xa = check_state(x, self.cost.n)
-        check_belief(belief, self.cost)
-        theta = np.asarray(belief.theta)
-        xi = _rng(rng).standard_normal(np.broadcast_shapes(theta.shape, (*xa.shape[:-1], theta.shape[-1])))
-        return self.solve_sample(xa, theta, np.asarray(belief.Sigma), xi)
+    def __call__(
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+    ) -> PolicyResult:
+        """The input planned with one posterior sample per item: the :class:`~dualmpc.policies.base.Policy` call.
+
+        ``standard_normal((*batch, p))`` is drawn from ``rng``, which is required (``None`` raises
+        :class:`~dualmpc.exceptions.InvalidTypeError`); ``t`` is ignored, a model is drawn at every
+        call. A covariance without a Cholesky factor raises
+        :class:`~dualmpc.exceptions.NotPositiveDefiniteError`, other bad arguments as in
+        :func:`~dualmpc.policies.base.check_call`.
+        """
+        xa, b, _ = check_call(self.cost, x, belief, t, rng)
+        gen = require_rng(rng, "ThompsonPolicy")
+        theta = np.asarray(b.theta)
+        xi = gen.standard_normal(np.broadcast_shapes(theta.shape, (*xa.shape[:-1], theta.shape[-1])))
+        return self.solve_sample(xa, theta, np.asarray(b.Sigma), xi)

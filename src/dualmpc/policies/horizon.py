@@ -1,6 +1,6 @@
 """Dual MPC with the covariance propagated over the horizon (the paper's future work), solved by SQP.
 
-The fixed-covariance dual MPC (eq:dual_mpc) weighs every prediction step with the current
+The fixed-covariance dual MPC (eq. (22)) weighs every prediction step with the current
 ``Sigma_t``. Here the stage cost at prediction step ``k`` uses the covariance the filter would
 have after the planned inputs:
 
@@ -9,11 +9,12 @@ have after the planned inputs:
     Sigma_0 = Sigma_t,  Sigma_{k+1} = Sigma_k - Sigma_k Phi_k' (sigma_w^2 I + Phi_k Sigma_k Phi_k')^{-1} Phi_k Sigma_k,
 
 with ``x_{k+1} = A_hat x_k + B_hat u_k`` (the posterior mean model), ``z_k = [x_k; u_k]`` and
-``Phi_k = z_k' kron I_n`` (eq:S -- eq:Sigma_update; the covariance update does not depend on the
-observation, so the prediction is exact given the plan). ``J`` is not quadratic in ``U``.
+``Phi_k = z_k' kron I_n`` (eqs. (5)-(8); the covariance update does not depend on the
+observation, so the prediction is exact given the plan). ``J`` is not quadratic in ``U``
+(``D-BASELINES``: ``Sigma_t`` itself at ``k = 0``, no ``W`` in the terminal cost).
 
 **Solver (sequential QP).** Starting from the fixed-covariance dual plan ``U^0`` (the global
-minimiser of eq:dual_mpc), iteration ``i`` builds a quadratic model of ``J`` at ``U^i`` from the
+minimiser of eq. (22)), iteration ``i`` builds a quadratic model of ``J`` at ``U^i`` from the
 **exact** gradient ``g_i = grad J(U^i)`` (:func:`horizon_objective`: the adjoint of the
 prediction and of the covariance recursion) and a Hessian ``H_i``: by default central
 differences of the exact gradient (``hessian="exact"``, step ``1e-6`` times the box width;
@@ -35,7 +36,7 @@ never worse in ``J`` than the fixed-covariance dual plan it starts from.
 ``r(U) = ||U - P_box(U - g)||_inf / max(1, ||g||_inf)`` is at most ``tol`` (default 1e-8;
 ``r = 0`` exactly at a KKT point of ``min J`` over the box); with ``stalled`` when neither step
 decreases ``J``; with ``max_iter`` after ``max_iter`` iterations. The result carries the
-iterations, the residual, the status and ``J`` at the start and the end.
+iterations, the residual, the status and ``J`` at the start and the end (``D-HORIZON-SQP``).
 
 Every function broadcasts over leading batch dimensions.
 """
@@ -43,20 +44,22 @@ Every function broadcasts over leading batch dimensions.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
+from dualmpc.exceptions import OutOfRangeError
 from dualmpc.model.belief import Belief, phi_times, sigma_phi_t
 from dualmpc.model.information import info_weight_unchecked
-from dualmpc.policies.base import DualPolicy, MPCCost, PolicyResult, check_belief, check_state
+from dualmpc.policies.base import MPCCost, PolicyResult, check_call
+from dualmpc.policies.mpc import DualPolicy
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense_stages, predict_states
 
 __all__ = [
+    "HORIZON_INFO",
     "SQP_CONVERGED",
     "SQP_MAX_ITER",
     "SQP_STALLED",
@@ -74,6 +77,9 @@ SQP_MAX_ITER = 1
 """Status: ``max_iter`` iterations without reaching ``tol``."""
 SQP_STALLED = 2
 """Status: neither the QP step nor the projected-gradient step decreased ``J``."""
+
+HORIZON_INFO = ("iterations", "status", "residual", "J", "J_start", "gradient_steps")
+"""The fields of :class:`HorizonResult` that :meth:`HorizonDualPolicy.__call__` returns in ``PolicyResult.info``."""
 
 _ARMIJO = 1e-4
 _ROUNDING = 64 * float(np.finfo(np.float64).eps)
@@ -95,7 +101,7 @@ def predict_covariances(Sigma: F64, Z: F64, sigma_w2: float, n: int) -> tuple[F6
     Returns
     -------
     Sig : ndarray, shape (..., N + 1, p, p)
-        ``Sigma_k`` by the covariance-form update (eq:Sigma_update) with regressors ``Phi_k``.
+        ``Sigma_k`` by the covariance-form update (eq. (8)) with regressors ``Phi_k``.
     SPt : ndarray, shape (..., N, p, n)
         ``Sigma_k Phi_k'`` (used by the gradient).
     """
@@ -126,7 +132,7 @@ def horizon_objective(
     Gradient (by the adjoint): with ``c_k = z_k' W(Sigma_k) z_k`` and
     ``Sigma_k = (Sigma_0^{-1} + sum_{j<k} z_j z_j' kron I / sigma_w^2)^{-1}``,
     ``d c_k / d z_j = -(2 / sigma_w^2) T(Sigma_k Phi_k' Phi_k Sigma_k / sigma_w^2) z_j`` for ``j < k``
-    (``T`` the ``n x n``-block trace, as in eq:W) and ``2 W(Sigma_k) z_k`` for ``j = k``; the
+    (``T`` the ``n x n``-block trace, as in eq. (18)) and ``2 W(Sigma_k) z_k`` for ``j = k``; the
     partials in ``z_j`` are then carried through ``x_{j+1} = A x_j + B u_j`` backwards.
 
     Parameters
@@ -237,7 +243,16 @@ class HorizonDualPolicy:
         Stopping threshold on the first-order residual (``> 0``).
     nonconvex : {"global", "raise"}
         Indefinite QP subproblems (and the starting fixed-covariance dual QP): solved exactly by
-        face enumeration, or :class:`~dualmpc.exceptions.NonConvexError`.
+        face enumeration (``D-NONCONVEX``), or :class:`~dualmpc.exceptions.NonConvexError`.
+    hessian : {"exact", "frozen"}
+        The SQP's Hessian: central differences of the exact gradient, or the Hessian with the
+        predicted covariances frozen along the current plan (module docstring).
+
+    Raises
+    ------
+    InvalidTypeError, OutOfRangeError, NonFiniteError
+        As :class:`~dualmpc.policies.mpc.DualPolicy` for ``cost``, ``alpha`` and ``sigma_w2``;
+        ``max_iter < 1``, ``tol <= 0``, ``nonconvex="clip"`` or an unknown ``hessian``.
     """
 
     cost: MPCCost
@@ -247,25 +262,34 @@ class HorizonDualPolicy:
     tol: float = 1e-8
     nonconvex: Literal["global", "raise"] = "global"
     hessian: Literal["exact", "frozen"] = "exact"
+    randomized: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
-        if not isinstance(self.cost, MPCCost):
-            raise InvalidTypeError(f"cost: expected an MPCCost, found {type(self.cost).__name__}")
-        object.__setattr__(self, "alpha", v.scalar("alpha", self.alpha, low=0.0))
-        object.__setattr__(self, "sigma_w2", v.scalar("sigma_w2", self.sigma_w2, low=0.0, low_open=True))
-        object.__setattr__(self, "max_iter", v.integer("max_iter", self.max_iter, low=1))
-        object.__setattr__(self, "tol", v.scalar("tol", self.tol, low=0.0, low_open=True))
         if self.nonconvex not in ("global", "raise"):
             raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {self.nonconvex!r}")
+        start = self._start()  # checks cost, alpha and sigma_w2 as the fixed-covariance dual does
+        object.__setattr__(self, "alpha", start.alpha)
+        object.__setattr__(self, "sigma_w2", start.sigma_w2)
+        object.__setattr__(self, "max_iter", v.integer("max_iter", self.max_iter, low=1))
+        object.__setattr__(self, "tol", v.scalar("tol", self.tol, low=0.0, low_open=True))
         if self.hessian not in ("exact", "frozen"):
             raise OutOfRangeError(f"hessian: expected 'exact' or 'frozen', found {self.hessian!r}")
 
-    def __call__(self, x: ArrayLike, belief: Belief) -> PolicyResult:
-        """First input for each state and belief of the batch (the :class:`~dualmpc.policies.base.Policy` protocol)."""
-        xa = check_state(x, self.cost.n)
-        check_belief(belief, self.cost)
-        res = self.solve_model(xa, belief.A, belief.B, belief.Sigma)
-        return PolicyResult(u=res.u, U=res.U)
+    def __call__(
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+    ) -> PolicyResult:
+        """First input for each state and belief of the batch: the :class:`~dualmpc.policies.base.Policy` call.
+
+        The belief's mean is the planning model, its covariance ``Sigma_0``; ``t`` and ``rng`` are
+        ignored. The result holds ``u``, the plan ``U`` and, in ``info``, the SQP diagnostics of
+        :class:`HorizonResult` named in :data:`HORIZON_INFO` (arrays of the batch shape). Bad
+        arguments raise as in :func:`~dualmpc.policies.base.check_call`; with ``nonconvex="raise"``
+        a non-convex QP raises :class:`~dualmpc.exceptions.NonConvexError`.
+        """
+        xa, b, _ = check_call(self.cost, x, belief, t, rng)
+        res = self.solve_model(xa, b.A, b.B, b.Sigma)
+        info = {name: getattr(res, name) for name in HORIZON_INFO}
+        return PolicyResult(u=res.u, U=res.U, info=info)
 
     def solve_model(
         self, x: F64, A: F64, B: F64, Sigma: F64, *, U0: F64 | None = None, warm_start: ArrayLike | None = None
@@ -278,8 +302,7 @@ class HorizonDualPolicy:
         cost = self.cost
         N, m = cost.N, cost.m
         if U0 is None:
-            dual = DualPolicy(cost, alpha=self.alpha, sigma_w2=self.sigma_w2, nonconvex=self.nonconvex)
-            r0 = dual.solve_model(x, A, B, Sigma, warm_start=warm_start)
+            r0 = self._start().solve_model(x, A, B, Sigma, warm_start=warm_start)
             assert r0.U is not None
             U0 = r0.U
         batch = np.broadcast_shapes(x.shape[:-1], A.shape[:-2], B.shape[:-2], Sigma.shape[:-2], U0.shape[:-2])
@@ -361,6 +384,10 @@ class HorizonDualPolicy:
             status=status.reshape(batch),
             gradient_steps=gsteps.reshape(batch),
         )
+
+    def _start(self) -> DualPolicy:
+        """The fixed-covariance dual MPC whose plan the SQP starts from."""
+        return DualPolicy(self.cost, alpha=self.alpha, sigma_w2=self.sigma_w2, nonconvex=self.nonconvex)
 
     def _hessian(self, objective: object, model: tuple[F64, F64, F64], idx: NDArray[np.intp], Uc: F64, Sig: F64) -> F64:
         """Hessian of ``J`` at ``Uc``: central differences of the exact gradient (step 1e-6 x box width).

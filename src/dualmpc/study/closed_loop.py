@@ -55,7 +55,8 @@ from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from dualmpc.model.belief import blr_update_unchecked, mat, phi_times, sigma_phi_t
 from dualmpc.model.information import info_weight_unchecked
 from dualmpc.model.systems import LinearSystem
-from dualmpc.policies.base import CEPolicy, DualPolicy, MPCCost, OraclePolicy
+from dualmpc.policies.base import MPCCost
+from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
 from dualmpc.study.methods import ALL_METHODS, KERNEL_METHODS
 
 __all__ = [

@@ -26,7 +26,8 @@ from numpy.typing import NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, ShapeError
 from dualmpc.model.belief import Belief, blr_update_unchecked
-from dualmpc.policies.base import CEPolicy, OraclePolicy, PolicyResult, as_policy
+from dualmpc.policies.base import PolicyResult, as_policy
+from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.noise import LEARN_PHASE, episode_noise
 

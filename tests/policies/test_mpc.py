@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.policies.base`: CE (eq:ce_mpc), dual (eq:dual_mpc) and oracle MPC, and the Policy protocol."""
+"""Tests of :mod:`dualmpc.policies.mpc`: CE (eq. (10)), dual (eq. (22)) and oracle MPC, and make_policy."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import dualmpc as dm
-import dualmpc.policies.base
+import dualmpc.policies.mpc
 
 
 def _riccati_plan(A, B, Q, R, P, N, x0):
@@ -33,19 +33,13 @@ def _riccati_plan(A, B, Q, R, P, N, x0):
     return np.array(U)
 
 
-def _belief_from_model(A, B, Sigma):
-    return dm.Belief(dm.vec(np.concatenate([A, B], axis=-1)), Sigma, A.shape[-1])
-
-
 @pytest.fixture(params=["numpy", "numba"])
 def backend(request, monkeypatch):
     """The policies' QPs on the given solve_box_qp backend (the policies themselves call it with backend="auto").
 
     For the tests of the QP's path, status and iterations, which both backends must satisfy.
     """
-    monkeypatch.setattr(
-        dualmpc.policies.base, "solve_box_qp", functools.partial(dm.solve_box_qp, backend=request.param)
-    )
+    monkeypatch.setattr(dualmpc.policies.mpc, "solve_box_qp", functools.partial(dm.solve_box_qp, backend=request.param))
     return request.param
 
 
@@ -205,6 +199,20 @@ def test_dual_clip_gives_a_convex_qp(paper, backend):
     assert small(paper.x0, paper.belief0).alpha == 1e-5
 
 
+def test_dual_policy_lambda_min_L_and_plan_shapes(paper, random_spd):
+    rng = np.random.default_rng(740)
+    Sigma = random_spd(rng, 6, batch=(3,)) * 1e-3
+    belief = dm.Belief(np.broadcast_to(paper.theta0, (3, 6)), Sigma, 2)
+    pol = dm.DualPolicy(cost=paper.cost, alpha=0.7, sigma_w2=paper.sigma_w2)
+    res = pol(np.zeros((3, 2)) + paper.x0, belief)
+    W = dm.info_weight(Sigma, sigma_w2=paper.sigma_w2, n=2)
+    L = dm.stage_matrix(paper.Q, paper.R, W, 0.7)
+    # the same eigenvalue problem
+    np.testing.assert_allclose(res.lambda_min_L, np.linalg.eigvalsh(L)[:, 0], rtol=1e-12, atol=1e-12)
+    assert res.U.shape == (3, paper.N, 1)
+    np.testing.assert_array_equal(res.u, res.U[:, 0])
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # oracle
 
@@ -267,32 +275,7 @@ def test_warm_start_through_the_policy(paper, backend):
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# Policy protocol, as_policy, make_policy, MPCCost
-
-
-def test_as_policy_wraps_a_plain_function(paper):
-    def feedback(x, belief):
-        return -(x @ np.array([[1.0], [2.0]]))  # u = -K x, (..., 2) -> (..., 1)
-
-    pol = dm.as_policy(feedback, m=1)
-    assert isinstance(pol, dm.FunctionPolicy) and isinstance(pol, dm.Policy)
-    res = pol(np.array([[0.4, 0.1], [1.0, -1.0]]), paper.belief0)
-    assert isinstance(res, dm.PolicyResult)
-    np.testing.assert_allclose(res.u, [[-0.6], [1.0]], rtol=1e-15)  # -(0.4 + 0.2) rounds once
-    np.testing.assert_allclose(pol(paper.x0, paper.belief0).u, [-0.6], rtol=1e-15)  # unbatched, as above
-    # a constant output is broadcast to the batch
-    const = dm.as_policy(lambda x, b: np.array([0.5]), m=1)
-    np.testing.assert_array_equal(const(np.zeros((3, 2)), paper.belief0).u, np.full((3, 1), 0.5))
-    # a function returning a PolicyResult passes it through
-    pr = dm.PolicyResult(u=np.array([1.0]))
-    assert dm.as_policy(lambda x, b: pr, m=1)(paper.x0, paper.belief0) is pr
-    # built-in policies pass through unchanged
-    ce = dm.CEPolicy(paper.cost)
-    assert dm.as_policy(ce, m=1) is ce
-    with pytest.raises(dm.ShapeError, match="policy output u"):
-        dm.as_policy(lambda x, b: np.zeros(2), m=1)(paper.x0, paper.belief0)
-    with pytest.raises(dm.InvalidTypeError, match="fn: expected a callable"):
-        dm.as_policy(3.0, m=1)
+# make_policy
 
 
 def test_make_policy_builds_each_kind(paper):
@@ -303,30 +286,38 @@ def test_make_policy_builds_each_kind(paper):
     assert isinstance(o, dm.OraclePolicy)
     with pytest.raises(dm.OutOfRangeError, match="kind: expected one of"):
         dm.make_policy("lqr", cost=paper.cost)
+    with pytest.raises(dm.UnknownKeywordError, match=r"make_policy\('ce'\): expected keywords among \['cost'\]"):
+        dm.make_policy("ce", cost=paper.cost, alpha=1.0)
 
 
-def test_mpccost_from_dict_and_derived_arrays(paper):
-    c = dm.MPCCost.from_dict({"Q": paper.Q, "R": 1.0, "P": paper.P, "N": 3, "u_min": -10, "u_max": 10})
-    np.testing.assert_array_equal(c.R, [[1.0]])  # a scalar weight is a 1 x 1 matrix
-    np.testing.assert_array_equal(c.lb, np.full(3, -10.0))
-    np.testing.assert_array_equal(c.ub, np.full(3, 10.0))
-    np.testing.assert_array_equal(c.stage, np.diag([10.0, 1.0, 1.0]))
-    assert (c.n, c.m, c.N) == (2, 1, 3)
-    with pytest.raises(ValueError, match="read-only"):
-        c.Q[0, 0] = 1.0
-    c2 = dm.MPCCost(Q=np.eye(2), R=np.eye(2), P=np.eye(2), N=2, u_min=[-1.0, -2.0], u_max=[1.0, 2.0])
-    np.testing.assert_array_equal(c2.lb, [-1.0, -2.0, -1.0, -2.0])  # time-major stacking of U
+# ----------------------------------------------------------------------------------------------------------------------
+# the protocol's keywords
 
 
-def test_dual_policy_lambda_min_L_and_plan_shapes(paper, random_spd):
-    rng = np.random.default_rng(740)
-    Sigma = random_spd(rng, 6, batch=(3,)) * 1e-3
-    belief = dm.Belief(np.broadcast_to(paper.theta0, (3, 6)), Sigma, 2)
-    pol = dm.DualPolicy(cost=paper.cost, alpha=0.7, sigma_w2=paper.sigma_w2)
-    res = pol(np.zeros((3, 2)) + paper.x0, belief)
-    W = dm.info_weight(Sigma, sigma_w2=paper.sigma_w2, n=2)
-    L = dm.stage_matrix(paper.Q, paper.R, W, 0.7)
-    # the same eigenvalue problem
-    np.testing.assert_allclose(res.lambda_min_L, np.linalg.eigvalsh(L)[:, 0], rtol=1e-12, atol=1e-12)
-    assert res.U.shape == (3, paper.N, 1)
-    np.testing.assert_array_equal(res.u, res.U[:, 0])
+@pytest.mark.parametrize("kind", ["ce", "dual", "oracle"])
+def test_the_protocol_keywords_change_nothing(paper, kind):
+    """CE, dual and oracle MPC are deterministic and time-invariant: ``t`` and ``rng`` are accepted and ignored."""
+    pol = {
+        "ce": dm.CEPolicy(paper.cost),
+        "dual": dm.DualPolicy(cost=paper.cost, alpha=paper.alpha, sigma_w2=paper.sigma_w2),
+        "oracle": dm.OraclePolicy(cost=paper.cost, system=paper.system),
+    }[kind]
+    x = np.array([[0.4, 0.1], [3.0, -1.0]])
+    ref = pol(x, paper.belief0)
+    for t, rng in ((0, None), (17, np.random.default_rng(1))):
+        np.testing.assert_array_equal(pol(x, paper.belief0, t=t, rng=rng).u, ref.u)
+    with pytest.raises(dm.OutOfRangeError, match="t: expected an integer >= 0"):
+        pol(x, paper.belief0, t=-1)
+    with pytest.raises(dm.InvalidTypeError, match=r"rng: expected a numpy\.random\.Generator"):
+        pol(x, paper.belief0, rng=7)  # type: ignore[arg-type]
+    with pytest.raises(dm.InvalidTypeError, match="belief: expected a Belief"):
+        pol(x, paper.theta0)  # type: ignore[arg-type]
+    with pytest.raises(dm.ShapeError, match="x: expected shape"):
+        pol(np.zeros(3), paper.belief0)
+
+
+def test_oracle_checks_a_belief_it_is_given(paper):
+    oracle = dm.OraclePolicy(cost=paper.cost, system=paper.system)
+    np.testing.assert_array_equal(oracle(paper.x0).u, oracle(paper.x0, paper.belief0).u)  # ignored when right
+    with pytest.raises(dm.ShapeError, match=r"belief: expected n = 2, m = 1"):
+        oracle(paper.x0, dm.Belief(np.zeros(8), np.eye(8), 2))

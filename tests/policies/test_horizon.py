@@ -13,14 +13,15 @@ import pytest
 import dualmpc as dm
 from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError
 from dualmpc.model.information import info_weight
-from dualmpc.policies.base import CEPolicy, DualPolicy
 from dualmpc.policies.horizon import (
+    HORIZON_INFO,
     SQP_CONVERGED,
     SQP_MAX_ITER,
     HorizonDualPolicy,
     horizon_objective,
     predict_covariances,
 )
+from dualmpc.policies.mpc import CEPolicy, DualPolicy
 from dualmpc.qp.condense import condense, condense_stages, mpc_cost
 
 SEED = 20261214
@@ -165,6 +166,7 @@ def test_answers_are_kkt_points_never_worse_than_the_start_and_locally_optimal(p
         assert np.all(Jt >= res.J - 1e-9 * np.maximum(1.0, np.abs(res.J)))
 
 
+@pytest.mark.slow  # a 41^3 grid for 4 states: 2-6 s on 2 cores
 def test_grid_search_finds_nothing_better_where_the_problem_is_benign(paper):
     # late in learning (Sigma = 1e-4 I) J is close to the convex CE cost: the SQP answer is the global one
     A, B = _model(paper)
@@ -215,6 +217,24 @@ def test_policy_protocol_and_batch_invariance(paper):
     batch = pol(x, belief).u
     one = np.concatenate([pol(x[i], dm.Belief(paper.theta0, 1e-2 * paper.Sigma0, 2)).u[None] for i in range(6)])
     np.testing.assert_allclose(batch, one, atol=1e-12)  # each item iterates on its own
+
+
+def test_the_policy_call_hands_back_the_sqp_diagnostics(paper):
+    rng = _rng(13)
+    x = rng.normal(size=(5, 2)) * 0.3
+    Sigma = 1e-2 * paper.Sigma0
+    belief = dm.Belief(paper.theta0, Sigma, 2)
+    pol = HorizonDualPolicy(paper.cost, alpha=1.0, sigma_w2=paper.sigma_w2)
+    r = pol(x, belief, t=3, rng=np.random.default_rng(0))  # the protocol's keywords, ignored
+    assert isinstance(r, dm.PolicyResult) and not pol.randomized
+    ref = pol.solve_model(x, paper.A0, paper.B0, Sigma)
+    np.testing.assert_array_equal(r.u, ref.u)
+    np.testing.assert_array_equal(r.U, ref.U)
+    assert set(r.info) == set(HORIZON_INFO) == {"iterations", "status", "residual", "J", "J_start", "gradient_steps"}
+    for name in HORIZON_INFO:
+        np.testing.assert_array_equal(r.info[name], getattr(ref, name), err_msg=name)
+    assert r.info["status"].shape == (5,) and np.all(r.info["status"] == SQP_CONVERGED)
+    assert np.all(r.info["J"] <= r.info["J_start"] + 64 * np.finfo(float).eps * np.abs(r.info["J_start"]))
 
 
 def test_raise_mode_raises_on_the_papers_non_convex_start(paper):

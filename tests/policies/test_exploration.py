@@ -8,8 +8,8 @@ import scipy.stats
 
 import dualmpc as dm
 from dualmpc.exceptions import InvalidTypeError, NotPositiveDefiniteError, OutOfRangeError
-from dualmpc.policies.base import CEPolicy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
+from dualmpc.policies.mpc import CEPolicy
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense
 
@@ -113,6 +113,42 @@ def test_rng_must_be_a_generator(paper, bad):
         ThompsonPolicy(paper.cost)(paper.x0, paper.belief0, rng=bad)
     with pytest.raises(InvalidTypeError, match="rng"):
         ExcitedCEPolicy(paper.cost, variance=1.0)(paper.x0, paper.belief0, t=0, rng=bad)
+
+
+def test_without_a_generator_the_randomised_policies_say_what_they_need(paper):
+    for pol, name in (
+        (ThompsonPolicy(paper.cost), "ThompsonPolicy"),
+        (ExcitedCEPolicy(paper.cost, 1.0), "ExcitedCEPolicy"),
+    ):
+        assert pol.randomized
+        with pytest.raises(
+            InvalidTypeError,
+            match=rf"rng: expected a numpy.random.Generator, e.g. numpy.random.default_rng\(numpy.random.SeedSequence\(seed\)\) \({name} draws",
+        ):
+            pol(paper.x0, paper.belief0)  # rng=None: randomness only from explicit seeds
+        assert issubclass(InvalidTypeError, TypeError)
+
+
+def test_the_excitation_variance_follows_the_step_passed_as_t(paper):
+    x = np.array([0.4, 0.1])
+    pol = ExcitedCEPolicy(paper.cost, variance=4.0, decay=1.0)
+    u_ce = CEPolicy(paper.cost)(x, paper.belief0).u
+    for t in (0, 3):
+        u = pol(x, paper.belief0, t=t, rng=np.random.default_rng(8)).u
+        xi = np.random.default_rng(8).standard_normal(1)
+        np.testing.assert_array_equal(u, np.clip(u_ce + np.sqrt(4.0 / (t + 1.0)) * xi, -10.0, 10.0))
+
+
+@pytest.mark.parametrize("kind", ["excite", "thompson"])
+def test_a_batch_draws_what_its_items_draw_one_after_another(paper, kind):
+    """The protocol's rule for randomised policies: a batch draws for its items in batch order."""
+    pol = ExcitedCEPolicy(paper.cost, variance=0.25) if kind == "excite" else ThompsonPolicy(paper.cost)
+    belief = dm.Belief(paper.theta0, 0.01 * paper.Sigma0, 2)
+    x = _rng(9).normal(size=(4, 2))
+    batch = pol(x, belief, t=2, rng=np.random.default_rng(10)).u
+    g = np.random.default_rng(10)
+    items = np.stack([pol(xi, belief, t=2, rng=g).u for xi in x])
+    np.testing.assert_allclose(batch, items, rtol=1e-12, atol=1e-12)  # the same QPs, batched or not
 
 
 def test_bad_arguments_name_themselves(paper):
