@@ -1,4 +1,4 @@
-"""Policies: the :class:`Policy` protocol and the built-in policies.
+"""Policies: the :class:`Policy` protocol, the built-in policies and :func:`check_policy`.
 
 One concept per module:
 
@@ -8,9 +8,11 @@ One concept per module:
 * :mod:`dualmpc.policies.exploration`: CE with excitation and Thompson sampling (``D-BASELINES``);
 * :mod:`dualmpc.policies.horizon`: the dual MPC with the covariance propagated over the horizon
   (``D-HORIZON-SQP``);
+* :mod:`dualmpc.policies.check`: :func:`check_policy`, the protocol's checks.
 """
 
 from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy, is_randomized
+from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
@@ -28,6 +30,7 @@ __all__ = [
     "PolicyResult",
     "ThompsonPolicy",
     "as_policy",
+    "check_policy",
     "is_randomized",
     "make_policy",
     "posterior_sample",
