@@ -1,17 +1,27 @@
-"""Separation metrics for any controller in closed loop (issue "beyond the paper", item 3).
+"""Separation metrics for any controller in closed loop (``D-CUSTOM-METRICS``; Remark 5.1).
 
 :func:`evaluate_policy` runs a user's policy ``(x, belief) -> u`` in the paper's closed loop
-(true system, the episodes' noise streams of :func:`dualmpc.study.closed_loop.episode_noise`, the
-belief updated every step) and records, at the belief before each update (design decision 6):
+(true system, the episodes' noise streams of :func:`dualmpc.study.noise.episode_noise`, the
+belief updated every step) and records, at the belief before each update (``D-INDEXING``):
 
-* ``S`` (eq:St): ``||pi(x, theta_hat, Sigma) - pi_blind(x, theta_hat)||``, where ``pi_blind`` is the
-  policy's covariance-blind counterpart (given by the user; CE MPC by default);
-* ``G`` (eq:Gt): ``||pi(x, theta_hat, (1 + eps) Sigma) - pi(x, theta_hat, Sigma)|| / (eps ||Sigma||_F)``;
-* ``M_orc`` (eq:Morc), ``E_par`` (eq:Ecr), the stage cost, ``J_reg`` and ``tr Sigma``.
+* ``S`` (eq. (24)): ``||pi(x, theta_hat, Sigma) - pi_blind(x, theta_hat)||``, where ``pi_blind`` is
+  the policy's covariance-blind counterpart (given by the user; CE MPC by default);
+* ``G`` (eq. (25)): ``||pi(x, theta_hat, (1 + eps) Sigma) - pi(x, theta_hat, Sigma)|| / (eps ||Sigma||_F)``
+  (``D-G-SCALING``);
+* ``M_orc`` (eq. (27)), ``E_par`` (eq. (26)), the stage cost (eq. (4)), ``J_reg`` and ``tr Sigma``.
 
-This runs on the numpy path, one policy call per step for all episodes at once (``batched=True``:
-the policy gets ``x`` of shape (E, n) and a Belief with batch shape (E,)) or one call per episode
-(``batched=False``).
+Every call gets the protocol's keywords (:class:`~dualmpc.policies.base.Policy`): ``t``, the
+step, and ``rng``. A randomised policy (:func:`~dualmpc.policies.base.is_randomized`) is called
+once per episode, at step ``t`` of episode ``e`` with a generator of
+``SeedSequence(seed, spawn_key=(POLICY_STREAM, e, t))`` (:data:`~dualmpc.study.noise.POLICY_STREAM`,
+``D-NOISE-STREAMS``): episode ``e``'s numbers then do not depend on the number of episodes or on
+``batched``, and the policy, its blind counterpart and the policy at ``(1 + eps) Sigma`` see the
+same draws at a step, so ``S`` and ``G`` measure the policy's law, not its noise. A policy that
+draws nothing gets ``rng=None``.
+
+This runs on the numpy path, one call per step for all episodes at once (``batched=True``: the
+policy gets ``x`` of shape (E, n) and a Belief with batch shape (E,)) or one call per episode
+(``batched=False``, and for randomised policies).
 """
 
 from __future__ import annotations
@@ -26,38 +36,51 @@ from numpy.typing import NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, ShapeError
 from dualmpc.model.belief import Belief, blr_update_unchecked
-from dualmpc.policies.base import PolicyResult, as_policy
+from dualmpc.policies.base import Policy, as_policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
-from dualmpc.study.noise import LEARN_PHASE, episode_noise
+from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise
 
 __all__ = ["evaluate_policy"]
 
 F64 = NDArray[np.float64]
+Streams = Callable[[int], list[np.random.Generator]]
 
 
-def _call(policy: Any, x: F64, belief: Belief, m: int, batched: bool, name: str) -> F64:
-    if batched:
-        out = policy(x, belief)
-        u = out.u if isinstance(out, PolicyResult) else out
-        u = v.array(f"{name} output u", u, (m,))
+def _step_streams(seed: int, episodes: int) -> Streams:
+    """``t -> [Generator of SeedSequence(seed, spawn_key=(POLICY_STREAM, e, t)) for e < episodes]`` (fresh each call)."""
+
+    def at(t: int) -> list[np.random.Generator]:
+        return [
+            np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(POLICY_STREAM, e, t)))
+            for e in range(episodes)
+        ]
+
+    return at
+
+
+def _call(policy: Policy, x: F64, belief: Belief, m: int, batched: bool, name: str, t: int, rngs: Streams) -> F64:
+    """``u`` (E, m) of ``policy`` for every episode at step ``t``; a randomised policy per episode."""
+    randomized = is_randomized(policy)
+    if batched and not randomized:
+        u = v.array(f"{name} output u", policy(x, belief, t=t, rng=None).u, (m,))
         if u.shape != (*x.shape[:-1], m):
             raise ShapeError(f"{name} output u: expected shape {(*x.shape[:-1], m)}, found {u.shape}")
         return u
+    gens = rngs(t) if randomized else None
     rows = []
     for e in range(x.shape[0]):
         b = Belief(belief.theta[e], belief.Sigma[e], belief.n, validate=False)
-        out = policy(x[e], b)
-        u = out.u if isinstance(out, PolicyResult) else out
+        u = policy(x[e], b, t=t, rng=None if gens is None else gens[e]).u
         rows.append(v.array(f"{name} output u", np.reshape(u, (m,)), (m,), batch=False))
     return np.stack(rows)
 
 
 def evaluate_policy(
-    policy: Callable[[F64, Belief], Any],
+    policy: Callable[..., Any],
     *,
     config: StudyConfig | None = None,
-    blind: Callable[[F64, Belief], Any] | None = None,
+    blind: Callable[..., Any] | None = None,
     batched: bool = True,
 ) -> xr.Dataset:
     """Run ``policy`` in closed loop and compute its separation and validation metrics.
@@ -65,14 +88,18 @@ def evaluate_policy(
     Parameters
     ----------
     policy : callable
-        ``policy(x, belief) -> u`` (or a :class:`~dualmpc.policies.base.PolicyResult`); any built-in policy too.
+        ``policy(x, belief) -> u`` (or a :class:`~dualmpc.policies.base.PolicyResult`), given ``t=`` and
+        ``rng=`` where it accepts them (:func:`~dualmpc.policies.base.as_policy`); any built-in policy too,
+        the randomised ones (:class:`~dualmpc.policies.exploration.ExcitedCEPolicy`,
+        :class:`~dualmpc.policies.exploration.ThompsonPolicy`) included.
     config : StudyConfig, optional
         System, prior, cost (for the oracle, the default blind counterpart and the stage cost),
         ``x0``, ``steps``, ``episodes``, ``seed``, ``eps`` and ``belief_form``; the paper's by default.
     blind : callable, optional
-        The policy's covariance-blind counterpart for ``S_t``; CE MPC (eq:ce_mpc) by default.
+        The policy's covariance-blind counterpart for ``S_t``; CE MPC (eq. (10)) by default.
     batched : bool
-        Call the policies once per step for all episodes (default) or once per episode.
+        Call the policies once per step for all episodes (default) or once per episode. A randomised
+        policy is called once per episode either way (module docstring), so both give the same numbers.
 
     Returns
     -------
@@ -80,6 +107,13 @@ def evaluate_policy(
         ``x`` (episode, time, state), ``u``, ``u_blind``, ``u_eps``, ``u_oracle`` (episode, time, input),
         ``S``, ``G``, ``M_orc``, ``E_par``, ``stage_cost``, ``J_reg``, ``tr_Sigma`` (episode, time), on the
         time axis ``0..T`` with NaN at ``t = T`` for per-step quantities (as in the study results).
+
+    Raises
+    ------
+    InvalidTypeError
+        ``policy`` or ``blind`` is not callable, ``config`` is not a :class:`StudyConfig`.
+    ShapeError
+        A policy's output is not of shape ``(m,)`` per episode.
     """
     if not callable(policy):
         raise InvalidTypeError(f"policy: expected a callable (x, belief) -> u, found {type(policy).__name__}")
@@ -97,6 +131,7 @@ def evaluate_policy(
     blind_pol = CEPolicy(cost) if blind is None else as_policy(blind, m=m)
     oracle = OraclePolicy(cost, system)
     noise = episode_noise(s.seed, np.arange(E), T, n, system.sigma_w2, phase=LEARN_PHASE)
+    rngs = _step_streams(s.seed, E)
 
     x = np.broadcast_to(np.asarray(s.x0, dtype=float), (E, n)).copy()
     theta = np.broadcast_to(theta0, (E, p)).copy()
@@ -115,15 +150,15 @@ def evaluate_policy(
         if t == T:
             break
         belief = Belief(theta, Sigma, n, validate=False)
-        u = _call(pol, x, belief, m, batched, "policy")
-        u_b = _call(blind_pol, x, belief, m, batched, "blind")
-        u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy")
+        u = _call(pol, x, belief, m, batched, "policy", t, rngs)
+        u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs)
+        u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy", t, rngs)
         u_o = oracle(x).u
         for key, val in (("u", u), ("u_blind", u_b), ("u_eps", u_e), ("u_oracle", u_o)):
             per_input[key][:, t] = val
-        scal["S"][:, t] = np.linalg.norm(u - u_b, axis=-1)  # eq:St
-        scal["G"][:, t] = np.linalg.norm(u_e - u, axis=-1) / (s.eps * np.linalg.norm(Sigma, axis=(-2, -1)))  # eq:Gt
-        scal["M_orc"][:, t] = np.linalg.norm(u - u_o, axis=-1)  # eq:Morc
+        scal["S"][:, t] = np.linalg.norm(u - u_b, axis=-1)  # eq. (24)
+        scal["G"][:, t] = np.linalg.norm(u_e - u, axis=-1) / (s.eps * np.linalg.norm(Sigma, axis=(-2, -1)))  # eq. (25)
+        scal["M_orc"][:, t] = np.linalg.norm(u - u_o, axis=-1)  # eq. (27)
         scal["stage_cost"][:, t] = np.einsum("ei,ij,ej->e", x, cost.Q, x) + np.einsum("ei,ij,ej->e", u, cost.R, u)
         x_next = x @ system.A.T + u @ system.B.T + noise[:, t]
         theta, Sigma = blr_update_unchecked(

@@ -15,7 +15,15 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EVAL_PHASE", "EXCITE_STREAM", "LEARN_PHASE", "THOMPSON_STREAM", "episode_noise", "method_draws"]
+__all__ = [
+    "EVAL_PHASE",
+    "EXCITE_STREAM",
+    "LEARN_PHASE",
+    "POLICY_STREAM",
+    "THOMPSON_STREAM",
+    "episode_noise",
+    "method_draws",
+]
 
 F64 = NDArray[np.float64]
 
@@ -25,6 +33,13 @@ EXCITE_STREAM = 2
 """``spawn_key`` prefix of the excitation draws of ``ce_excite``."""
 THOMPSON_STREAM = 3
 """``spawn_key`` prefix of the posterior-sample draws of ``thompson``."""
+POLICY_STREAM = 4
+"""``spawn_key`` prefix of the draws of a randomised policy in :func:`~dualmpc.study.evaluate.evaluate_policy`.
+
+Episode ``e`` has ``SeedSequence(seed, spawn_key=(4, e))``; its step ``t`` draws from the ``t``-th
+child, ``SeedSequence(seed, spawn_key=(4, e, t))``, so the policy, its covariance-blind counterpart
+and the policy at ``(1 + eps) Sigma`` see the same draws at a step (common random numbers).
+"""
 
 
 def episode_noise(
