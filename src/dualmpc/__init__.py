@@ -21,6 +21,7 @@ from dualmpc.exceptions import (
     NotPositiveDefiniteError,
     NotSymmetricError,
     OutOfRangeError,
+    PolicyCheckError,
     ProblemTooLargeError,
     ShapeError,
     UncertifiedSolutionError,
@@ -55,19 +56,11 @@ from dualmpc.model.systems import (
     scalar_unstable,
     two_input,
 )
-from dualmpc.policies.base import (
-    CEPolicy,
-    DualPolicy,
-    FunctionPolicy,
-    MPCCost,
-    OraclePolicy,
-    Policy,
-    PolicyResult,
-    as_policy,
-    make_policy,
-)
+from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy, is_randomized
+from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
+from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
 from dualmpc.qp.box import (
     PATH_ACTIVE_SET,
     PATH_ENUMERATION,
@@ -199,6 +192,8 @@ __all__ = [
     "PATH_FALLBACK",
     "PATH_ENUMERATION",
     # policies
+    "check_policy",
+    "is_randomized",
     "MPCCost",
     "Policy",
     "PolicyResult",
@@ -235,6 +230,7 @@ __all__ = [
     "UnknownKeywordError",
     "ConfigError",
     "NonConvexError",
+    "PolicyCheckError",
     "ProblemTooLargeError",
     "UncertifiedSolutionError",
 ]

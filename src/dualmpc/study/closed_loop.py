@@ -59,7 +59,7 @@ from dualmpc.model.metrics import (
     separation_gap,
     stage_cost,
 )
-from dualmpc.policies.base import CEPolicy, DualPolicy, OraclePolicy
+from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
 from dualmpc.study.kernels import (
     resolve_specialize,
     simulate_learning_compiled,

@@ -139,6 +139,7 @@ def simulate_learning_compiled(
     progress: Callable[[int, int], None] | None,
     specialize: bool,
 ) -> dict[str, F64]:
+    """Algorithm 1 on the compiled kernels: the arguments of :func:`simulate_learning` (the kernel methods only)."""
     from dualmpc._numba import closed_loop as K
 
     sysm, cost = spec.system, spec.cost
@@ -224,6 +225,7 @@ def simulate_post_learning_compiled(
     threads: int | None,
     specialize: bool,
 ) -> dict[str, F64]:
+    """The post-learning evaluation on the compiled kernels (:func:`dualmpc.study.post_learning.simulate_post_learning`)."""
     from dualmpc._numba import closed_loop as K
     from dualmpc.exceptions import UncertifiedSolutionError
 

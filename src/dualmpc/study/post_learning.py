@@ -14,7 +14,8 @@ from dualmpc.model.metrics import (
     stage_cost,
 )
 from dualmpc.model.systems import LinearSystem
-from dualmpc.policies.base import CEPolicy, MPCCost
+from dualmpc.policies.base import MPCCost
+from dualmpc.policies.mpc import CEPolicy
 from dualmpc.study.kernels import (
     resolve_specialize,
     simulate_post_learning_compiled,
