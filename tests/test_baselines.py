@@ -212,7 +212,7 @@ def test_cli_methods_flag(tmp_path, capsys):
 
 
 def test_sweep_over_the_excitation_variance(tmp_path):
-    from dualmpc.sweep.core import SweepConfig, run_sweep
+    from dualmpc.sweep import SweepConfig, run_sweep
 
     base = _cfg(["ce", "ce_excite"], episodes=2, steps=6)
     sweep = SweepConfig.create(base, grid={"study.excitation_var": [0.0, 1.0]}, chunk_episodes=2)

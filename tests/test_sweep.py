@@ -26,15 +26,11 @@ from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figu
 from dualmpc.results.running import EPISODE_VARIABLES, STATS
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.run import run_study
-from dualmpc.sweep.core import (
+from dualmpc.sweep import (
     SweepConfig,
     SweepConfigChangedError,
     SweepError,
     SweepIncompleteError,
-    _combine,
-    _dyadic_cover,
-    _leaves,
-    _reduce_node,
     alpha_preset,
     collect_sweep,
     compare_methods,
@@ -44,6 +40,7 @@ from dualmpc.sweep.core import (
     run_sweep,
     where_dual_beats_ce,
 )
+from dualmpc.sweep.units import _leaves, combine_nodes, dyadic_cover, reduce_node
 
 STEPS = 12
 EPISODES = 6
@@ -167,12 +164,12 @@ def test_fixed_tree_is_chunking_free():
             cuts = sorted({0, E, *rng.integers(1, E, rng.integers(0, 6)).tolist()}) if E > 1 else [0, 1]
             nodes = {}
             for a, b in itertools.pairwise(cuts):
-                cover = _dyadic_cover(a, b)
+                cover = dyadic_cover(a, b)
                 covered = [e for j, k in cover for e in range(k << j, (k + 1) << j)]
                 assert covered == list(range(a, b))  # the cover is exact and ordered
                 for j, k in cover:
-                    nodes[(j, k)] = _reduce_node(values[k << j : (k + 1) << j])
-            results.append(_combine(nodes, 5))
+                    nodes[(j, k)] = reduce_node(values[k << j : (k + 1) << j])
+            results.append(combine_nodes(nodes, 5))
         for r in results[1:]:
             for x, y in zip(r, results[0], strict=True):
                 assert np.array_equal(x, y)
@@ -596,7 +593,7 @@ def test_command_writes_results_and_resumes(tmp_path, capsys):
 def test_logging_default(tmp_path, caplog):
     sweep = _from({"grid": {"study.alpha": [1.0]}})
     run_sweep(sweep, out=tmp_path, scheduler="serial")
-    with caplog.at_level(logging.INFO, logger="dualmpc.sweep.core"):
+    with caplog.at_level(logging.INFO, logger="dualmpc.sweep"):
         run_sweep(sweep, out=tmp_path, scheduler="serial")
     assert "1 of 1 units already done" in caplog.text
 

@@ -197,7 +197,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
 
 def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from dualmpc.plots.sweep import is_alpha_sweep, save_alpha_figure
-    from dualmpc.sweep.core import (
+    from dualmpc.sweep import (
         RESULT_FILE,
         SweepProgress,
         alpha_preset,

@@ -1,0 +1,211 @@
+"""The sweep report (``sweep_report.md``) and the paired dual - CE comparisons per point.
+
+:func:`compare_methods` pairs two methods episode by episode at every point (the same noise drives
+every method in an episode, D-NOISE-STREAMS); :func:`where_dual_beats_ce` lists the points where
+dual is lower than CE; :func:`render_sweep_report` writes both into a Markdown report. They read a
+sweep Dataset only (:func:`~dualmpc.sweep.merge.read_sweep`), partial ones included.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from dualmpc.analysis.report import t_interval
+from dualmpc.sweep.config import short_value
+
+__all__ = ["compare_methods", "render_sweep_report", "where_dual_beats_ce"]
+
+
+def _label(value: Any) -> str:
+    """A value as shown in the report (floats to 4 significant digits)."""
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return short_value(value, 40)
+
+
+def compare_methods(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "dual", b: str = "ce") -> xr.Dataset:
+    """Paired comparison of two methods over episodes at every point: ``d_e = variable[a] - variable[b]``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset.
+    variable : str
+        A per-episode variable over ``method`` or ``model`` (``ep_J_final``, ``ep_post_J_final``, ...).
+    a, b : str
+        The two methods (or models) compared.
+
+    Returns
+    -------
+    xarray.Dataset
+        Over the point dims: ``mean``, ``ci_low``, ``ci_high`` (95% Student-t interval of the mean
+        of ``d_e``), ``wins`` (episodes with ``d_e < 0``), ``n`` (finite ``d_e``), ``median_a``,
+        ``median_b``; attributes ``variable``, ``a``, ``b``.
+    """
+    dim = "model" if "model" in ds[variable].dims else "method"
+    x = ds[variable].sel({dim: a}).transpose(..., "episode")
+    y = ds[variable].sel({dim: b}).transpose(..., "episode")
+    d = (x - y).values
+    pshape = d.shape[:-1]
+    res = {k: np.full(pshape, np.nan) for k in ("mean", "ci_low", "ci_high", "wins", "n", "median_a", "median_b")}
+    for idx in np.ndindex(*pshape):
+        row = d[idx]
+        row = row[np.isfinite(row)]
+        res["mean"][idx], res["ci_low"][idx], res["ci_high"][idx] = t_interval(row)
+        res["wins"][idx] = float(np.sum(row < 0))
+        res["n"][idx] = float(row.size)
+        with np.errstate(all="ignore"):
+            xa, ya = x.values[idx], y.values[idx]
+            res["median_a"][idx] = np.nanmedian(xa) if np.isfinite(xa).any() else np.nan
+            res["median_b"][idx] = np.nanmedian(ya) if np.isfinite(ya).any() else np.nan
+    pdims = list(x.dims[:-1])
+    out = xr.Dataset(
+        {k: (pdims, val) for k, val in res.items()}, coords={c: ds.coords[c] for c in pdims if c in ds.coords}
+    )
+    out.attrs.update({"variable": variable, "a": a, "b": b})
+    return out
+
+
+def where_dual_beats_ce(ds: xr.Dataset, variable: str = "ep_J_final") -> dict[str, list[Any]]:
+    """Points where dual is lower than CE, by :func:`compare_methods`.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset with the methods ``dual`` and ``ce``.
+    variable : str
+        The per-episode cost compared.
+
+    Returns
+    -------
+    dict
+        ``"significant"``: points whose 95% interval of dual - CE is below 0; ``"mean"``: points
+        whose mean is. Each entry is the point's coordinate value for a one-dimensional sweep, else
+        a dict of them.
+    """
+    cmp = compare_methods(ds, variable)
+    pdims = json.loads(ds.attrs["point_dims"])
+    out: dict[str, list[Any]] = {"significant": [], "mean": []}
+    for idx in np.ndindex(*cmp["mean"].shape):
+        label: Any = {d: ds[d].values[i].item() for d, i in zip(pdims, idx, strict=True)}
+        if len(pdims) == 1:
+            label = label[pdims[0]]
+        if cmp["ci_high"].values[idx] < 0:
+            out["significant"].append(label)
+        if cmp["mean"].values[idx] < 0:
+            out["mean"].append(label)
+    return out
+
+
+def _fmt(x: float) -> str:
+    if not np.isfinite(x):
+        return "n/a"
+    return f"{x:.4g}"
+
+
+def _ranges(ds: xr.Dataset, labels: list[Any]) -> str:
+    """Contiguous runs of grid values of a one-dimensional sweep as "[a, b]" pieces."""
+    pdims = json.loads(ds.attrs["point_dims"])
+    if not labels:
+        return "nowhere on this grid"
+    if len(pdims) != 1:
+        return "; ".join(", ".join(f"{k} = {_label(x)}" for k, x in lab.items()) for lab in labels)
+    values = [x.item() for x in ds[pdims[0]].values]
+    idx = sorted(values.index(lab) for lab in labels)
+    runs: list[list[int]] = []
+    for i in idx:
+        if runs and i == runs[-1][-1] + 1:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    parts = []
+    for run in runs:
+        lo, hi = values[run[0]], values[run[-1]]
+        parts.append(f"{pdims[0]} = {_label(lo)}" if lo == hi else f"{pdims[0]} in [{_label(lo)}, {_label(hi)}]")
+    return "; ".join(parts) + f" ({len(idx)} of {len(values)} grid values)"
+
+
+def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
+    """The text of ``sweep_report.md``: status, a table over points, and where dual beats CE.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset (a partial one is labelled so in the status line).
+    command : str, optional
+        Shown at the top.
+
+    Returns
+    -------
+    str
+        Markdown. The comparison covers the cumulative cost and, when present, the post-learning
+        cost; without both ``dual`` and ``ce`` among the methods it is left out.
+    """
+    pdims = json.loads(ds.attrs["point_dims"])
+    methods = [str(x) for x in ds["method"].values]
+    lines = ["# dualmpc sweep report", ""]
+    if command:
+        lines += [f"Command: `{command}`", ""]
+    status = "complete" if ds.attrs.get("complete") else f"**{ds.attrs.get('partial', 'PARTIAL')}**"
+    lines += [
+        f"Status: {status}; {ds.attrs['units_done']} of {ds.attrs['units_total']} units, "
+        f"{ds.attrs['episodes_done']} of {ds.attrs['episodes_total']} episodes. Config hash `{ds.attrs['config_hash'][:16]}`.",
+        f"Swept: {', '.join(json.loads(ds.attrs['swept_fields']))} ({' x '.join(str(ds.sizes[d]) for d in pdims)} points).",
+        "",
+    ]
+    if not ("dual" in methods and "ce" in methods):
+        lines.append("The comparison of dual and CE needs both methods in study.methods; not evaluated.")
+        return "\n".join(lines) + "\n"
+    cmp_j = compare_methods(ds, "ep_J_final")
+    has_post = "ep_post_J_final" in ds
+    cmp_p = compare_methods(ds, "ep_post_J_final") if has_post else None
+    lines += [
+        "Statistic: paired over episodes (the same noise drives dual and CE in an episode), d = dual - CE, "
+        "mean with a 95% Student-t interval, wins = episodes with d < 0. Cumulative cost: J_reg at the final "
+        "step t = T-1 of the learning phase. Post-learning cost: J_reg of CE MPC (alpha = 0) with the frozen "
+        "learned model (D-POST-LEARNING).",
+        "",
+    ]
+    head = [*pdims, "E", "J_reg dual (median)", "J_reg CE (median)", "dual - CE [95% CI]", "wins"]
+    if cmp_p is not None:
+        head += ["post dual (median)", "post CE (median)", "post dual - CE [95% CI]", "wins "]
+    head += ["E_par(T) dual", "tr Sigma(T) dual"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for idx in np.ndindex(*cmp_j["mean"].shape):
+        sel = dict(zip(pdims, idx, strict=True))
+        labels = [_label(ds[d].values[i].item()) for d, i in sel.items()]
+        row = [*labels, str(int(ds["episodes_done"].values[idx]))]
+
+        def cell(c: xr.Dataset, idx: tuple[int, ...] = idx) -> list[str]:
+            return [
+                _fmt(float(c["median_a"].values[idx])),
+                _fmt(float(c["median_b"].values[idx])),
+                f"{_fmt(float(c['mean'].values[idx]))} [{_fmt(float(c['ci_low'].values[idx]))}, "
+                f"{_fmt(float(c['ci_high'].values[idx]))}]",
+                f"{int(c['wins'].values[idx])}/{int(c['n'].values[idx])}",
+            ]
+
+        row += cell(cmp_j)
+        if cmp_p is not None:
+            row += cell(cmp_p)
+        for var in ("ep_E_par_T", "ep_trSigma_T"):
+            vals = ds[var].sel({"method": "dual"}).values[idx]
+            row.append(_fmt(float(np.nanmedian(vals))) if np.isfinite(vals).any() else "n/a")
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "## Where dual beats CE", ""]
+    wj = where_dual_beats_ce(ds, "ep_J_final")
+    lines += [
+        f"- Cumulative cost (J_reg at T-1), 95% interval of dual - CE below 0: {_ranges(ds, wj['significant'])}.",
+        f"  Mean of dual - CE below 0 (significant or not): {_ranges(ds, wj['mean'])}.",
+    ]
+    if has_post:
+        wp = where_dual_beats_ce(ds, "ep_post_J_final")
+        lines += [
+            f"- Post-learning cost, 95% interval of dual - CE below 0: {_ranges(ds, wp['significant'])}.",
+            f"  Mean of dual - CE below 0 (significant or not): {_ranges(ds, wp['mean'])}.",
+        ]
+    return "\n".join(lines) + "\n"

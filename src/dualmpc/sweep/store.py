@@ -1,0 +1,314 @@
+"""The sweep's output folder: unit files with digests, the manifest, the lock and the resume checks.
+
+The output folder holds ``manifest.json`` (schema version, config hash = sha256 of the canonical
+sweep TOML, the canonical config, the planned units), ``sweep_config.toml`` (the canonical
+config; ``dualmpc sweep --config`` of it resumes the same sweep), ``units/pPPPPP_eAAAAAAA-BBBBBBB.npz``
+(one per finished unit, written to a temporary file, fsynced, then renamed, so a kill -9 leaves
+either a whole file or none) and ``sweep.nc`` (the merged Dataset, :mod:`dualmpc.sweep.merge`). Each unit file carries its own manifest: schema
+version, config hash, point, episode range and a sha256 digest of its arrays; a missing,
+truncated, corrupt or foreign unit file is recomputed (and said so). A rerun computes only the
+missing units and, by D-SWEEP-EXACT, gives the same Dataset as an uninterrupted run. A folder
+whose manifest has another config hash is refused with the list of what changed
+(``study.steps: 20 -> 30``); ``chunk_episodes``, ``traces`` and ``backend`` count as config, the
+scheduler and worker count do not (D-SWEEP-RESUME). One run at a time may write to a folder (an
+advisory lock).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dualmpc._version import __version__
+from dualmpc.exceptions import ConfigError, SweepConfigChangedError, SweepError
+from dualmpc.sweep.config import SweepConfig, config_changes
+from dualmpc.sweep.units import Unit
+
+__all__ = [
+    "CONFIG_FILE",
+    "MANIFEST",
+    "PARTIAL_FILE",
+    "RESULT_FILE",
+    "SWEEP_SCHEMA_VERSION",
+    "UNITS_DIR",
+    "check_manifest",
+    "folder_lock",
+    "open_folder",
+    "prepare_out",
+    "read_unit",
+    "stored_config",
+    "units_to_compute",
+    "write_unit",
+]
+
+SWEEP_SCHEMA_VERSION = 1
+"""Version of the unit files, the manifest and the sweep Dataset layout."""
+
+MANIFEST = "manifest.json"
+UNITS_DIR = "units"
+RESULT_FILE = "sweep.nc"
+PARTIAL_FILE = "sweep_partial.nc"
+CONFIG_FILE = "sweep_config.toml"
+
+_UNIT_FORMAT = "dualmpc-sweep-unit"
+_SWEEP_FORMAT = "dualmpc-sweep"
+
+
+# ---------------------------------------------------------------------------------------------
+# unit files
+# ---------------------------------------------------------------------------------------------
+
+
+def _digest(arrays: dict[str, NDArray[Any]]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(arrays):
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}|{a.dtype.str}|{a.shape}|".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def write_unit(path: Path, result: dict[str, Any], *, config_hash: str, unit: Unit) -> None:
+    """Write a unit's result (:func:`~dualmpc.sweep.units.compute_unit`) with its manifest, atomically.
+
+    Parameters
+    ----------
+    path : Path
+        The unit file (``units/`` + :attr:`Unit.name`).
+    result : dict
+        Arrays, plus the plain entries ``_backend`` and ``_seconds`` (kept in the manifest).
+    config_hash : str
+        The sweep's :meth:`~dualmpc.sweep.config.SweepConfig.config_hash`.
+    unit : Unit
+    """
+    arrays = {k: np.asarray(x) for k, x in result.items() if not k.startswith("_")}
+    meta = {
+        "format": _UNIT_FORMAT,
+        "schema_version": SWEEP_SCHEMA_VERSION,
+        "config_hash": config_hash,
+        "point": unit.point,
+        "episodes": [unit.lo, unit.hi],
+        "backend": result.get("_backend", "?"),
+        "seconds": float(result.get("_seconds", float("nan"))),
+        "digest": _digest(arrays),
+    }
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            payload: dict[str, Any] = {"__meta__": np.array(json.dumps(meta)), **arrays}
+            np.savez_compressed(fh, **payload)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+
+
+def read_unit(path: Path, *, config_hash: str, unit: Unit) -> tuple[dict[str, Any] | None, str]:
+    """Read a unit file and check that it is whole and this unit's.
+
+    Returns
+    -------
+    arrays : dict or None
+        The unit's arrays and, under ``"__meta__"``, its manifest; None when the file is not usable.
+    why : str
+        ``"ok"``, ``"missing"``, or why the file is not usable (unreadable, another schema or
+        configuration, another unit, a content digest mismatch).
+    """
+    if not path.exists():
+        return None, "missing"
+    try:
+        with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:  # our handle: closed even if np.load fails
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(str(arrays.pop("__meta__")))
+    except Exception as exc:  # a truncated or corrupt zip raises many kinds of error
+        return None, f"unreadable ({type(exc).__name__}: {exc})"
+    if meta.get("format") != _UNIT_FORMAT or meta.get("schema_version") != SWEEP_SCHEMA_VERSION:
+        return None, f"not a unit file of sweep schema {SWEEP_SCHEMA_VERSION}"
+    if meta.get("config_hash") != config_hash:
+        return None, "from another sweep configuration"
+    if meta.get("point") != unit.point or meta.get("episodes") != [unit.lo, unit.hi]:
+        return None, "for another point or episode range"
+    if _digest(arrays) != meta.get("digest"):
+        return None, "corrupt (content digest mismatch)"
+    arrays["__meta__"] = meta
+    return arrays, "ok"
+
+
+# ---------------------------------------------------------------------------------------------
+# the folder: manifest, lock, resume
+# ---------------------------------------------------------------------------------------------
+
+
+def prepare_out(out: Path) -> None:
+    """Create the output folder and its ``units/`` folder, and check that both are writable.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``out``, before any work is done.
+    """
+    try:
+        (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
+    if not os.access(out, os.W_OK) or not os.access(out / UNITS_DIR, os.W_OK):
+        raise ConfigError(f"out: expected a writable folder, found no write permission: {out}")
+
+
+def _manifest(sweep: SweepConfig) -> dict[str, Any]:
+    return {
+        "format": _SWEEP_FORMAT,
+        "schema_version": SWEEP_SCHEMA_VERSION,
+        "config_hash": sweep.config_hash(),
+        "config": sweep.canonical(),
+        "points": len(sweep.points),
+        "units": [{"file": u.name, "point": u.point, "episodes": [u.lo, u.hi]} for u in sweep.units()],
+        "dualmpc_version": __version__,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+    }
+
+
+def check_manifest(out: Path, sweep: SweepConfig) -> bool:
+    """Whether ``out`` already holds ``sweep``.
+
+    Returns
+    -------
+    bool
+        True if ``out`` holds this sweep, False if it holds no sweep manifest.
+
+    Raises
+    ------
+    SweepConfigChangedError
+        When ``out`` holds a sweep of another config (the message lists what changed) or schema.
+    SweepError
+        When the manifest is unreadable or not a sweep manifest.
+    """
+    path = out / MANIFEST
+    if not path.exists():
+        return False
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise SweepError(f"{path}: expected a readable sweep manifest, found {exc}; use another --out") from None
+    if not isinstance(old, dict) or old.get("format") != _SWEEP_FORMAT:
+        raise SweepError(f"{path}: expected a dualmpc sweep manifest, found other content; use another --out")
+    if old.get("schema_version") != SWEEP_SCHEMA_VERSION:
+        raise SweepConfigChangedError(
+            f"{out}: holds a sweep of schema version {old.get('schema_version')}, expected {SWEEP_SCHEMA_VERSION}; "
+            "refusing to resume. Use another --out, or delete the folder to start over"
+        )
+    if old.get("config_hash") != sweep.config_hash():
+        changes = config_changes(old.get("config", {}), sweep.canonical()) or ["(the canonical TOML differs)"]
+        raise SweepConfigChangedError(
+            f"{out}: holds a sweep of another configuration; refusing to resume. Changed: "
+            + "; ".join(changes)
+            + ". Use another --out, or delete the folder to start over"
+        )
+    return True
+
+
+def stored_config(out: Path, *, expect: SweepConfig | None = None) -> SweepConfig:
+    """The sweep recorded in the manifest of ``out``.
+
+    Parameters
+    ----------
+    out : Path
+    expect : SweepConfig, optional
+        The folder must hold this sweep (:func:`check_manifest`).
+
+    Raises
+    ------
+    SweepError
+        When ``out`` has no manifest, or one that is unreadable or whose hash does not match its config.
+    SweepConfigChangedError
+        When ``expect`` is given and the folder holds another sweep.
+    """
+    path = out / MANIFEST
+    if not path.exists():
+        raise SweepError(f"{out}: expected a sweep folder with {MANIFEST}, found none")
+    if expect is not None:
+        check_manifest(out, expect)
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        stored = SweepConfig.from_dict(manifest["config"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SweepError(f"{path}: expected a readable sweep manifest, found {type(exc).__name__}: {exc}") from None
+    if manifest.get("config_hash") != stored.config_hash():
+        raise SweepError(f"{path}: the config hash does not match its config (edited by hand?)")
+    return stored
+
+
+@contextlib.contextmanager
+def folder_lock(out: Path) -> Iterator[None]:
+    """Hold the folder's advisory lock (``.sweep.lock``) for the block.
+
+    Raises
+    ------
+    SweepError
+        When another process holds it.
+    """
+    fh = open(out / ".sweep.lock", "a")  # held for the whole block
+    try:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise SweepError(f"{out}: another dualmpc sweep is writing to this folder (lock held)") from None
+        yield
+    finally:
+        fh.close()
+
+
+def open_folder(out: Path, sweep: SweepConfig) -> bool:
+    """Start or resume ``sweep`` in ``out`` (call it holding :func:`folder_lock`).
+
+    Checks the manifest (:func:`check_manifest`), writes it for a new sweep, writes the canonical
+    ``sweep_config.toml`` and removes temporary unit files a killed run left behind.
+
+    Returns
+    -------
+    bool
+        True when the folder already held this sweep (a resume).
+    """
+    resumed = check_manifest(out, sweep)
+    if not resumed:
+        _write_text_atomic(out / MANIFEST, json.dumps(_manifest(sweep), indent=1) + "\n")
+    _write_text_atomic(out / CONFIG_FILE, sweep.to_toml())
+    for stale in (out / UNITS_DIR).glob(".p*_e*.npz.*.tmp"):
+        with contextlib.suppress(OSError):
+            stale.unlink()
+    return resumed
+
+
+def units_to_compute(out: Path, sweep: SweepConfig, say: Callable[[str], None]) -> list[Unit]:
+    """The units of ``sweep`` without a usable file in ``out``; ``say`` gets a line for each unusable one."""
+    config_hash = sweep.config_hash()
+    todo: list[Unit] = []
+    for u in sweep.units():
+        _arrays, why = read_unit(out / UNITS_DIR / u.name, config_hash=config_hash, unit=u)
+        if why != "ok":
+            todo.append(u)
+            if why != "missing":
+                say(f"unit {u.name}: {why}; recomputing it")
+    return todo
