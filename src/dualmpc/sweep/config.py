@@ -41,7 +41,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -50,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from dualmpc import _validate as v
+from dualmpc._files import read_toml
 from dualmpc.exceptions import (
     ConfigError,
     DualMPCError,
@@ -576,18 +576,9 @@ def load_sweep_config(path: str | Path) -> SweepConfig:
     Raises
     ------
     ConfigError
-        When the file cannot be read or is not valid TOML; the message names the file.
+        When the file cannot be read, is not UTF-8 or not valid TOML; the message names the file.
     """
-    p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError(f"sweep config file: expected a readable TOML file, found {exc.strerror}: {p}") from None
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"sweep config file {p}: expected valid TOML, found a syntax error: {exc}") from None
-    return SweepConfig.from_dict(data)
+    return SweepConfig.from_dict(read_toml(path, what="sweep config file"))
 
 
 def alpha_preset(

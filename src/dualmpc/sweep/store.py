@@ -3,8 +3,9 @@
 The output folder holds ``manifest.json`` (schema version, config hash = sha256 of the canonical
 sweep TOML, the canonical config, the planned units), ``sweep_config.toml`` (the canonical
 config; ``dualmpc sweep --config`` of it resumes the same sweep), ``units/pPPPPP_eAAAAAAA-BBBBBBB.npz``
-(one per finished unit, written to a temporary file, fsynced, then renamed, so a kill -9 leaves
-either a whole file or none) and ``sweep.nc`` (the merged Dataset, :mod:`dualmpc.sweep.merge`). Each unit file carries its own manifest: schema
+(one per finished unit) and ``sweep.nc`` (the merged Dataset, :mod:`dualmpc.sweep.merge`). Every
+file is written through :mod:`dualmpc._files` (a temporary file, fsynced, then renamed), so a
+kill -9 leaves either a whole file or none. Each unit file carries its own manifest: schema
 version, config hash, point, episode range and a sha256 digest of its arrays; a missing,
 truncated, corrupt or foreign unit file is recomputed (and said so). A rerun computes only the
 missing units and, by D-SWEEP-EXACT, gives the same Dataset as an uninterrupted run. A folder
@@ -20,7 +21,6 @@ import contextlib
 import fcntl
 import hashlib
 import json
-import os
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
@@ -29,8 +29,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dualmpc._files import TMP_SUFFIX, atomic_target, check_writable_folder, write_text_atomic
 from dualmpc._version import __version__
-from dualmpc.exceptions import ConfigError, SweepConfigChangedError, SweepError
+from dualmpc.exceptions import SweepConfigChangedError, SweepError
 from dualmpc.sweep.config import SweepConfig, config_changes
 from dualmpc.sweep.units import Unit
 
@@ -102,27 +103,9 @@ def write_unit(path: Path, result: dict[str, Any], *, config_hash: str, unit: Un
         "seconds": float(result.get("_seconds", float("nan"))),
         "digest": _digest(arrays),
     }
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as fh:
-            payload: dict[str, Any] = {"__meta__": np.array(json.dumps(meta)), **arrays}
-            np.savez_compressed(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-
-
-def _write_text_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+    payload: dict[str, Any] = {"__meta__": np.array(json.dumps(meta)), **arrays}
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:  # a handle: numpy would add ".npz" to a name
+        np.savez_compressed(fh, **payload)
 
 
 def read_unit(path: Path, *, config_hash: str, unit: Unit) -> tuple[dict[str, Any] | None, str]:
@@ -169,12 +152,8 @@ def prepare_out(out: Path) -> None:
     ConfigError
         Naming ``out``, before any work is done.
     """
-    try:
-        (out / UNITS_DIR).mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"out: expected a writable folder, found {exc.strerror or exc}: {out}") from None
-    if not os.access(out, os.W_OK) or not os.access(out / UNITS_DIR, os.W_OK):
-        raise ConfigError(f"out: expected a writable folder, found no write permission: {out}")
+    check_writable_folder(out, name="out")
+    check_writable_folder(out / UNITS_DIR, name="out")
 
 
 def _manifest(sweep: SweepConfig) -> dict[str, Any]:
@@ -293,9 +272,9 @@ def open_folder(out: Path, sweep: SweepConfig) -> bool:
     """
     resumed = check_manifest(out, sweep)
     if not resumed:
-        _write_text_atomic(out / MANIFEST, json.dumps(_manifest(sweep), indent=1) + "\n")
-    _write_text_atomic(out / CONFIG_FILE, sweep.to_toml())
-    for stale in (out / UNITS_DIR).glob(".p*_e*.npz.*.tmp"):
+        write_text_atomic(out / MANIFEST, json.dumps(_manifest(sweep), indent=1) + "\n")
+    write_text_atomic(out / CONFIG_FILE, sweep.to_toml())
+    for stale in (out / UNITS_DIR).glob(f".p*_e*.npz.*{TMP_SUFFIX}"):
         with contextlib.suppress(OSError):
             stale.unlink()
     return resumed
