@@ -33,7 +33,7 @@ from dualmpc.sweep import (
     SweepIncompleteError,
     alpha_preset,
     collect_sweep,
-    compare_methods,
+    compare_points,
     load_sweep_config,
     read_sweep,
     render_sweep_report,
@@ -538,7 +538,7 @@ def test_alpha_figure(alpha_ds, ref, tmp_path):
 
 
 def test_report_and_comparisons(alpha_ds):
-    cmp = compare_methods(alpha_ds, "ep_J_final")
+    cmp = compare_points(alpha_ds, "ep_J_final")
     d = (alpha_ds["ep_J_final"].sel({"method": "dual"}) - alpha_ds["ep_J_final"].sel({"method": "ce"})).values
     np.testing.assert_allclose(cmp["mean"].values, d.mean(axis=-1), rtol=1e-12)
     assert (cmp["ci_low"].values <= cmp["mean"].values).all() and (cmp["mean"].values <= cmp["ci_high"].values).all()

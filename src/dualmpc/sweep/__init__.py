@@ -25,7 +25,7 @@ from dualmpc.exceptions import SweepConfigChangedError, SweepError, SweepIncompl
 from dualmpc.sweep.config import DEFAULT_CHUNK_EPISODES, SweepConfig, SweepPoint, alpha_preset, load_sweep_config
 from dualmpc.sweep.execute import SweepProgress, check_scheduler, run_sweep
 from dualmpc.sweep.merge import collect_sweep, read_sweep
-from dualmpc.sweep.report import compare_methods, render_sweep_report, where_dual_beats_ce
+from dualmpc.sweep.report import compare_points, render_sweep_report, where_dual_beats_ce
 from dualmpc.sweep.store import PARTIAL_FILE, RESULT_FILE, SWEEP_SCHEMA_VERSION
 from dualmpc.sweep.units import Unit
 
@@ -44,7 +44,7 @@ __all__ = [
     "alpha_preset",
     "check_scheduler",
     "collect_sweep",
-    "compare_methods",
+    "compare_points",
     "load_sweep_config",
     "read_sweep",
     "render_sweep_report",

@@ -1,6 +1,6 @@
 """The sweep report (``sweep_report.md``) and the paired dual - CE comparisons per point.
 
-:func:`compare_methods` pairs two methods episode by episode at every point (the same noise drives
+:func:`compare_points` pairs two methods episode by episode at every point (the same noise drives
 every method in an episode, D-NOISE-STREAMS); :func:`where_dual_beats_ce` lists the points where
 dual is lower than CE; :func:`render_sweep_report` writes both into a Markdown report. They read a
 sweep Dataset only (:func:`~dualmpc.sweep.merge.read_sweep`), partial ones included.
@@ -17,7 +17,7 @@ import xarray as xr
 from dualmpc.analysis.report import t_interval
 from dualmpc.sweep.config import short_value
 
-__all__ = ["compare_methods", "render_sweep_report", "where_dual_beats_ce"]
+__all__ = ["compare_points", "render_sweep_report", "where_dual_beats_ce"]
 
 
 def _label(value: Any) -> str:
@@ -27,8 +27,10 @@ def _label(value: Any) -> str:
     return short_value(value, 40)
 
 
-def compare_methods(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "dual", b: str = "ce") -> xr.Dataset:
+def compare_points(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "dual", b: str = "ce") -> xr.Dataset:
     """Paired comparison of two methods over episodes at every point: ``d_e = variable[a] - variable[b]``.
+
+    Not to be confused with :func:`dualmpc.analysis.report.compare_methods` (the claims of one study).
 
     Parameters
     ----------
@@ -71,7 +73,7 @@ def compare_methods(ds: xr.Dataset, variable: str = "ep_J_final", *, a: str = "d
 
 
 def where_dual_beats_ce(ds: xr.Dataset, variable: str = "ep_J_final") -> dict[str, list[Any]]:
-    """Points where dual is lower than CE, by :func:`compare_methods`.
+    """Points where dual is lower than CE, by :func:`compare_points`.
 
     Parameters
     ----------
@@ -87,7 +89,7 @@ def where_dual_beats_ce(ds: xr.Dataset, variable: str = "ep_J_final") -> dict[st
         whose mean is. Each entry is the point's coordinate value for a one-dimensional sweep, else
         a dict of them.
     """
-    cmp = compare_methods(ds, variable)
+    cmp = compare_points(ds, variable)
     pdims = json.loads(ds.attrs["point_dims"])
     out: dict[str, list[Any]] = {"significant": [], "mean": []}
     for idx in np.ndindex(*cmp["mean"].shape):
@@ -160,9 +162,9 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
     if not ("dual" in methods and "ce" in methods):
         lines.append("The comparison of dual and CE needs both methods in study.methods; not evaluated.")
         return "\n".join(lines) + "\n"
-    cmp_j = compare_methods(ds, "ep_J_final")
+    cmp_j = compare_points(ds, "ep_J_final")
     has_post = "ep_post_J_final" in ds
-    cmp_p = compare_methods(ds, "ep_post_J_final") if has_post else None
+    cmp_p = compare_points(ds, "ep_post_J_final") if has_post else None
     lines += [
         "Statistic: paired over episodes (the same noise drives dual and CE in an episode), d = dual - CE, "
         "mean with a 95% Student-t interval, wins = episodes with d < 0. Cumulative cost: J_reg at the final "
