@@ -1,0 +1,1 @@
+"""Tests of :mod:`dualmpc.sweep`, one file per module of the subpackage."""

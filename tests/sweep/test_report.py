@@ -1,0 +1,53 @@
+"""dualmpc.sweep.report (paired comparisons, where dual beats CE, the report) and the alpha figure of a sweep."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from matplotlib.figure import Figure
+
+from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
+from dualmpc.sweep import compare_points, render_sweep_report, where_dual_beats_ce
+
+
+def test_report_and_comparisons(alpha_ds):
+    cmp = compare_points(alpha_ds, "ep_J_final")
+    d = (alpha_ds["ep_J_final"].sel({"method": "dual"}) - alpha_ds["ep_J_final"].sel({"method": "ce"})).values
+    np.testing.assert_allclose(cmp["mean"].values, d.mean(axis=-1), rtol=1e-12)
+    assert (cmp["ci_low"].values <= cmp["mean"].values).all() and (cmp["mean"].values <= cmp["ci_high"].values).all()
+    np.testing.assert_array_equal(cmp["wins"].values, (d < 0).sum(axis=-1))
+    where = where_dual_beats_ce(alpha_ds)
+    assert where["significant"] == [
+        float(a) for a, hi in zip(alpha_ds["alpha"].values, cmp["ci_high"].values, strict=True) if hi < 0
+    ]
+    text = render_sweep_report(alpha_ds, command="dualmpc sweep ...")
+    assert "## Where dual beats CE" in text and "Status: complete; 3 of 3 units" in text
+    assert "Cumulative cost (J_reg at T-1)" in text and "Post-learning cost" in text
+    assert text.count("\n| ") == 4  # header and three points
+
+
+def test_compare_points_pairs_any_two_methods_or_models(alpha_ds):
+    """Over ``model`` too (the post-learning cost): the learned dual model against the true one."""
+    cmp = compare_points(alpha_ds, "ep_post_J_final", a="dual", b="true")
+    post = alpha_ds["ep_post_J_final"]
+    d = (post.sel({"model": "dual"}) - post.sel({"model": "true"})).values
+    assert cmp["mean"].dims == ("alpha",) and cmp.attrs == {"variable": "ep_post_J_final", "a": "dual", "b": "true"}
+    np.testing.assert_allclose(cmp["mean"].values, d.mean(axis=-1), rtol=1e-12)
+    np.testing.assert_array_equal(cmp["n"].values, np.isfinite(d).sum(axis=-1))
+    np.testing.assert_array_equal(cmp["median_b"].values, np.median(post.sel({"model": "true"}).values, axis=-1))
+
+
+@pytest.mark.slow
+def test_alpha_figure(alpha_ds, ref, tmp_path):
+    assert is_alpha_sweep(alpha_ds) and not is_alpha_sweep(ref[1])
+    fig = fig_alpha_sweep(alpha_ds)
+    assert isinstance(fig, Figure)
+    axes = fig.get_axes()
+    assert len(axes) == 4 and all(ax.get_xscale() == "log" for ax in axes)
+    assert "alpha" in axes[2].get_xlabel() and "J_{reg}" in axes[0].get_ylabel()
+    paths = save_alpha_figure(alpha_ds, tmp_path)
+    assert [p.name for p in paths] == ["alpha_sweep.png", "alpha_sweep.pdf"] and all(
+        p.stat().st_size > 0 for p in paths
+    )
+    with pytest.raises(TypeError, match=r"expected a sweep Dataset over study\.alpha alone"):
+        fig_alpha_sweep(ref[1])

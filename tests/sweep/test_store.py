@@ -1,0 +1,167 @@
+"""dualmpc.sweep.store: unit files, the manifest, the lock; resume after kill -9, corrupt units, changed config."""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from dualmpc.cli import main
+from dualmpc.exceptions import SweepConfigChangedError, SweepError
+from dualmpc.study.config import paper_config
+from dualmpc.sweep import SweepConfig, load_sweep_config, read_sweep, run_sweep
+from dualmpc.sweep.store import read_unit, write_unit
+from dualmpc.sweep.units import Unit
+from tests.sweep.helpers import EPISODES, GRID, STEPS, assert_same_sweep, copy_folder, small_sweep
+
+KILL_TOML = """
+[study]
+steps = 60
+episodes = 16
+
+[sweep]
+chunk_episodes = 1
+
+[sweep.grid]
+"study.alpha" = [0.001, 0.1, 1.0]
+"""
+
+
+def test_unit_files_round_trip_and_leave_no_temporary_files(tmp_path):
+    unit = Unit(point=2, lo=4, hi=6)
+    result = {
+        "node_mean": np.arange(6.0).reshape(2, 3),
+        "hist_key": np.array([1, 5]),
+        "_backend": "numba",
+        "_seconds": 0.5,
+    }
+    path = tmp_path / unit.name
+    write_unit(path, result, config_hash="abc", unit=unit)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [unit.name]
+    arrays, why = read_unit(path, config_hash="abc", unit=unit)
+    assert why == "ok" and arrays is not None
+    np.testing.assert_array_equal(arrays["node_mean"], result["node_mean"])
+    assert arrays["__meta__"]["backend"] == "numba" and arrays["__meta__"]["episodes"] == [4, 6]
+    assert read_unit(path, config_hash="other", unit=unit) == (None, "from another sweep configuration")
+    assert read_unit(path, config_hash="abc", unit=Unit(2, 4, 5)) == (None, "for another point or episode range")
+    assert read_unit(tmp_path / "none.npz", config_hash="abc", unit=unit) == (None, "missing")
+
+
+@pytest.mark.slow
+def test_kill_minus_9_then_rerun_gives_the_same_dataset(tmp_path):
+    cfg_file = tmp_path / "sweep.toml"
+    cfg_file.write_text(KILL_TOML)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "dualmpc", "sweep", "--config", str(cfg_file), "--out", str(out)]
+    cmd += ["--workers", "1", "--no-figures"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    units = out / "units"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if units.is_dir() and len(list(units.glob("p*.npz"))) >= 3:
+                break
+            time.sleep(0.005)
+        assert proc.poll() is None, "the sweep finished before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)  # kill -9 of the command itself, mid-run
+        proc.wait(timeout=30)
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # its worker process too (same session), if still there
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate(timeout=30)
+    assert proc.returncode == -signal.SIGKILL
+    survivors = {p.name: p.stat().st_mtime_ns for p in units.glob("p*.npz")}
+    assert 3 <= len(survivors) < 48 and not (out / "sweep.nc").exists()
+    # the same command again: only the missing units are computed
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert f"{len(survivors)} of 48 units already done, computing {48 - len(survivors)}" in res.stderr
+    for name, mtime in survivors.items():
+        assert (units / name).stat().st_mtime_ns == mtime, f"{name} was recomputed"
+    resumed = read_sweep(out / "sweep.nc")
+    uninterrupted = run_sweep(load_sweep_config(cfg_file), out=tmp_path / "clean", scheduler="serial")
+    assert_same_sweep(resumed, uninterrupted)
+
+
+def test_the_folder_holds_the_manifest_and_the_canonical_config(ref):
+    out, _ = ref
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["format"] == "dualmpc-sweep" and manifest["schema_version"] == 1
+    assert (
+        manifest["config_hash"]
+        == small_sweep().config_hash()
+        == load_sweep_config(out / "sweep_config.toml").config_hash()
+    )
+    assert [u["file"] for u in manifest["units"]] == [u.name for u in small_sweep().units()]
+    assert not list(out.rglob("*.tmp"))
+
+
+def test_corrupt_and_truncated_units_are_recomputed(ref, tmp_path):
+    out = copy_folder(ref[0], tmp_path)
+    files = sorted((out / "units").glob("p*.npz"))
+    data = files[0].read_bytes()
+    files[0].write_bytes(data[: len(data) // 2])  # truncated
+    corrupt = bytearray(files[1].read_bytes())
+    for i in range(len(corrupt) // 3, len(corrupt) // 3 + 64):
+        corrupt[i] ^= 0xFF
+    files[1].write_bytes(bytes(corrupt))  # bytes flipped inside
+    files[2].write_bytes(b"")  # empty
+    untouched = files[3].stat().st_mtime_ns
+    (out / "sweep.nc").unlink()
+    lines: list[str] = []
+    ds = run_sweep(small_sweep(), out=out, scheduler="serial", log=lines.append)
+    assert sum("recomputing" in line for line in lines) == 3, lines
+    assert any(files[0].name in line and "unreadable" in line for line in lines)
+    assert "1 of 4 units already done, computing 3" in lines[-1]
+    assert files[3].stat().st_mtime_ns == untouched
+    assert_same_sweep(ds, ref[1])
+    # a unit file whose content digest no longer matches (a valid zip, changed numbers)
+    with np.load(files[0]) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["node_mean"] = arrays["node_mean"] + 1.0
+    np.savez_compressed(files[0], **arrays)
+    lines.clear()
+    assert_same_sweep(run_sweep(small_sweep(), out=out, scheduler="serial", log=lines.append), ref[1])
+    assert any("digest mismatch" in line for line in lines)
+
+
+@pytest.mark.parametrize(
+    ("change", "expected"),
+    [
+        ({"steps": STEPS + 1}, f"study.steps: {STEPS} -> {STEPS + 1}"),
+        ({"seed": 3}, "study.seed: 0 -> 3"),
+        ({"chunk_episodes": 2}, f"sweep.chunk_episodes: {EPISODES} -> 2"),
+        ({"grid": {"study.alpha": [1e-3, 0.5], "cost.N": [2, 3]}}, 'sweep.grid."study.alpha": [0.001, 1.0] -> [0.001, 0.5]'),
+    ],
+)  # fmt: skip
+def test_changed_config_refuses_to_resume(ref, tmp_path, change, expected):
+    out = copy_folder(ref[0], tmp_path)
+    before = {p.name: p.stat().st_mtime_ns for p in (out / "units").iterdir()}
+    grid = change.pop("grid", GRID)
+    chunk = change.pop("chunk_episodes", EPISODES)
+    base = paper_config().replace(steps=STEPS, episodes=EPISODES).replace(**change)
+    sweep = SweepConfig.create(base, grid=grid, chunk_episodes=chunk)
+    with pytest.raises(SweepConfigChangedError, match="refusing to resume") as info:
+        run_sweep(sweep, out=out, scheduler="serial")
+    assert expected in str(info.value)
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "units").iterdir()} == before
+    # the command says the same and exits 2
+    cfg_file = tmp_path / "changed.toml"
+    cfg_file.write_text(sweep.to_toml())
+    assert main(["sweep", "--config", str(cfg_file), "--out", str(out), "--scheduler", "serial"]) == 2
+
+
+def test_a_second_run_on_the_same_folder_is_refused(ref, tmp_path):
+    out = copy_folder(ref[0], tmp_path)
+    with open(out / ".sweep.lock", "a") as fh:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(SweepError, match="another dualmpc sweep is writing to this folder"):
+            run_sweep(small_sweep(), out=out, scheduler="serial")
