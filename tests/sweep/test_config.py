@@ -110,6 +110,13 @@ study.alpha = { log = [1e-4, 1.0, 3] }   # a dotted key: the same field
         sweep.replace(alpha=0.5)
 
 
+def test_the_canonical_form_is_stable():
+    """The canonical TOML is hashed, comments included (a changed line refuses every existing folder): its sweep part is fixed."""
+    text = from_tables({"grid": {"study.alpha": [1e-3, 1.0]}}).to_toml()
+    assert '\n# parameter sweep (see dualmpc.sweep)\n[sweep]\nmode = "grid"\nchunk_episodes = 64\n' in text
+    assert text.endswith('[sweep.grid]\n"study.alpha" = [0.001, 1.0]\n')
+
+
 def test_base_config_tables_in_the_sweep_file(tmp_path):
     sweep = SweepConfig.from_dict(
         {

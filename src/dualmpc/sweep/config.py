@@ -542,7 +542,9 @@ class SweepConfig:
     def to_toml(self) -> str:
         """Canonical TOML (loads back with :func:`load_sweep_config` to the same :meth:`config_hash`)."""
         can = self.canonical()
-        lines = [self.base.to_toml().rstrip("\n"), "", "# parameter sweep (see dualmpc.sweep.core)", "[sweep]"]
+        # The text is hashed, comments included: a changed comment changes every config hash and a folder
+        # written before is refused. This one is what dualmpc 0.1.0 wrote.
+        lines = [self.base.to_toml().rstrip("\n"), "", "# parameter sweep (see dualmpc.sweep)", "[sweep]"]
         sw = can["sweep"]
         for key in ("mode", "chunk_episodes", "traces", "backend"):
             lines.append(f"{key} = {toml_value(sw[key])}")
