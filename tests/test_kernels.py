@@ -15,10 +15,10 @@ import xarray as xr
 
 import dualmpc as dm
 from dualmpc.study.closed_loop import simulate_learning
-from dualmpc.study.spec import LearningSpec
 from dualmpc.study.config import paper_config
 from dualmpc.study.noise import LEARN_PHASE, episode_noise
 from dualmpc.study.run import run_study
+from dualmpc.study.spec import LearningSpec
 from tests.helpers import indefinite_box_qps as _indefinite  # one generator for both modules
 from tests.helpers import three_state_two_input_config as _custom_config
 

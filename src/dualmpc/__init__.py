@@ -102,11 +102,11 @@ _LAZY: dict[str, str] = {
     "save_figures": "dualmpc.plots.paper",
     "save_information_figure": "dualmpc.plots.information",
     # sweeps
-    "SweepConfig": "dualmpc.sweep.core",
-    "load_sweep_config": "dualmpc.sweep.core",
-    "alpha_preset": "dualmpc.sweep.core",
-    "run_sweep": "dualmpc.sweep.core",
-    "read_sweep": "dualmpc.sweep.core",
+    "SweepConfig": "dualmpc.sweep",
+    "load_sweep_config": "dualmpc.sweep",
+    "alpha_preset": "dualmpc.sweep",
+    "run_sweep": "dualmpc.sweep",
+    "read_sweep": "dualmpc.sweep",
 }
 
 

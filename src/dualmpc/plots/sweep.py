@@ -1,4 +1,4 @@
-"""The alpha-sweep figure from a sweep Dataset (:mod:`dualmpc.sweep.core`; ``results -> plots``, no computation).
+"""The alpha-sweep figure from a sweep Dataset (:mod:`dualmpc.sweep`; ``results -> plots``, no computation).
 
 :func:`fig_alpha_sweep` draws, against the exploration weight alpha (log axis), four per-episode
 statistics of the dual-MPC run: the final cumulative regulation cost ``J_reg`` (t = T-1), the

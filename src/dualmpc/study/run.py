@@ -203,7 +203,7 @@ def run_study(
     episode_range : (int, int), optional
         Compute only episodes ``a .. b-1`` of the study (``0 <= a < b <= episodes``; default all).
         Episode ``e`` has the same numbers whatever range it is computed in (its own noise
-        stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep.core`).
+        stream), so a study can be split into ranges and recombined (:mod:`dualmpc.sweep`).
         The result's ``episode`` dimension then has ``b - a`` entries.
     specialize : bool, optional
         Run the compiled kernels built for this system's sizes (the same numbers, 1.6-1.7x
