@@ -94,6 +94,8 @@ class RunningSummary:
         episode_axis : {0, 1}
             The axis of ``values`` that runs over episodes.
 
+        Notes
+        -----
         Compiled (:mod:`dualmpc._numba.summary`) when numba is importable, numpy otherwise;
         the two give the same counts, minima, maxima and histograms and the same moments
         (the same sequential sums over episodes).
