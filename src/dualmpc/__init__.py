@@ -56,7 +56,8 @@ from dualmpc.model.systems import (
     scalar_unstable,
     two_input,
 )
-from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy, is_randomized
+from dualmpc.policies.adapt import as_policy
+from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
 from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances

@@ -11,7 +11,8 @@ One concept per module:
 * :mod:`dualmpc.policies.check`: :func:`check_policy`, the protocol's checks.
 """
 
-from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, as_policy, is_randomized
+from dualmpc.policies.adapt import as_policy
+from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
 from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult

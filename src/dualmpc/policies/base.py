@@ -35,7 +35,6 @@ __all__ = [
     "MPCCost",
     "Policy",
     "PolicyResult",
-    "as_policy",
     "check_belief",
     "check_call",
     "check_cost",
@@ -442,45 +441,3 @@ class FunctionPolicy:
             except ValueError:
                 raise ShapeError(f"policy output u: expected shape {(*batch, self.m)}, found {u.shape}") from None
         return PolicyResult(u=u)
-
-
-def _builtin_policies() -> tuple[type, ...]:
-    """The built-in policy classes (imported here: their modules import this one)."""
-    from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
-    from dualmpc.policies.horizon import HorizonDualPolicy
-    from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
-
-    return (CEPolicy, DualPolicy, OraclePolicy, ExcitedCEPolicy, ThompsonPolicy, HorizonDualPolicy)
-
-
-def as_policy(fn: Callable[..., Any] | Policy, *, m: int) -> Policy:
-    """Make any callable ``(x, belief) -> u`` a :class:`Policy`.
-
-    Parameters
-    ----------
-    fn : callable or Policy
-        A built-in policy or a :class:`FunctionPolicy` passes through unchanged; anything else
-        callable is wrapped in a :class:`FunctionPolicy`.
-    m : int
-        Input dimension.
-
-    Raises
-    ------
-    InvalidTypeError
-        ``fn`` is not callable.
-    ShapeError
-        A built-in policy whose cost has another input dimension than ``m``.
-    """
-    m = v.integer("m", m, low=1)
-    if isinstance(fn, _builtin_policies()):
-        cost = fn.cost  # type: ignore[union-attr]
-        if cost.m != m:
-            raise ShapeError(
-                f"fn: expected a policy with m = {m} inputs, found a {type(fn).__name__} with m = {cost.m}"
-            )
-        return fn
-    if isinstance(fn, FunctionPolicy):
-        return fn
-    if not callable(fn):
-        raise InvalidTypeError(f"fn: expected a callable (x, belief) -> u, found {type(fn).__name__}")
-    return FunctionPolicy(fn=fn, m=m)

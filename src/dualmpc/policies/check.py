@@ -220,7 +220,7 @@ def check_policy(policy: Callable[..., Any], cost: MPCCost, *, belief: Belief | 
     Parameters
     ----------
     policy : Policy
-        The policy, e.g. a built-in one or :func:`~dualmpc.policies.base.as_policy` of a function.
+        The policy, e.g. a built-in one or :func:`~dualmpc.policies.adapt.as_policy` of a function.
     cost : MPCCost
         Its cost: gives ``n``, ``m`` and the input box.
     belief : Belief, optional

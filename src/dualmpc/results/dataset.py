@@ -10,22 +10,18 @@ alone says how it was made.
 
 from __future__ import annotations
 
-import contextlib
-import os
 import sys
 from datetime import UTC, datetime
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
-from dualmpc._files import write_with
-from dualmpc.exceptions import ConfigError, DualMPCError, ResultsError
 from dualmpc.results.schema import SCHEMA_VERSION, STATS, SUMMARY_VARIABLES, VARIABLES
 
 __all__ = ["build_dataset", "build_summary_dataset"]
+
 
 def _pad(a: NDArray[Any], axis: int, fill: float) -> NDArray[Any]:
     """Append one entry of ``fill`` along ``axis`` (per-step arrays onto the T + 1 time axis)."""

@@ -38,7 +38,7 @@ def rankdata(a: F64) -> F64:
     """
     if a.size >= _RANK_COMPILED_SIZE and numba_available():
         from dualmpc._numba.summary import rank_rows
-        from dualmpc._runtime import run_split, default_threads
+        from dualmpc._runtime import default_threads, run_split
 
         a2 = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, a.shape[-1])
         out2 = np.empty(a2.shape)

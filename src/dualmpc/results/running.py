@@ -10,13 +10,10 @@ decision D-SUMMARY-QUANTILES). Memory does not grow with the number of episodes.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 from numpy.typing import NDArray
 
 from dualmpc._runtime import numba_available
-
 from dualmpc.exceptions import OutOfRangeError, ShapeError
 from dualmpc.results.schema import QUANTILES, STATS
 
@@ -117,7 +114,7 @@ class RunningSummary:
         v3 = np.ascontiguousarray(arr).reshape(groups, e, inner)  # a view when the array is contiguous
         if numba_available():
             from dualmpc._numba.summary import summary_update
-            from dualmpc._runtime import run_split, default_threads
+            from dualmpc._runtime import default_threads, run_split
 
             bits = v3.view(np.int64)
 

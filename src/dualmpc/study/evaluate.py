@@ -36,7 +36,8 @@ from numpy.typing import NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, ShapeError
 from dualmpc.model.belief import Belief, blr_update_unchecked
-from dualmpc.policies.base import Policy, as_policy, is_randomized
+from dualmpc.policies.adapt import as_policy
+from dualmpc.policies.base import Policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise
@@ -89,7 +90,7 @@ def evaluate_policy(
     ----------
     policy : callable
         ``policy(x, belief) -> u`` (or a :class:`~dualmpc.policies.base.PolicyResult`), given ``t=`` and
-        ``rng=`` where it accepts them (:func:`~dualmpc.policies.base.as_policy`); any built-in policy too,
+        ``rng=`` where it accepts them (:func:`~dualmpc.policies.adapt.as_policy`); any built-in policy too,
         the randomised ones (:class:`~dualmpc.policies.exploration.ExcitedCEPolicy`,
         :class:`~dualmpc.policies.exploration.ThompsonPolicy`) included.
     config : StudyConfig, optional
