@@ -192,3 +192,33 @@ def test_mpccost_from_dict_and_derived_arrays(paper):
         c.Q[0, 0] = 1.0
     c2 = dm.MPCCost(Q=np.eye(2), R=np.eye(2), P=np.eye(2), N=2, u_min=[-1.0, -2.0], u_max=[1.0, 2.0])
     np.testing.assert_array_equal(c2.lb, [-1.0, -2.0, -1.0, -2.0])  # time-major stacking of U
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# MPCCost: infinite input bounds
+
+
+def test_mpccost_accepts_infinite_bounds_and_ce_mpc_solves_unbounded_inputs(paper):
+    cost = dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=-np.inf, u_max=np.inf)
+    assert cost.u_min.tolist() == [-np.inf] and cost.u_max.tolist() == [np.inf]
+    belief = dm.Belief(np.concatenate([dm.vec(np.hstack([paper.A0, paper.B0]))]), np.eye(6), 2)
+    res = dm.CEPolicy(cost)(np.array([[5.0, 1.0]]), belief)
+    assert np.all(np.isfinite(res.u)) and int(res.qp.status[0]) == 0  # certified (0 = optimal)
+    one_sided = dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=-np.inf, u_max=1.0)
+    assert one_sided.u_max.tolist() == [1.0]
+
+
+@pytest.mark.parametrize(
+    ("u_min", "u_max", "exc", "named"),
+    [
+        (np.nan, 1.0, dm.NonFiniteError, "u_min: expected numbers or +-inf, found NaN"),
+        (-1.0, np.nan, dm.NonFiniteError, "u_max: expected numbers or +-inf, found NaN"),
+        (np.inf, np.inf, OutOfRangeError, "u_min: expected u_min < +inf"),
+        (-np.inf, -np.inf, OutOfRangeError, "u_max: expected u_max > -inf"),
+        (1.0, -np.inf, OutOfRangeError, "u_max: expected u_max > -inf"),
+        (2.0, 1.0, OutOfRangeError, "expected u_min <= u_max"),
+    ],
+)
+def test_mpccost_refuses_nan_and_empty_boxes(paper, u_min, u_max, exc, named):
+    with pytest.raises(exc, match=named.replace("+", r"\+").replace("(", r"\(")):
+        dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=u_min, u_max=u_max)

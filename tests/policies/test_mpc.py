@@ -321,3 +321,15 @@ def test_oracle_checks_a_belief_it_is_given(paper):
     np.testing.assert_array_equal(oracle(paper.x0).u, oracle(paper.x0, paper.belief0).u)  # ignored when right
     with pytest.raises(dm.ShapeError, match=r"belief: expected n = 2, m = 1"):
         oracle(paper.x0, dm.Belief(np.zeros(8), np.eye(8), 2))
+
+
+def test_dual_policy_with_infinite_bounds_and_a_nonconvex_qp_names_the_bounds_and_the_way_out(paper):
+    cost = dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=-np.inf, u_max=np.inf)
+    belief = dm.Belief(dm.vec(np.hstack([paper.A0, paper.B0])), np.eye(6), 2)
+    x = np.array([1.0, 0.0])
+    with pytest.raises(dm.NonConvexError) as info:
+        dm.DualPolicy(cost, alpha=1.0, sigma_w2=paper.system.sigma_w2)(x, belief)
+    assert str(info.value).startswith("cost.u_min, cost.u_max: expected finite input bounds")
+    assert "nonconvex='clip'" in str(info.value)
+    clipped = dm.DualPolicy(cost, alpha=1.0, sigma_w2=paper.system.sigma_w2, nonconvex="clip")(x, belief)
+    assert np.all(np.isfinite(clipped.u)) and float(clipped.alpha) < 1.0

@@ -98,3 +98,43 @@ def test_load_config_errors(tmp_path):
 def test_replace_rejects_unknown_keys():
     with pytest.raises(dm.UnknownKeywordError, match=r"replace: expected keys among .* found unknown \['episodez'\]"):
         paper_config().replace(episodez=3)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# infinite input bounds (TOML inf / -inf)
+
+
+def _unbounded_toml(tmp_path, study_lines: str) -> object:
+    path = tmp_path / "unbounded.toml"
+    path.write_text(f"[cost]\nu_min = [-inf]\nu_max = [inf]\n[study]\nsteps = 4\nepisodes = 2\n{study_lines}\n")
+    return path
+
+
+def test_toml_infinite_bounds_are_accepted_where_every_dual_qp_is_convex(tmp_path):
+    from dualmpc.study.run import run_study
+
+    cfg = load_config(_unbounded_toml(tmp_path, "alpha = 1e-4"))  # < 2.5e-4, L(Sigma_0) positive definite
+    assert cfg.cost.build().u_max.tolist() == [np.inf]
+    ds = run_study(cfg, backend="numpy")
+    assert np.all(np.isfinite(ds["u"].values[..., :-1]))  # the last time slot holds no input (NaN by design)
+
+
+def test_toml_infinite_bounds_with_clip_are_accepted(tmp_path):
+    cfg = load_config(_unbounded_toml(tmp_path, 'alpha = 1.0\nnonconvex = "clip"'))
+    assert cfg.study.nonconvex == "clip"
+
+
+@pytest.mark.parametrize("nonconvex", ["global", "raise"])
+def test_infinite_bounds_with_the_papers_alpha_are_refused_at_config_check(tmp_path, nonconvex):
+    with pytest.raises(dm.ConfigError) as info:
+        load_config(_unbounded_toml(tmp_path, f'alpha = 1.0\nnonconvex = "{nonconvex}"'))
+    msg = str(info.value)
+    assert msg.startswith("cost.u_min, cost.u_max: expected finite input bounds")
+    assert 'study.nonconvex = "clip"' in msg and "study.alpha < 0.00025" in msg
+
+
+def test_nan_bound_in_a_mapping_is_refused_naming_the_key():
+    d = paper_config().to_dict()
+    d["cost"]["u_min"] = [float("nan")]
+    with pytest.raises(dm.NonFiniteError, match="u_min: expected numbers or"):
+        StudyConfig.from_dict(d)

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError, UnknownKeywordError
+from dualmpc.exceptions import InvalidTypeError, NonFiniteError, OutOfRangeError, ShapeError, UnknownKeywordError
 from dualmpc.model.belief import Belief
 from dualmpc.model.information import stage_matrix
 from dualmpc.qp.box import BoxQPSolution
@@ -68,13 +68,17 @@ class MPCCost:
     N : int
         Prediction horizon, ``N >= 1``.
     u_min, u_max : array_like, shape (m,)
-        Input bounds, ``u_min <= u_max`` elementwise (finite); a scalar stands for every input.
+        Input bounds, ``u_min <= u_max`` elementwise; a scalar stands for every input. Infinite bounds
+        (``u_min = -inf``, ``u_max = inf``: unbounded inputs) are accepted; NaN, ``u_min = +inf`` and
+        ``u_max = -inf`` are not. The exact non-convex path of the dual QP needs finite bounds
+        (:class:`~dualmpc.policies.mpc.DualPolicy` says so, naming ``cost.u_min``/``cost.u_max``).
 
     Raises
     ------
-    ShapeError, NotSymmetricError, NotPositiveDefiniteError, OutOfRangeError, InvalidTypeError
-        For an argument of the wrong shape, an asymmetric or indefinite weight, ``N < 1`` or
-        ``u_min > u_max``, a string where a number is expected.
+    ShapeError, NotSymmetricError, NotPositiveDefiniteError, OutOfRangeError, InvalidTypeError, NonFiniteError
+        For an argument of the wrong shape, an asymmetric or indefinite weight, ``N < 1``,
+        ``u_min > u_max``, an empty box (``u_min = +inf`` or ``u_max = -inf``), a NaN bound, a string
+        where a number is expected.
     """
 
     Q: F64
@@ -91,8 +95,18 @@ class MPCCost:
         m = R.shape[0]
         P = v.positive_definite("P", v.array("P", _matrix("P", self.P), (n, n), batch=False))
         N = v.integer("N", self.N, low=1)
-        umin = v.array("u_min", _bound("u_min", self.u_min, m), (m,), batch=False)
-        umax = v.array("u_max", _bound("u_max", self.u_max, m), (m,), batch=False)
+        umin = v.array("u_min", _bound("u_min", self.u_min, m), (m,), batch=False, finite=False)
+        umax = v.array("u_max", _bound("u_max", self.u_max, m), (m,), batch=False, finite=False)
+        for name, val, empty in (("u_min", umin, np.inf), ("u_max", umax, -np.inf)):
+            if np.any(np.isnan(val)):
+                i = int(np.flatnonzero(np.isnan(val))[0])
+                raise NonFiniteError(f"{name}: expected numbers or +-inf, found NaN at index {i}")
+            if np.any(val == empty):
+                i = int(np.flatnonzero(val == empty)[0])
+                raise OutOfRangeError(
+                    f"{name}: expected {'u_min < +inf' if empty > 0 else 'u_max > -inf'} (an empty box otherwise), "
+                    f"found {name}[{i}] = {val[i]:g}"
+                )
         if np.any(umin > umax):
             i = int(np.flatnonzero(umin > umax)[0])
             raise OutOfRangeError(

@@ -189,6 +189,13 @@ class DualPolicy(_PlansWithTheBelief):
         try:
             res, sol = _solve_mpc(cost, x, A, B, L, nonconvex=mode, warm_start=warm_start)
         except NonConvexError as exc:
+            if mode == "global":  # the exact non-convex path refused an infinite bound
+                raise NonConvexError(
+                    "cost.u_min, cost.u_max: expected finite input bounds for a non-convex dual QP (its exact "
+                    f"global solution enumerates the faces of the box), found an infinite bound with alpha = "
+                    f"{self.alpha:g} and lambda_min(L) = {np.min(lam_L):.6g}; give finite bounds, or "
+                    "nonconvex='clip' (alpha clipped to keep the QP convex)"
+                ) from None
             qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
             qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
             safe = float(np.min(max_alpha_pencil(qp_ce.H, qp_w.H)))

@@ -282,7 +282,7 @@ class StudyConfig:
                 f"cost.Q, cost.R: expected sizes n = {system.n}, m = {system.m} to match the system, "
                 f"found n = {cost.n}, m = {cost.m}"
             )
-        self.prior.build(system)
+        _theta0, Sigma0 = self.prior.build(system)
         s = self.study
         v.array("study.x0", s.x0, (system.n,), batch=False)
         v.integer("study.steps", s.steps, low=1)
@@ -310,6 +310,32 @@ class StudyConfig:
         v.integer("study.horizon_max_iter", s.horizon_max_iter, low=1)
         v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
+        _check_infinite_bounds(cost, Sigma0, s.alpha, s.nonconvex, system.sigma_w2)
+
+
+def _check_infinite_bounds(cost: MPCCost, Sigma0: np.ndarray, alpha: float, nonconvex: str, sigma_w2: float) -> None:
+    """Refuse infinite input bounds where a dual QP of the study may be non-convex.
+
+    The exact non-convex path (face enumeration) needs finite bounds. Every study computes the dual
+    QP (for ``S_t``, even when ``dual`` is not an applied method). ``L(Sigma)`` only grows as the
+    posterior covariance shrinks, so ``L(Sigma_0)`` positive definite keeps every dual QP convex and
+    infinite bounds work; otherwise they are refused here, before any work, instead of failing (or
+    giving NaN) in the closed loop.
+    """
+    infinite = [k for k, b in (("cost.u_min", cost.u_min), ("cost.u_max", cost.u_max)) if not np.all(np.isfinite(b))]
+    if not infinite or alpha == 0.0 or nonconvex == "clip":
+        return
+    from dualmpc.model.information import max_alpha_stage
+
+    amax = float(max_alpha_stage(Sigma0, Q=cost.Q, R=cost.R, sigma_w2=sigma_w2))
+    if alpha < amax:
+        return
+    raise ConfigError(
+        f"{', '.join(infinite)}: expected finite input bounds where the dual QP may be non-convex "
+        f"(study.alpha = {alpha:g} >= {amax:.6g}, the largest alpha that keeps L(Sigma_0) positive definite; "
+        "its exact global solution enumerates the faces of a finite box), found an infinite bound; "
+        f'give finite bounds, or study.nonconvex = "clip", or study.alpha < {amax:.6g}'
+    )
 
 
 _SECTION_DOC = {
@@ -334,6 +360,10 @@ def toml_value(val: Any) -> str:
     if isinstance(val, dict):  # an inline table (sweep grids)
         return "{ " + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in val.items()) + " }"
     raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
+
+
+_INFINITE_OK = ("cost.u_min", "cost.u_max")
+"""The config keys whose values may be +-inf."""
 
 
 def _coerce(key: str, value: Any, annotation: Any) -> Any:
@@ -367,7 +397,8 @@ def _coerce(key: str, value: Any, annotation: Any) -> Any:
     if isinstance(value, (str, bool)) or not isinstance(value, (list, tuple, np.ndarray)):
         raise InvalidTypeError(f"{key}: expected a list of numbers, found {type(value).__name__} {value!r}")
     try:
-        arr = v.array(key, value, ())
+        # input bounds may be infinite (unbounded inputs; TOML writes inf and -inf), NaN is refused by MPCCost
+        arr = v.array(key, value, (), finite=key not in _INFINITE_OK)
     except DualMPCError:
         raise
     except Exception as exc:
