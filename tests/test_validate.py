@@ -180,7 +180,7 @@ CASES = [
     ("cost-N-float", lambda: _cost(N=3.0), dm.InvalidTypeError, r"^N: "),
     ("cost-umin-above-umax", lambda: _cost(u_min=5.0, u_max=-5.0), dm.OutOfRangeError, r"^u_min, u_max: "),
     ("cost-umin-nan", lambda: _cost(u_min=NAN), dm.NonFiniteError, r"^u_min: "),
-    ("cost-umax-inf", lambda: _cost(u_max=INF), dm.NonFiniteError, r"^u_max: "),
+    ("cost-umax-minus-inf", lambda: _cost(u_max=-INF), dm.OutOfRangeError, r"^u_max: "),  # +inf is allowed
     ("cost-umin-shape", lambda: _cost(u_min=[-1.0, -2.0]), dm.ShapeError, r"^u_min: "),
     ("cost-umax-string", lambda: _cost(u_max="10"), dm.InvalidTypeError, r"^u_max: "),
     ("cost-from-dict-unknown", lambda: dm.MPCCost.from_dict({**COST_KW, "horizon": 3}), dm.UnknownKeywordError, r"^MPCCost: .*unknown \['horizon'\]"),

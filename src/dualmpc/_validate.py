@@ -129,6 +129,23 @@ def integer(name: str, value: object, *, low: int | None = None, high: int | Non
     return v
 
 
+def batch_shape(**batches: tuple[int, ...]) -> tuple[int, ...]:
+    """The broadcast of the leading (batch) shapes of several arguments, named by keyword.
+
+    Raises
+    ------
+    ShapeError
+        Naming every argument with its batch shape, when they do not broadcast (numpy's own error
+        would come from deep inside the computation and name none of them).
+    """
+    try:
+        return np.broadcast_shapes(*batches.values())
+    except ValueError:
+        names = ", ".join(batches)
+        found = ", ".join(f"{k} {tuple(s)}" for k, s in batches.items())
+        raise ShapeError(f"{names}: expected batch shapes that broadcast together, found {found}") from None
+
+
 def symmetric(name: str, arr: NDArray[np.float64]) -> NDArray[np.float64]:
     """Check that the trailing square matrices of ``arr`` are symmetric; return them symmetrised."""
     if arr.ndim < 2 or arr.shape[-1] != arr.shape[-2]:

@@ -299,3 +299,30 @@ def test_mahalanobis2_by_hand(random_spd):
     ref = np.array([(a[i] - b[i]) @ np.linalg.solve(S[i], a[i] - b[i]) for i in range(4)])
     # Cholesky vs LU solve of well-conditioned (cond <= 20) systems: a few ulps
     np.testing.assert_allclose(dm.mahalanobis2(a, b, S), ref, rtol=1e-12, atol=0)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# batches that do not broadcast
+
+
+def test_belief_refuses_mean_and_covariance_batches_that_do_not_broadcast():
+    from dualmpc.exceptions import ShapeError
+
+    with pytest.raises(ShapeError) as info:
+        dm.Belief(np.zeros((4, 6)), np.broadcast_to(np.eye(6), (3, 6, 6)), 2)
+    assert (
+        str(info.value) == "theta, Sigma: expected batch shapes that broadcast together, found theta (4,), Sigma (3,)"
+    )
+
+
+def test_belief_update_refuses_a_state_batch_that_does_not_broadcast_with_the_belief():
+    from dualmpc.exceptions import ShapeError
+
+    b = dm.Belief(np.zeros((4, 6)), np.eye(6), 2)
+    with pytest.raises(
+        ShapeError, match=r"^x, u, x_next, belief: .* found x \(5,\), u \(5,\), x_next \(5,\), belief \(4,\)$"
+    ):
+        b.update(np.zeros((5, 2)), np.zeros((5, 1)), np.zeros((5, 2)), sigma_w2=1e-3)
+    with pytest.raises(ShapeError, match=r"^x_next: expected shape \(\.\.\., 2,\), found \(4, 3\)$"):
+        b.update(np.zeros((4, 2)), np.zeros((4, 1)), np.zeros((4, 3)), sigma_w2=1e-3)
+    assert b.update(np.zeros(2), np.zeros(1), np.zeros((4, 2)), sigma_w2=1e-3).theta.shape == (4, 6)  # broadcasts

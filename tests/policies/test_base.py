@@ -222,3 +222,27 @@ def test_mpccost_accepts_infinite_bounds_and_ce_mpc_solves_unbounded_inputs(pape
 def test_mpccost_refuses_nan_and_empty_boxes(paper, u_min, u_max, exc, named):
     with pytest.raises(exc, match=named.replace("+", r"\+").replace("(", r"\(")):
         dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=u_min, u_max=u_max)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# batches that do not broadcast; zero states or inputs
+
+
+@pytest.mark.parametrize("kind", ["ce", "dual", "function"])
+def test_policy_call_refuses_a_state_batch_that_does_not_broadcast_with_the_belief(paper, kind):
+    belief = dm.Belief(np.zeros((4, 6)), np.eye(6), 2)
+    pol = {
+        "ce": dm.CEPolicy(paper.cost),
+        "dual": dm.DualPolicy(paper.cost, alpha=1e-4, sigma_w2=paper.system.sigma_w2),
+        "function": dm.as_policy(lambda x, b: np.zeros((*x.shape[:-1], 1)), m=1),
+    }[kind]
+    with pytest.raises(ShapeError) as info:
+        pol(np.zeros((5, 2)), belief)
+    assert str(info.value) == "x, belief: expected batch shapes that broadcast together, found x (5,), belief (4,)"
+
+
+def test_mpccost_refuses_zero_states_or_inputs():
+    with pytest.raises(ShapeError, match=r"^Q: expected shape \(n, n\) with n >= 1 states, found \(0, 0\)$"):
+        dm.MPCCost(Q=np.zeros((0, 0)), R=[[1.0]], P=np.zeros((0, 0)), N=2, u_min=-1.0, u_max=1.0)
+    with pytest.raises(ShapeError, match=r"^R: expected shape \(m, m\) with m >= 1 inputs, found \(0, 0\)$"):
+        dm.MPCCost(Q=np.eye(2), R=np.zeros((0, 0)), P=np.eye(2), N=2, u_min=np.zeros(0), u_max=np.zeros(0))

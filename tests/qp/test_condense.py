@@ -125,3 +125,16 @@ def test_k0_term_is_included(paper):
     L2 = np.diag([3.0, 0.0, 0.0])
     qp2 = dm.condense(paper.A0, paper.B0, paper.x0, L2, np.zeros((2, 2)), 1)
     np.testing.assert_allclose(qp2.c, 3 * paper.x0[0] ** 2, rtol=1e-15)  # x0' Lxx x0, one rounding
+
+
+def test_condense_names_the_arguments_whose_batches_do_not_broadcast():
+    from dualmpc.exceptions import ShapeError
+    from dualmpc.qp.condense import condense
+
+    A, B = np.zeros((4, 2, 2)), np.zeros((4, 2, 1))
+    with pytest.raises(ShapeError, match=r"^A, B, x0, L, P: .* found A \(4,\), B \(4,\), x0 \(5,\), L \(\), P \(\)$"):
+        condense(A, B, np.zeros((5, 2)), np.eye(3), np.eye(2), 3)
+    with pytest.raises(ShapeError, match=r"^x0: expected shape \(\.\.\., 2\), found \(4, 3\)$"):
+        condense(A, B, np.zeros((4, 3)), np.eye(3), np.eye(2), 3)
+    with pytest.raises(ShapeError, match=r"^A, B: expected shapes .* with n, m >= 1"):
+        condense(np.eye(2), np.zeros((2, 0)), np.zeros(2), np.eye(2), np.eye(2), 3)

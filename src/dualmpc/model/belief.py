@@ -161,6 +161,7 @@ def blr_update(
     p = n * d
     th = v.array("theta", theta, (p,))
     S = v.positive_definite("Sigma", v.array("Sigma", Sigma, (p, p)))
+    v.batch_shape(theta=th.shape[:-1], Sigma=S.shape[:-2], z=za.shape[:-1], x_next=xn.shape[:-1])
     return blr_update_unchecked(th, S, za, xn, s2, form)
 
 
@@ -205,6 +206,7 @@ class Belief:
             if p % n or p // n <= n:
                 raise ShapeError(f"theta: expected length n (n + m) with n = {n}, m >= 1, found {p}")
             S = v.positive_definite("Sigma", v.array("Sigma", self.Sigma, (p, p)))
+            v.batch_shape(theta=th.shape[:-1], Sigma=S.shape[:-2])
             object.__setattr__(self, "theta", th)
             object.__setattr__(self, "Sigma", S)
 
@@ -253,9 +255,11 @@ class Belief:
         """The posterior after observing ``x_next`` from ``(x, u)``; see :func:`blr_update`."""
         xa = v.array("x", x, (self.n,))
         ua = v.array("u", u, (self.m,))
+        xn = v.array("x_next", x_next, (self.n,))
+        v.batch_shape(x=xa.shape[:-1], u=ua.shape[:-1], x_next=xn.shape[:-1], belief=self.batch_shape)
         xb, ub = _broadcast_leading(xa, ua)
         z = np.concatenate([xb, ub], axis=-1)
-        th, S = blr_update(self.theta, self.Sigma, z, x_next, sigma_w2=sigma_w2, form=form)
+        th, S = blr_update(self.theta, self.Sigma, z, xn, sigma_w2=sigma_w2, form=form)
         return Belief(th, S, self.n, validate=False)
 
 

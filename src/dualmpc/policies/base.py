@@ -91,8 +91,12 @@ class MPCCost:
     def __post_init__(self) -> None:
         Q = v.positive_definite("Q", v.array("Q", _matrix("Q", self.Q), (None, None), batch=False))
         n = Q.shape[0]
+        if n < 1:
+            raise ShapeError(f"Q: expected shape (n, n) with n >= 1 states, found {Q.shape}")
         R = v.positive_definite("R", v.array("R", _matrix("R", self.R), (None, None), batch=False))
         m = R.shape[0]
+        if m < 1:
+            raise ShapeError(f"R: expected shape (m, m) with m >= 1 inputs, found {R.shape}")
         P = v.positive_definite("P", v.array("P", _matrix("P", self.P), (n, n), batch=False))
         N = v.integer("N", self.N, low=1)
         umin = v.array("u_min", _bound("u_min", self.u_min, m), (m,), batch=False, finite=False)
@@ -362,6 +366,7 @@ def check_call(cost: MPCCost, x: ArrayLike, belief: object, t: object, rng: obje
     """
     xa = check_state(x, cost.n)
     b = check_belief(belief, cost)
+    v.batch_shape(x=xa.shape[:-1], belief=b.batch_shape)
     step = check_step(t)
     check_rng(rng)
     return xa, b, step
@@ -444,6 +449,7 @@ class FunctionPolicy:
         """
         b = _belief_of_size(belief, None, self.m, "the policy's input width")
         xa = check_state(x, b.n)
+        v.batch_shape(x=xa.shape[:-1], belief=b.batch_shape)
         given = {"t": check_step(t), "rng": check_rng(rng)}
         out = self.fn(xa, b, **{k: val for k, val in given.items() if k in self._keywords})
         if isinstance(out, PolicyResult):

@@ -18,6 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from dualmpc import _validate as v
+from dualmpc.exceptions import ShapeError
+
 __all__ = ["CondensedQP", "condense", "condense_stages", "mpc_cost", "predict_states", "prediction_matrices"]
 
 F64 = NDArray[np.float64]
@@ -40,10 +43,25 @@ class CondensedQP:
     c: F64
 
 
+def _check_sizes(A: F64, B: F64, x0: F64, L: F64, P: F64, *, stages: bool = False) -> None:
+    """Sizes and batch shapes of the condensing arguments: :class:`ShapeError` naming them, not numpy's error."""
+    if A.ndim < 2 or B.ndim < 2 or A.shape[-2:] != (B.shape[-2], B.shape[-2]) or min(B.shape[-2:]) < 1:
+        raise ShapeError(f"A, B: expected shapes (..., n, n), (..., n, m) with n, m >= 1, found {A.shape}, {B.shape}")
+    n, m = B.shape[-2:]
+    lk = 3 if stages else 2
+    if x0.ndim < 1 or x0.shape[-1] != n:
+        raise ShapeError(f"x0: expected shape (..., {n}), found {x0.shape}")
+    if L.ndim < lk or L.shape[-2:] != (n + m, n + m):
+        raise ShapeError(f"L: expected shape (...,{' N,' if stages else ''} {n + m}, {n + m}), found {L.shape}")
+    if P.ndim < 2 or P.shape[-2:] != (n, n):
+        raise ShapeError(f"P: expected shape (..., {n}, {n}), found {P.shape}")
+    v.batch_shape(A=A.shape[:-2], B=B.shape[:-2], x0=x0.shape[:-1], L=L.shape[:-lk], P=P.shape[:-2])
+
+
 def prediction_matrices(A: F64, B: F64, N: int) -> tuple[F64, F64]:
     """``Omega`` (..., (N+1) n, n) and ``Gamma`` (..., (N+1) n, N m) with ``X = Omega x0 + Gamma U``."""
     n, m = B.shape[-2], B.shape[-1]
-    batch = np.broadcast_shapes(A.shape[:-2], B.shape[:-2])
+    batch = v.batch_shape(A=A.shape[:-2], B=B.shape[:-2])
     A = np.broadcast_to(A, (*batch, n, n))
     B = np.broadcast_to(B, (*batch, n, m))
     Omega = np.empty((*batch, N + 1, n, n))
@@ -80,7 +98,13 @@ def condense(A: F64, B: F64, x0: F64, L: F64, P: F64, N: int) -> CondensedQP:
     Returns
     -------
     CondensedQP
+
+    Raises
+    ------
+    ShapeError
+        Sizes that do not match, or batch shapes that do not broadcast (naming the arguments and their shapes).
     """
+    _check_sizes(A, B, x0, L, P)
     n, m = B.shape[-2], B.shape[-1]
     Omega, Gamma = prediction_matrices(A, B, N)
     # Gamma's rows split per time step: G_k (n, N m), O_k (n, n)
@@ -146,6 +170,7 @@ def condense_stages(A: F64, B: F64, x0: F64, Ls: F64, P: F64, N: int) -> Condens
     -------
     CondensedQP
     """
+    _check_sizes(A, B, x0, Ls, P, stages=True)
     n, m = B.shape[-2], B.shape[-1]
     Omega, Gamma = prediction_matrices(A, B, N)
     G = Gamma.reshape(*Gamma.shape[:-2], N + 1, n, N * m)
