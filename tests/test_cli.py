@@ -172,3 +172,36 @@ def test_reproducible_from_the_command(tmp_path):
         Path(tmp_path / "a" / "report.md").read_text().split("\n", 3)[2]
         == Path(tmp_path / "b" / "report.md").read_text().split("\n", 3)[2]
     )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# messages and exit 2 instead of tracebacks
+
+
+@pytest.mark.parametrize("command", ["paper", "sweep"])
+def test_a_config_file_that_is_not_utf8_exits_2(tmp_path, capsys, command):
+    cfg = tmp_path / "latin1.toml"
+    cfg.write_bytes("[study]\n# Gr\xfc\xdfe\nsteps = 3\n".encode("latin-1"))
+    out = tmp_path / "o"
+    assert main([command, "--config", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dualmpc: error: ") and "expected UTF-8 text, found an undecodable byte at offset" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [["paper"], ["sweep", "--preset", "alpha"]])
+def test_a_bad_dualmpc_threads_exits_2_naming_it(tmp_path, capsys, monkeypatch, command):
+    monkeypatch.setenv("DUALMPC_THREADS", "lots")
+    out = tmp_path / "o"
+    assert main([*command, "--steps", "2", "--episodes", "1", "--out", str(out)]) == 2
+    assert "dualmpc: error: DUALMPC_THREADS: expected a positive integer, found 'lots'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_full_study_far_too_large_for_memory_exits_2_with_the_summary_hint(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["paper", "--full", "--episodes", str(10**9), "--no-figures", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "study.episodes: expected a full-form study that fits in memory, found about" in err
+    assert "--summary" in err
+    assert list(out.iterdir()) == []

@@ -3,14 +3,23 @@
 from __future__ import annotations
 
 import functools
+import numbers
 import os
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Literal
 
-from dualmpc.exceptions import OutOfRangeError
+from dualmpc.exceptions import ConfigError, OutOfRangeError
 
-__all__ = ["SMALL_WORK", "Backend", "default_threads", "numba_available", "resolve_backend", "run_split"]
+__all__ = [
+    "SMALL_WORK",
+    "Backend",
+    "available_memory",
+    "default_threads",
+    "numba_available",
+    "resolve_backend",
+    "run_split",
+]
 
 Backend = Literal["auto", "numba", "numpy"]
 
@@ -60,10 +69,22 @@ def resolve_backend(
 
 
 def default_threads() -> int:
-    """Worker threads for the compiled kernels: ``DUALMPC_THREADS`` or the number of usable cores."""
+    """Worker threads for the compiled kernels: ``DUALMPC_THREADS`` or the number of usable cores.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``DUALMPC_THREADS``, when it is set to anything but a positive integer.
+    """
     env = os.environ.get("DUALMPC_THREADS")
-    if env:
-        return max(1, int(env))
+    if env is not None and env.strip():
+        try:
+            value = int(env)
+        except ValueError:
+            raise ConfigError(f"DUALMPC_THREADS: expected a positive integer, found {env!r}") from None
+        if value < 1:
+            raise ConfigError(f"DUALMPC_THREADS: expected a positive integer, found {value}")
+        return value
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not on Linux
@@ -77,8 +98,15 @@ def run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block
     block size nor the thread count changes any number. The main thread waits with a timeout,
     so Ctrl-C is handled within one block: pending blocks are cancelled, running ones finish,
     and ``KeyboardInterrupt`` propagates.
+
+    Raises
+    ------
+    OutOfRangeError
+        Naming ``threads``, when it is not an integer >= 1 (it is never clamped silently).
     """
-    threads = max(1, min(threads, total))
+    if isinstance(threads, bool) or not isinstance(threads, numbers.Integral) or threads < 1:
+        raise OutOfRangeError(f"threads: expected an integer >= 1, found {threads!r}")
+    threads = max(1, min(int(threads), total))
     starts = list(range(0, total, max(1, block)))
     if threads == 1 or len(starts) <= 1:
         # no pool for a single block or thread (a pool costs ~0.2 ms to start); Ctrl-C is
@@ -102,3 +130,21 @@ def run_split(fn: Callable[[int, int], None], total: int, threads: int, *, block
         pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown(wait=True)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to a new allocation: ``MemAvailable`` of ``/proc/meminfo``, else physical memory.
+
+    ``None`` where neither can be read.
+    """
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES")) * int(os.sysconf("SC_PAGE_SIZE"))
+    except (AttributeError, ValueError, OSError):  # pragma: no cover - not POSIX
+        return None

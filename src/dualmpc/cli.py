@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from dualmpc._files import check_writable_folder, write_text_atomic
+from dualmpc._runtime import default_threads
 from dualmpc.exceptions import DualMPCError
 
 __all__ = ["main"]
@@ -151,6 +152,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if changes:
         cfg = cfg.replace(**changes)
     out: Path = args.out
+    default_threads()  # a bad DUALMPC_THREADS fails here, not only once a compiled kernel runs
     check_writable_folder(out)
 
     from dualmpc.results.io import write_results
@@ -214,6 +216,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     if changes or args.chunk_episodes is not None:
         sweep = sweep.replace(chunk_episodes=args.chunk_episodes, **changes)
     check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made
+    default_threads()  # so does a bad DUALMPC_THREADS (the workers inherit it)
     out: Path = args.out if args.out is not None else Path(sweep.out or Path("results") / "sweep")
     check_writable_folder(out)
     command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)

@@ -234,3 +234,29 @@ def test_methods_subset_and_no_post_learning():
 def test_run_study_rejects_non_config():
     with pytest.raises(dm.InvalidTypeError, match="config: expected a StudyConfig"):
         run_study({"study": {}})  # type: ignore[arg-type]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# refused before any work: threads, a full form too large for memory
+
+
+@pytest.mark.parametrize("threads", [0, -2])
+def test_run_study_refuses_threads_below_one(threads):
+    from dualmpc.exceptions import OutOfRangeError
+
+    cfg = paper_config().replace(episodes=1, steps=2)
+    with pytest.raises(OutOfRangeError, match=rf"^threads: expected an integer >= 1, found {threads}$"):
+        run_study(cfg, threads=threads)
+
+
+def test_a_full_form_far_too_large_for_memory_is_refused_before_it_runs():
+    from dualmpc.exceptions import OutOfRangeError
+    from dualmpc.study.run import full_form_bytes
+
+    cfg = paper_config().replace(episodes=10**9)
+    assert full_form_bytes(cfg) > 10**14  # about 170 TB: more than any machine this runs on
+    with pytest.raises(OutOfRangeError) as info:
+        run_study(cfg)
+    msg = str(info.value)
+    assert msg.startswith("study.episodes: expected a full-form study that fits in memory, found about ")
+    assert "dualmpc paper --summary" in msg

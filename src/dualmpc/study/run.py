@@ -23,8 +23,8 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc import _validate as v
-from dualmpc._runtime import Backend, resolve_backend
-from dualmpc.exceptions import InvalidTypeError
+from dualmpc._runtime import Backend, available_memory, resolve_backend
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.model.belief import mat
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
@@ -36,7 +36,7 @@ from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_d
 from dualmpc.study.post_learning import simulate_post_learning
 from dualmpc.study.spec import LearningSpec
 
-__all__ = ["run_study", "SUMMARY_THRESHOLD"]
+__all__ = ["run_study", "full_form_bytes", "SUMMARY_THRESHOLD"]
 
 SUMMARY_THRESHOLD = 2000
 """``dualmpc paper`` switches to the summary form above this many episodes (unless told otherwise)."""
@@ -67,6 +67,36 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         horizon_tol=s.horizon_tol,
     )
     return system, cost, spec
+
+
+def full_form_bytes(cfg: StudyConfig, episodes: int | None = None) -> int:
+    """An estimate of the bytes the full form of a study holds (its traces, float64), before any is allocated.
+
+    Per applied method, episode and time: the state (n), five inputs (m each), ``theta_hat`` (p),
+    ``Sigma`` (p^2) and about 20 scalars; per model of the post-learning evaluation, the state, input and
+    two scalars; and the learning noise. The study holds about this much at once while it builds the
+    Dataset (a lower bound of its peak).
+    """
+    system = cfg.system.build()
+    s = cfg.study
+    E = s.episodes if episodes is None else episodes
+    n, m, p, T1 = system.n, system.m, system.p, s.steps + 1
+    per_pair = T1 * (n + 5 * m + p + p * p + 20)
+    post = (len(s.methods) + 1) * T1 * (n + m + 2) if s.post_learning else 0
+    return 8 * E * (len(s.methods) * per_pair + post + T1 * n)
+
+
+def _check_fits_in_memory(cfg: StudyConfig, episodes: int) -> None:
+    need = full_form_bytes(cfg, episodes)
+    have = available_memory()
+    if have is not None and need > have:
+        s = cfg.study
+        raise OutOfRangeError(
+            f"study.episodes: expected a full-form study that fits in memory, found about {need / 2**30:.3g} GiB "
+            f"of traces ({len(s.methods)} methods x {episodes} episodes x {s.steps + 1} times, p = "
+            f"{cfg.system.build().p} parameters) against {have / 2**30:.3g} GiB available; use the summary form "
+            "(summary=True; dualmpc paper --summary), or fewer episodes"
+        )
 
 
 _Inputs = tuple[NDArray[np.float64], dict[str, NDArray[np.float64]], NDArray[np.float64] | None]
@@ -221,6 +251,8 @@ def run_study(
         raise InvalidTypeError(f"config: expected a StudyConfig, found {type(cfg).__name__}")
     cfg.validate()
     chunk = v.integer("chunk_episodes", chunk_episodes, low=1)
+    if threads is not None:
+        v.integer("threads", threads, low=1)
     ep_lo, ep_hi = (0, cfg.study.episodes) if episode_range is None else episode_range
     ep_lo = v.integer("episode_range[0]", ep_lo, low=0)
     ep_hi = v.integer("episode_range[1]", ep_hi, low=ep_lo + 1, high=cfg.study.episodes)
@@ -250,6 +282,7 @@ def run_study(
     }
 
     if not summary:
+        _check_fits_in_memory(cfg, ep_hi - ep_lo)
         episodes = np.arange(ep_lo, ep_hi)
         learn, noise, post, post_E = _run_episodes(
             cfg, spec, episodes, backend=used, threads=threads, store_belief=True, specialize=spz
