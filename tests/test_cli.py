@@ -205,3 +205,20 @@ def test_a_full_study_far_too_large_for_memory_exits_2_with_the_summary_hint(tmp
     assert "study.episodes: expected a full-form study that fits in memory, found about" in err
     assert "--summary" in err
     assert list(out.iterdir()) == []
+
+
+def test_a_seed_the_results_file_cannot_hold_exits_2_before_the_study(tmp_path, capsys):
+    cfg = tmp_path / "big_seed.toml"
+    cfg.write_text(f"[study]\nseed = {2**70}\nsteps = 2\nepisodes = 1\n")
+    out = tmp_path / "o"
+    assert main(["paper", "--config", str(cfg), "--no-figures", "--out", str(out)]) == 2
+    assert f"dualmpc: error: study.seed: expected an integer <= {2**63 - 1}, found {2**70}" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_argument_that_is_not_utf8_fails_before_the_study_not_at_the_write(tmp_path, capsys):
+    out = tmp_path / "o\udcff"  # a folder name with an undecodable byte: fine on Linux, not in a netCDF attribute
+    assert main(["paper", "--steps", "2", "--episodes", "1", "--no-figures", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "dualmpc: error: command: expected a value a netCDF attribute can hold" in err
+    assert not (out / "results.nc").exists()

@@ -165,6 +165,10 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
             "(summary form; --full keeps every trace)",
             file=sys.stderr,
         )
+    command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
+    from dualmpc.results.io import check_attrs_writable
+
+    check_attrs_writable({"command": command})  # e.g. undecodable bytes in an argument: fail now, not after the study
     bar = _progress_bar(total=cfg.study.episodes)
 
     def progress(done: int, total: int) -> None:
@@ -178,7 +182,6 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         if bar is not None:
             bar.close()
     t_study = time.perf_counter()
-    command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
     ds.attrs["command"] = command
     wait_figures = None
     if not args.no_figures:

@@ -260,3 +260,29 @@ def test_a_full_form_far_too_large_for_memory_is_refused_before_it_runs():
     msg = str(info.value)
     assert msg.startswith("study.episodes: expected a full-form study that fits in memory, found about ")
     assert "dualmpc paper --summary" in msg
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# what the results file cannot store fails before the first step
+
+
+def test_a_seed_beyond_64_bits_is_refused_before_the_study_runs():
+    from dualmpc.exceptions import OutOfRangeError
+
+    with pytest.raises(OutOfRangeError) as info:
+        run_study(paper_config().replace(seed=2**70, episodes=1, steps=2))
+    assert str(info.value) == f"study.seed: expected an integer <= {2**63 - 1}, found {2**70}"
+    assert run_study(paper_config().replace(seed=2**63 - 1, episodes=1, steps=2)).attrs["seed"] == 2**63 - 1
+
+
+def test_attributes_the_results_file_cannot_hold_are_named_by_the_dry_write():
+    from dualmpc.exceptions import ConfigError
+    from dualmpc.results.io import check_attrs_writable
+
+    check_attrs_writable({"seed": 2**63, "command": "dualmpc paper", "theta_star": [1.0, 2.0]})
+    with pytest.raises(ConfigError, match=r"^study\.seed: expected a value a netCDF attribute can hold"):
+        check_attrs_writable({"title": "ok", "seed": 2**70}, names={"seed": "study.seed"})
+    with pytest.raises(
+        ConfigError, match=r"^command: expected a value a netCDF attribute can hold .* found 'a\\udcff'"
+    ):
+        check_attrs_writable({"command": "a\udcff"})

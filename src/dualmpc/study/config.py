@@ -287,7 +287,7 @@ class StudyConfig:
         v.array("study.x0", s.x0, (system.n,), batch=False)
         v.integer("study.steps", s.steps, low=1)
         v.integer("study.episodes", s.episodes, low=1)
-        v.integer("study.seed", s.seed, low=0)
+        v.integer("study.seed", s.seed, low=0, high=SEED_MAX)  # TOML and the results file hold 64-bit integers
         v.scalar("study.alpha", s.alpha, low=0.0)
         v.scalar("study.eps", s.eps, low=0.0, low_open=True)
         if not s.methods or any(mth not in ALL_METHODS for mth in s.methods) or len(set(s.methods)) != len(s.methods):
@@ -337,6 +337,9 @@ def _check_infinite_bounds(cost: MPCCost, Sigma0: np.ndarray, alpha: float, nonc
         f'give finite bounds, or study.nonconvex = "clip", or study.alpha < {amax:.6g}'
     )
 
+
+SEED_MAX = 2**63 - 1
+"""The largest ``study.seed``: a TOML integer is 64-bit signed, so ``config.toml`` can give it back."""
 
 _SECTION_DOC = {
     "system": "true system x+ = A x + B u + w, w ~ N(0, sigma_w2 I); name = 'double_integrator', 'custom' (give A, B) "

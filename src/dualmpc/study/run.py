@@ -28,6 +28,7 @@ from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.model.belief import mat
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
+from dualmpc.results.io import check_attrs_writable
 from dualmpc.results.running import RunningSummary
 from dualmpc.study.closed_loop import simulate_learning
 from dualmpc.study.config import StudyConfig, paper_config
@@ -281,6 +282,7 @@ def run_study(
         "backend": used,
     }
 
+    check_attrs_writable({**attrs, "form": "summary", "chunk_episodes": chunk}, names={"seed": "study.seed"})
     if not summary:
         _check_fits_in_memory(cfg, ep_hi - ep_lo)
         episodes = np.arange(ep_lo, ep_hi)
