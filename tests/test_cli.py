@@ -222,3 +222,45 @@ def test_an_argument_that_is_not_utf8_fails_before_the_study_not_at_the_write(tm
     err = capsys.readouterr().err
     assert "dualmpc: error: command: expected a value a netCDF attribute can hold" in err
     assert not (out / "results.nc").exists()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# report and plot on a file that is not a study's results
+
+
+def _tiny_sweep_file(tmp_path: Path) -> Path:
+    from dualmpc.sweep import SweepConfig, run_sweep
+
+    base = paper_config().replace(steps=3, episodes=2)
+    out = tmp_path / "sw"
+    run_sweep(SweepConfig.create(base, grid={"study.alpha": [1e-3, 1.0]}), out=out, scheduler="serial")
+    return out / "sweep.nc"
+
+
+@pytest.mark.parametrize("command", ["report", "plot"])
+def test_report_and_plot_refuse_a_sweep_file_and_say_which_command_reads_it(tmp_path, capsys, command):
+    path = _tiny_sweep_file(tmp_path)
+    before = sorted(p.name for p in path.parent.iterdir())
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(
+        f"dualmpc: error: results file {path}: expected a study's results (form 'full' or 'summary'), "
+    )
+    assert "found a sweep's merged file (form 'sweep', 2 points over alpha)" in err
+    assert f"`dualmpc sweep --config {path.parent / 'sweep_config.toml'}`" in err
+    assert sorted(p.name for p in path.parent.iterdir()) == before  # no report.md, no figures
+
+
+@pytest.mark.parametrize("command", ["report", "plot"])
+def test_report_and_plot_refuse_a_netcdf_file_of_another_program(tmp_path, capsys, command):
+    import xarray as xr
+
+    path = tmp_path / "other.nc"
+    xr.Dataset({"temperature": ("time", np.arange(3.0))}, attrs={"institution": "elsewhere"}).to_netcdf(
+        path, engine="h5netcdf"
+    )
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"results file {path}: expected a dualmpc results file (attribute form = 'full' or 'summary'), " in err
+    assert "found a netCDF file of another program (attributes: institution)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.nc"]

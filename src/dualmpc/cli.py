@@ -319,9 +319,9 @@ def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | Non
 
 def _cmd_plot(args: argparse.Namespace) -> int:
     from dualmpc.plots.paper import save_figures
-    from dualmpc.results.io import read_results
+    from dualmpc.results.io import STUDY_FORMS, read_results
 
-    ds = read_results(args.file)
+    ds = read_results(args.file, forms=STUDY_FORMS)
     out = args.out if args.out is not None else args.file.parent
     check_writable_folder(out)
     for path in save_figures(ds, out):
@@ -330,9 +330,9 @@ def _cmd_plot(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from dualmpc.results.io import read_results
+    from dualmpc.results.io import STUDY_FORMS, read_results
 
-    ds = read_results(args.file)
+    ds = read_results(args.file, forms=STUDY_FORMS)
     out = args.out if args.out is not None else args.file.parent
     check_writable_folder(out)
     path = _write_report(ds, out, ds.attrs.get("command"))
