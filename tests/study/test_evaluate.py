@@ -138,3 +138,44 @@ def test_a_users_randomised_function_gets_the_episode_generator(cfg):
     _same(a, evaluate_policy(jittered, config=cfg, batched=False))  # called per episode either way
     assert np.all(a["S"].values[:, :25] > 0.0)  # it differs from CE by its jitter
     np.testing.assert_allclose(a["G"].values[:, :25], 0.0, atol=1e-9)  # a common draw: Sigma enters only via CE
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# inputs outside the box
+
+
+def _kick(x, belief, *, t):
+    """A policy that leaves the box (|u| <= 10) at step 2, episode 1 only."""
+    u = np.clip(-(2.0 * x[..., 0] + x[..., 1])[..., None], -10.0, 10.0)
+    if t == 2:
+        u = u.copy()
+        u[1] = 1e6
+    return u
+
+
+def test_an_input_outside_the_box_is_refused_naming_step_episode_and_value(cfg):
+    with pytest.raises(dm.OutOfRangeError) as info:
+        evaluate_policy(_kick, config=cfg)
+    assert str(info.value) == (
+        "policy output u: expected inputs within the box cost.u_min <= u <= cost.u_max ([-10, 10] for input 0), "
+        "found u[0] = 1e+06 at step t = 2, episode 1; pass out_of_box='clip' to clip such inputs to the box and "
+        "count them"
+    )
+
+
+def test_out_of_box_clip_clips_and_flags_the_input(cfg):
+    ds = evaluate_policy(_kick, config=cfg, out_of_box="clip")
+    flags = ds["u_clipped"].values
+    assert flags.dtype == np.int8 and flags.sum() == 1 and flags[1, 2] == 1
+    assert ds.attrs["u_clipped_count"] == 1 and ds.attrs["out_of_box"] == "clip"
+    assert float(ds["u"].values[1, 2, 0]) == 10.0  # applied as the box's bound
+    assert np.nanmax(np.abs(ds["u"].values)) <= 10.0
+    with pytest.raises(dm.OutOfRangeError, match=r"^out_of_box: expected 'raise' or 'clip', found 'ignore'$"):
+        evaluate_policy(_kick, config=cfg, out_of_box="ignore")
+
+
+def test_a_policy_inside_the_box_is_unchanged_by_out_of_box(cfg):
+    inside = evaluate_policy(lambda x, b: np.clip(-x[..., :1], -10, 10), config=cfg)
+    clipped = evaluate_policy(lambda x, b: np.clip(-x[..., :1], -10, 10), config=cfg, out_of_box="clip")
+    np.testing.assert_array_equal(inside["u"].values, clipped["u"].values)  # exact: nothing was clipped
+    assert clipped.attrs["u_clipped_count"] == 0 and "u_clipped" not in inside

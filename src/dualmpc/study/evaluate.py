@@ -34,14 +34,17 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import InvalidTypeError, ShapeError
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from dualmpc.model.belief import Belief, blr_update_unchecked
 from dualmpc.policies.base import Policy, as_policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise
 
-__all__ = ["evaluate_policy"]
+__all__ = ["BOX_TOL", "evaluate_policy"]
+
+BOX_TOL = 1e-9
+"""Inputs within ``BOX_TOL * max(1, |bound|)`` outside the box count as inside (a QP solver's rounding)."""
 
 F64 = NDArray[np.float64]
 Streams = Callable[[int], list[np.random.Generator]]
@@ -76,12 +79,35 @@ def _call(policy: Policy, x: F64, belief: Belief, m: int, batched: bool, name: s
     return np.stack(rows)
 
 
+def _outside(u: F64, lo: F64, hi: F64) -> NDArray[np.bool_]:
+    """Which rows of ``u`` (E, m) lie outside the box beyond :data:`BOX_TOL`."""
+    tol_lo = BOX_TOL * np.maximum(1.0, np.abs(np.where(np.isfinite(lo), lo, 0.0)))
+    tol_hi = BOX_TOL * np.maximum(1.0, np.abs(np.where(np.isfinite(hi), hi, 0.0)))
+    return np.any((u < lo - tol_lo) | (u > hi + tol_hi), axis=-1)
+
+
+def _in_box(u: F64, cost: Any, mode: str, name: str, t: int) -> tuple[F64, NDArray[np.bool_]]:
+    """``u`` checked against the input box: refused (``"raise"``) or clipped (``"clip"``), with the rows outside."""
+    out = _outside(u, cost.u_min, cost.u_max)
+    if mode == "raise" and np.any(out):
+        e = int(np.flatnonzero(out)[0])
+        row = u[e]
+        j = int(np.flatnonzero((row < cost.u_min) | (row > cost.u_max))[0])
+        raise OutOfRangeError(
+            f"{name}: expected inputs within the box cost.u_min <= u <= cost.u_max "
+            f"([{cost.u_min[j]:g}, {cost.u_max[j]:g}] for input {j}), found u[{j}] = {row[j]:g} at step t = {t}, "
+            f"episode {e}; pass out_of_box='clip' to clip such inputs to the box and count them"
+        )
+    return (np.clip(u, cost.u_min, cost.u_max) if np.any(out) else u), out
+
+
 def evaluate_policy(
     policy: Callable[..., Any],
     *,
     config: StudyConfig | None = None,
     blind: Callable[..., Any] | None = None,
     batched: bool = True,
+    out_of_box: str = "raise",
 ) -> xr.Dataset:
     """Run ``policy`` in closed loop and compute its separation and validation metrics.
 
@@ -100,6 +126,14 @@ def evaluate_policy(
     batched : bool
         Call the policies once per step for all episodes (default) or once per episode. A randomised
         policy is called once per episode either way (module docstring), so both give the same numbers.
+    out_of_box : {"raise", "clip"}
+        What an input outside the box ``cost.u_min <= u <= cost.u_max`` gets (beyond :data:`BOX_TOL`), from
+        the policy, its blind counterpart or the policy at ``(1 + eps) Sigma``: ``"raise"`` (default) refuses
+        it with :class:`~dualmpc.exceptions.OutOfRangeError` naming the step, episode and value; ``"clip"``
+        clips it to the box (the true system gets the clipped input, as an actuator would) and records
+        the variable ``u_clipped`` (episode, time; 1 where the policy's applied input was clipped) and the
+        attributes ``u_clipped_count`` (applied inputs clipped) and ``u_other_clipped_count`` (the blind
+        counterpart's and the perturbed policy's).
 
     Returns
     -------
@@ -114,7 +148,11 @@ def evaluate_policy(
         ``policy`` or ``blind`` is not callable, ``config`` is not a :class:`StudyConfig`.
     ShapeError
         A policy's output is not of shape ``(m,)`` per episode.
+    OutOfRangeError
+        An input outside the box with ``out_of_box="raise"``, or an unknown ``out_of_box``.
     """
+    if out_of_box not in ("raise", "clip"):
+        raise OutOfRangeError(f"out_of_box: expected 'raise' or 'clip', found {out_of_box!r}")
     if not callable(policy):
         raise InvalidTypeError(f"policy: expected a callable (x, belief) -> u, found {type(policy).__name__}")
     if blind is not None and not callable(blind):
@@ -143,6 +181,8 @@ def evaluate_policy(
     E_par = np.empty((E, T + 1))
     trS = np.empty((E, T + 1))
     theta_star = system.theta
+    clipped = np.zeros((E, T + 1), dtype=bool)
+    other_clipped = 0
     for t in range(T + 1):
         xs[:, t] = x
         E_par[:, t] = np.linalg.norm(theta - theta_star, axis=-1)
@@ -154,6 +194,10 @@ def evaluate_policy(
         u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs)
         u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy", t, rngs)
         u_o = oracle(x).u
+        u, clipped[:, t] = _in_box(u, cost, out_of_box, "policy output u", t)
+        u_b, out_b = _in_box(u_b, cost, out_of_box, "blind output u", t)
+        u_e, out_e = _in_box(u_e, cost, out_of_box, "policy output u at (1 + eps) Sigma", t)
+        other_clipped += int(out_b.sum() + out_e.sum())
         for key, val in (("u", u), ("u_blind", u_b), ("u_eps", u_e), ("u_oracle", u_o)):
             per_input[key][:, t] = val
         scal["S"][:, t] = np.linalg.norm(u - u_b, axis=-1)  # eq. (24)
@@ -187,4 +231,10 @@ def evaluate_policy(
         },
     )
     ds.attrs.update({"config_toml": cfg.to_toml(), "seed": int(s.seed), "blind": "CE MPC" if blind is None else "user"})
+    ds.attrs["out_of_box"] = out_of_box
+    if out_of_box == "clip":
+        ds["u_clipped"] = (dims, clipped.astype(np.int8))
+        ds["u_clipped"].attrs["long_name"] = "1 where the policy's input was outside the box and clipped to it"
+        ds.attrs["u_clipped_count"] = int(clipped.sum())
+        ds.attrs["u_other_clipped_count"] = other_clipped
     return ds
