@@ -96,3 +96,37 @@ def three_state_two_input_config(**study: object) -> StudyConfig:
             "study": {"x0": [1.0, 0.0, -0.5], **study},
         }
     )
+
+
+def live_processes(*, group: int | None = None, parent: int | None = None) -> list[int]:
+    """PIDs of live (not zombie) processes in process group ``group`` or with parent ``parent``, read from /proc."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:  # ended meanwhile
+            continue
+        fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) ": state, ppid, pgrp, ...
+        state, ppid, pgrp = fields[0], int(fields[1]), int(fields[2])
+        if state in ("Z", "X"):
+            continue
+        if (group is not None and pgrp == group) or (parent is not None and ppid == parent):
+            found.append(int(entry.name))
+    return found
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a ``python -m dualmpc`` subprocess: this checkout's sources first on the path."""
+    env = dict(os.environ)
+    src = str(SRC.parent)
+    env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    return env
+
+
+def default_sigint() -> None:
+    """``preexec_fn`` of a child that must get Python's usual Ctrl-C (a background shell job starts it ignored)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)

@@ -96,3 +96,53 @@ def test_command_writes_results_and_resumes(tmp_path, capsys):
     assert main([*args[:-4], "--out", str(tmp_path / "never"), "--scheduler", "nope"]) == 2
     assert "scheduler: expected" in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# kill -9 of the coordinator: no orphaned workers, and the resumed sweep is bit-identical
+
+
+@pytest.mark.slow
+def test_kill_9_of_the_coordinator_leaves_no_workers_and_resume_is_bit_identical(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.helpers import child_env, default_sigint, live_processes
+
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text(
+        '[study]\nsteps = 30\nepisodes = 40\n[sweep]\nchunk_episodes = 5\ngrid = { "study.alpha" = [1e-3, 1e-2, 1.0] }\n'
+    )
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "dualmpc", "sweep", "--config", str(cfg), "--workers", "2", "--no-figures"]
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=child_env(),
+        start_new_session=True, preexec_fn=default_sigint,
+    )  # fmt: skip
+    # wait until units are being computed: the workers are up and the first unit files appear
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(live_processes(parent=proc.pid)) >= 2 and any((out / "units").glob("*.npz")):
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, "the sweep finished before it could be killed"
+    assert len(live_processes(parent=proc.pid)) >= 2
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(timeout=10)
+    proc.stderr.close()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and live_processes(group=proc.pid):
+        time.sleep(0.2)
+    assert live_processes(group=proc.pid) == [], "worker processes outlived the killed coordinator by 10 s"
+    assert not (out / "sweep.nc").exists()
+    done_before = len(list((out / "units").glob("*.npz")))
+    assert 0 < done_before < 24
+    # resume, then compare with an uninterrupted run (in this process, serial: the same bits, D-SWEEP-EXACT)
+    resumed = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, env=child_env(), timeout=120)
+    assert resumed.returncode == 0, resumed.stderr
+    assert f"resuming {out}: {done_before} of 24 units already done" in resumed.stderr
+    ref = run_sweep(load_sweep_config(cfg), out=tmp_path / "ref", scheduler="serial")
+    assert_same_sweep(read_sweep(out / "sweep.nc"), ref)

@@ -17,7 +17,9 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -104,8 +106,42 @@ def check_scheduler(scheduler: Any) -> str:
     )
 
 
-def _ignore_sigint() -> None:  # pragma: no cover - runs in the worker processes
+ORPHAN_POLL_S = 1.0
+"""How often a worker checks that its coordinator is alive (the fallback of ``PR_SET_PDEATHSIG``)."""
+
+
+def _exit_with_coordinator(coordinator: int) -> None:  # pragma: no cover - runs in the worker processes
+    """End this worker when the coordinator (process ``coordinator``) dies, even by SIGKILL.
+
+    On Linux the kernel sends SIGTERM at the parent's death (``prctl(PR_SET_PDEATHSIG)``); the parent is
+    checked right after, since it may have died before the call. Everywhere, a daemon thread also compares
+    ``os.getppid()`` with the coordinator every :data:`ORPHAN_POLL_S` seconds and exits at once
+    (``os._exit``) when it differs: an orphan is adopted by another process.
+    """
+    if os.getppid() != coordinator:
+        os._exit(143)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            pr_set_pdeathsig = 1
+            libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+            if os.getppid() != coordinator:  # died before prctl took effect
+                os._exit(143)
+
+    def watch() -> None:
+        while True:
+            time.sleep(ORPHAN_POLL_S)
+            if os.getppid() != coordinator:
+                os._exit(143)
+
+    threading.Thread(target=watch, name="dualmpc-orphan-watch", daemon=True).start()
+
+
+def _init_worker(coordinator: int) -> None:  # pragma: no cover - runs in the worker processes
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with_coordinator(coordinator)
 
 
 OnResult = Callable[[UnitTask, dict[str, Any]], None]
@@ -141,7 +177,7 @@ def _run_serial(tasks: list[UnitTask], points: Sequence[SweepPoint], on_result: 
 
 def _run_processes(tasks: list[UnitTask], points: Sequence[SweepPoint], workers: int, on_result: OnResult) -> None:
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_ignore_sigint)
+    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),))
     # Workers are spawned by submit(); with SIGINT ignored meanwhile they start with it ignored (kept across
     # exec), so Ctrl-C reaches only this process, which stops them (below) instead of tracebacks from each.
     main_thread = threading.current_thread() is threading.main_thread()
