@@ -264,3 +264,14 @@ def test_report_and_plot_refuse_a_netcdf_file_of_another_program(tmp_path, capsy
     assert f"results file {path}: expected a dualmpc results file (attribute form = 'full' or 'summary'), " in err
     assert "found a netCDF file of another program (attributes: institution)" in err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["other.nc"]
+
+
+def test_a_stale_temporary_file_is_removed_by_the_next_run_and_said_so(tmp_path, capsys):
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    out = tmp_path / "o"
+    out.mkdir()
+    stale = out / f".results.nc.{int(done.stdout)}.tmp"  # as a SIGKILLed run leaves it
+    stale.write_bytes(b"partial")
+    assert main(["paper", "--steps", "2", "--episodes", "1", "--no-figures", "--out", str(out)]) == 0
+    assert f"dualmpc: removed {stale}, a temporary file left by a run that was killed" in capsys.readouterr().err
+    assert not stale.exists() and not list(out.glob(".*.tmp"))

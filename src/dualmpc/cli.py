@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import shlex
+import signal
 import sys
+import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
-from dualmpc._files import check_writable_folder, write_text_atomic
+from dualmpc._files import check_writable_folder, remove_stale_temps, signal_handler, write_text_atomic
 from dualmpc._runtime import default_threads
-from dualmpc.exceptions import DualMPCError
+from dualmpc.exceptions import DualMPCError, Terminated
 
 __all__ = ["main"]
 
@@ -154,6 +157,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     out: Path = args.out
     default_threads()  # a bad DUALMPC_THREADS fails here, not only once a compiled kernel runs
     check_writable_folder(out)
+    _remove_stale_temps(out)
 
     from dualmpc.results.io import write_results
     from dualmpc.study.run import SUMMARY_THRESHOLD, run_study
@@ -222,6 +226,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
     default_threads()  # so does a bad DUALMPC_THREADS (the workers inherit it)
     out: Path = args.out if args.out is not None else Path(sweep.out or Path("results") / "sweep")
     check_writable_folder(out)
+    _remove_stale_temps(out, out / "units")
     command = "dualmpc " + " ".join(shlex.quote(a) for a in argv)
     units = len(sweep.units())
     print(f"sweep: {len(sweep.points)} points x {sweep.base.study.episodes} episodes, {units} units -> {out}",
@@ -249,14 +254,14 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
                 sweep, out=out, scheduler=args.scheduler, workers=args.workers, progress=progress, log=log,
                 command=command,
             )  # fmt: skip
-        except KeyboardInterrupt:
+        except KeyboardInterrupt as exc:
             if bar is not None:
                 bar.close()
             print(
-                f"dualmpc: interrupted; finished units are kept in {out}; run the same command again to resume",
+                f"dualmpc: {_interrupted(exc)}; finished units are kept in {out}; run the same command again to resume",
                 file=sys.stderr,
             )
-            return 130
+            return _interrupt_code(exc)
         finally:
             if bar is not None:
                 bar.close()
@@ -277,6 +282,43 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         print(f"wrote {path}")
     print(f"sweep {t_sweep - t_start:.2f} s, total {time.perf_counter() - t_start:.2f} s")
     return 0
+
+
+def _remove_stale_temps(*folders: Path) -> None:
+    """Remove, and say so, the temporary files that killed runs left in the output folders."""
+    for folder in folders:
+        for path in remove_stale_temps(folder):
+            print(f"dualmpc: removed {path}, a temporary file left by a run that was killed", file=sys.stderr)
+
+
+def _interrupted(exc: BaseException) -> str:
+    return "terminated (SIGTERM)" if isinstance(exc, Terminated) else "interrupted"
+
+
+def _interrupt_code(exc: BaseException) -> int:
+    """Exit code of an interrupted command: 128 + the signal number, as a shell reports it."""
+    return 128 + (signal.SIGTERM if isinstance(exc, Terminated) else signal.SIGINT)
+
+
+@contextlib.contextmanager
+def _signal_handlers() -> Iterator[None]:
+    """SIGINT and SIGTERM raise (KeyboardInterrupt, Terminated) for the command's duration (main thread only).
+
+    A SIGTERM otherwise kills the process at once, leaving a temporary file; the handler makes both
+    signals run the same clean-up (:mod:`dualmpc._files`).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    for sig, handler in old.items():
+        if handler is not signal.SIG_IGN:  # a SIGINT ignored (a background job) stays ignored
+            signal.signal(sig, signal_handler)
+    try:
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 def _progress_bar(total: int) -> Any:
@@ -346,6 +388,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(args_list)
+    with _signal_handlers():
+        return _run(parser, args, args_list)
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, args_list: list[str]) -> int:
     try:
         if args.command == "paper":
             return _cmd_paper(args, args_list)
@@ -363,9 +410,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except DualMPCError as exc:
         print(f"dualmpc: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("dualmpc: interrupted; no partial results file was written", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        print(f"dualmpc: {_interrupted(exc)}; no partial results file was written", file=sys.stderr)
+        return _interrupt_code(exc)
     parser.error(f"unknown command {args.command!r}")  # pragma: no cover
     return 2  # pragma: no cover
 

@@ -24,6 +24,7 @@ __all__ = [
     "SweepConfigChangedError",
     "SweepError",
     "SweepIncompleteError",
+    "Terminated",
     "UncertifiedSolutionError",
     "UnknownKeywordError",
 ]
@@ -102,3 +103,11 @@ class SweepConfigChangedError(SweepError):
 
 class SweepIncompleteError(SweepError):
     """Units are missing and a partial result was not asked for."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised by the ``dualmpc`` command's handler (exit code 143).
+
+    A subclass of :class:`KeyboardInterrupt`, so that every clean-up that runs on Ctrl-C (stopping
+    worker pools and threads, removing temporary files) runs on SIGTERM too.
+    """
