@@ -301,11 +301,14 @@ def _interrupt_code(exc: BaseException) -> int:
 
 
 @contextlib.contextmanager
-def _signal_handlers() -> Iterator[None]:
+def _signal_handlers(*, exiting: bool) -> Iterator[None]:
     """SIGINT and SIGTERM raise (KeyboardInterrupt, Terminated) for the command's duration (main thread only).
 
     A SIGTERM otherwise kills the process at once, leaving a temporary file; the handler makes both
-    signals run the same clean-up (:mod:`dualmpc._files`).
+    signals run the same clean-up (:mod:`dualmpc._files`). Afterwards the previous handlers come back,
+    except where the process ends with the command (``exiting``): there both signals are ignored from
+    then on, since the work is done and its exit code decided (a late Ctrl-C would otherwise end the
+    interpreter with a traceback of its own).
     """
     if threading.current_thread() is not threading.main_thread():
         yield
@@ -318,7 +321,7 @@ def _signal_handlers() -> Iterator[None]:
         yield
     finally:
         for sig, handler in old.items():
-            signal.signal(sig, handler)
+            signal.signal(sig, signal.SIG_IGN if exiting else handler)
 
 
 def _progress_bar(total: int) -> Any:
@@ -388,7 +391,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(args_list)
-    with _signal_handlers():
+    with _signal_handlers(exiting=argv is None):
         return _run(parser, args, args_list)
 
 
