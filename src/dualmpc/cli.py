@@ -131,6 +131,12 @@ def _parser() -> argparse.ArgumentParser:
     sw.add_argument("--workers", type=_positive_int("--workers"), help="worker processes (default: usable cores)")
     sw.add_argument("--no-figures", action="store_true", help="skip the alpha figure")
     sw.add_argument(
+        "--allow-version-change",
+        action="store_true",
+        help="resume although the finished units were computed with other versions of dualmpc, numpy, numba or "
+        "Python (mixes units of different code; recorded in manifest.json)",
+    )
+    sw.add_argument(
         "--partial",
         action="store_true",
         help="compute nothing: merge the finished units into sweep_partial.nc, labelled partial",
@@ -252,7 +258,7 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         try:
             ds = run_sweep(
                 sweep, out=out, scheduler=args.scheduler, workers=args.workers, progress=progress, log=log,
-                command=command,
+                command=command, allow_version_change=args.allow_version_change,
             )  # fmt: skip
         except KeyboardInterrupt as exc:
             if bar is not None:

@@ -24,6 +24,7 @@ __all__ = [
     "SweepConfigChangedError",
     "SweepError",
     "SweepIncompleteError",
+    "SweepVersionChangedError",
     "Terminated",
     "UncertifiedSolutionError",
     "UnknownKeywordError",
@@ -99,6 +100,14 @@ class SweepError(DualMPCError, ValueError):
 
 class SweepConfigChangedError(SweepError):
     """The output folder holds a sweep of another configuration; the message lists what changed."""
+
+
+class SweepVersionChangedError(SweepError):
+    """The output folder's units were computed by other versions of dualmpc, numpy, numba or Python.
+
+    Resuming would mix units of different code; ``dualmpc sweep --allow-version-change`` (or
+    ``run_sweep(..., allow_version_change=True)``) accepts it, and the manifest records it.
+    """
 
 
 class SweepIncompleteError(SweepError):

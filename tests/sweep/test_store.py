@@ -165,3 +165,63 @@ def test_a_second_run_on_the_same_folder_is_refused(ref, tmp_path):
         fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         with pytest.raises(SweepError, match="another dualmpc sweep is writing to this folder"):
             run_sweep(small_sweep(), out=out, scheduler="serial")
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# versions: recorded in the manifest and every unit file; a resume with others refused unless asked
+
+
+def _as_made_by(folder, versions):
+    """The folder as if its units were computed with ``versions`` (None: a folder recording none)."""
+    path = folder / "manifest.json"
+    manifest = json.loads(path.read_text())
+    if versions is None:
+        manifest.pop("versions")
+    else:
+        manifest["versions"] = versions
+    path.write_text(json.dumps(manifest))
+
+
+def test_the_manifest_and_every_unit_record_the_versions(ref):
+    from dualmpc.sweep.units import runtime_versions
+
+    out, _ds = ref
+    now = runtime_versions()
+    assert set(now) == {"dualmpc", "numpy", "numba", "python"}
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["versions"] == now and manifest["version_changes"] == []
+    sweep = small_sweep()
+    for u in sweep.units():
+        arrays, why = read_unit(out / "units" / u.name, config_hash=sweep.config_hash(), unit=u)
+        assert why == "ok" and arrays is not None and arrays["__meta__"]["versions"] == now
+
+
+def test_a_resume_with_other_versions_is_refused_unless_asked_and_then_recorded(ref, tmp_path, capsys):
+    from dualmpc.exceptions import SweepVersionChangedError
+    from dualmpc.sweep.units import runtime_versions
+
+    folder = copy_folder(ref[0], tmp_path)
+    old = {**runtime_versions(), "numpy": "1.0.0"}
+    _as_made_by(folder, old)
+    with pytest.raises(SweepVersionChangedError) as info:
+        run_sweep(small_sweep(), out=folder, scheduler="serial")
+    assert f"numpy: 1.0.0 -> {np.__version__}" in str(info.value) and "--allow-version-change" in str(info.value)
+    args = ["sweep", "--config", str(folder / "sweep_config.toml"), "--out", str(folder), "--scheduler", "serial"]
+    assert main([*args, "--no-figures"]) == 2
+    assert "refusing to mix them. Changed: numpy: 1.0.0 ->" in capsys.readouterr().err
+    assert main([*args, "--no-figures", "--allow-version-change"]) == 0
+    err = capsys.readouterr().err
+    assert "versions changed since this sweep's units were computed (numpy: 1.0.0 -> " in err
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert [(c["from"], c["to"]) for c in manifest["version_changes"]] == [(old, runtime_versions())]
+    assert main([*args, "--no-figures"]) == 0  # the accepted versions are now the folder's
+    assert len(json.loads((folder / "manifest.json").read_text())["version_changes"]) == 1
+
+
+def test_a_folder_that_recorded_no_versions_is_refused(ref, tmp_path):
+    from dualmpc.exceptions import SweepVersionChangedError
+
+    folder = copy_folder(ref[0], tmp_path)
+    _as_made_by(folder, None)
+    with pytest.raises(SweepVersionChangedError, match=r"versions: not recorded \(a folder of an older dualmpc\)"):
+        run_sweep(small_sweep(), out=folder, scheduler="serial")

@@ -21,7 +21,7 @@ Examples
 
 from __future__ import annotations
 
-from dualmpc.exceptions import SweepConfigChangedError, SweepError, SweepIncompleteError
+from dualmpc.exceptions import SweepConfigChangedError, SweepError, SweepIncompleteError, SweepVersionChangedError
 from dualmpc.sweep.config import DEFAULT_CHUNK_EPISODES, SweepConfig, SweepPoint, alpha_preset, load_sweep_config
 from dualmpc.sweep.execute import SweepProgress, check_scheduler, run_sweep
 from dualmpc.sweep.merge import collect_sweep, read_sweep
@@ -38,6 +38,7 @@ __all__ = [
     "SweepConfigChangedError",
     "SweepError",
     "SweepIncompleteError",
+    "SweepVersionChangedError",
     "SweepPoint",
     "SweepProgress",
     "Unit",

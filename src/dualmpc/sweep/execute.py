@@ -28,11 +28,26 @@ from typing import Any, NamedTuple
 import xarray as xr
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, SweepError
+from dualmpc.exceptions import (
+    ConfigError,
+    DualMPCError,
+    InvalidTypeError,
+    OutOfRangeError,
+    SweepError,
+    SweepVersionChangedError,
+)
 from dualmpc.sweep.config import SweepConfig, SweepPoint
 from dualmpc.sweep.merge import merge_folder, write_sweep
-from dualmpc.sweep.store import UNITS_DIR, folder_lock, open_folder, prepare_out, units_to_compute, write_unit
-from dualmpc.sweep.units import UnitTask, compute_unit
+from dualmpc.sweep.store import (
+    UNITS_DIR,
+    folder_lock,
+    open_folder,
+    prepare_out,
+    units_to_compute,
+    version_changes,
+    write_unit,
+)
+from dualmpc.sweep.units import UnitTask, compute_unit, runtime_versions
 
 __all__ = ["SweepProgress", "check_scheduler", "run_sweep"]
 
@@ -177,7 +192,9 @@ def _run_serial(tasks: list[UnitTask], points: Sequence[SweepPoint], on_result: 
 
 def _run_processes(tasks: list[UnitTask], points: Sequence[SweepPoint], workers: int, on_result: OnResult) -> None:
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
+    )
     # Workers are spawned by submit(); with SIGINT ignored meanwhile they start with it ignored (kept across
     # exec), so Ctrl-C reaches only this process, which stops them (below) instead of tracebacks from each.
     main_thread = threading.current_thread() is threading.main_thread()
@@ -247,6 +264,7 @@ def run_sweep(
     progress: Callable[[SweepProgress], None] | None = None,
     log: Callable[[str], None] | None = None,
     command: str | None = None,
+    allow_version_change: bool = False,
 ) -> xr.Dataset:
     """Run (or resume) a sweep, write ``sweep.nc`` into ``out`` and return the merged Dataset.
 
@@ -268,6 +286,10 @@ def run_sweep(
         Receives one line for resumed and recomputed units (default: the ``logging`` logger of this module).
     command : str, optional
         Stored in the Dataset's attributes.
+    allow_version_change : bool
+        Resume a folder whose units were computed with other versions of dualmpc, numpy, numba or
+        Python (mixing units of different code; said in ``log`` and recorded in the manifest). Refused
+        by default (:class:`~dualmpc.exceptions.SweepVersionChangedError`).
 
     Returns
     -------
@@ -296,7 +318,8 @@ def run_sweep(
     units = sweep.units()
     points = sweep.points
     with folder_lock(folder):
-        resumed = open_folder(folder, sweep)
+        resumed = open_folder(folder, sweep, allow_version_change=allow_version_change, say=say)
+        versions = runtime_versions()
         todo = units_to_compute(folder, sweep, say)
         done_units = len(units) - len(todo)
         if resumed:
@@ -312,6 +335,13 @@ def run_sweep(
                 progress(SweepProgress(state["done"], len(units), len(points) - left, len(points), state["run"]))
 
         def on_result(task: UnitTask, res: dict[str, Any]) -> None:
+            worker = res.get("_versions")
+            if worker and worker != versions and not allow_version_change:  # a cluster's worker of other versions
+                raise SweepVersionChangedError(
+                    f"unit {task.unit.name}: computed with other versions than this process ("
+                    + "; ".join(version_changes(versions, worker))
+                    + "); refusing to mix them (dualmpc sweep --allow-version-change accepts it)"
+                )
             write_unit(folder / UNITS_DIR / task.unit.name, res, config_hash=config_hash, unit=task.unit)
             state["done"] += 1
             state["run"] += 1

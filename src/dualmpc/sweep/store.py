@@ -31,9 +31,9 @@ from numpy.typing import NDArray
 
 from dualmpc._files import TMP_SUFFIX, atomic_target, check_writable_folder, write_text_atomic
 from dualmpc._version import __version__
-from dualmpc.exceptions import SweepConfigChangedError, SweepError
+from dualmpc.exceptions import SweepConfigChangedError, SweepError, SweepVersionChangedError
 from dualmpc.sweep.config import SweepConfig, config_changes
-from dualmpc.sweep.units import Unit
+from dualmpc.sweep.units import Unit, runtime_versions
 
 __all__ = [
     "CONFIG_FILE",
@@ -43,12 +43,15 @@ __all__ = [
     "SWEEP_SCHEMA_VERSION",
     "UNITS_DIR",
     "check_manifest",
+    "check_versions",
     "folder_lock",
     "open_folder",
     "prepare_out",
     "read_unit",
+    "recorded_versions",
     "stored_config",
     "units_to_compute",
+    "version_changes",
     "write_unit",
 ]
 
@@ -101,6 +104,7 @@ def write_unit(path: Path, result: dict[str, Any], *, config_hash: str, unit: Un
         "episodes": [unit.lo, unit.hi],
         "backend": result.get("_backend", "?"),
         "seconds": float(result.get("_seconds", float("nan"))),
+        "versions": result.get("_versions") or runtime_versions(),
         "digest": _digest(arrays),
     }
     payload: dict[str, Any] = {"__meta__": np.array(json.dumps(meta)), **arrays}
@@ -165,6 +169,8 @@ def _manifest(sweep: SweepConfig) -> dict[str, Any]:
         "points": len(sweep.points),
         "units": [{"file": u.name, "point": u.point, "episodes": [u.lo, u.hi]} for u in sweep.units()],
         "dualmpc_version": __version__,
+        "versions": runtime_versions(),
+        "version_changes": [],
         "created": datetime.now(UTC).isoformat(timespec="seconds"),
     }
 
@@ -259,18 +265,79 @@ def folder_lock(out: Path) -> Iterator[None]:
         fh.close()
 
 
-def open_folder(out: Path, sweep: SweepConfig) -> bool:
+def recorded_versions(manifest: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every set of versions a sweep folder's units may come from: the first, then each accepted change."""
+    first = manifest.get("versions")
+    return [v for v in [first, *(c.get("to") for c in manifest.get("version_changes", []))] if v]
+
+
+def version_changes(old: dict[str, Any] | None, new: dict[str, Any]) -> list[str]:
+    """``["numpy: 1.26.4 -> 2.0.0", ...]``; every key for ``old = None`` (a folder that recorded none)."""
+    if not old:
+        return [
+            "versions: not recorded (a folder of an older dualmpc) -> " + ", ".join(f"{k} {v}" for k, v in new.items())
+        ]
+    return [f"{k}: {old.get(k)} -> {new.get(k)}" for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+
+
+def check_versions(
+    out: Path, *, allow_version_change: bool, say: Callable[[str], None] | None = None, accept: bool = True
+) -> None:
+    """Refuse to resume in ``out`` with other versions of dualmpc, numpy, numba or Python than its units'.
+
+    With ``allow_version_change`` the change is said (``say``) and appended to the manifest's
+    ``version_changes`` (with ``accept``).
+
+    Raises
+    ------
+    SweepVersionChangedError
+        Listing what changed, and the way to accept it.
+    """
+    path = out / MANIFEST
+    manifest = json.loads(path.read_text(encoding="utf-8"))
+    now = runtime_versions()
+    known = recorded_versions(manifest)
+    if now in known and known[-1] == now:
+        return
+    changed = version_changes(known[-1] if known else None, now)
+    if not allow_version_change:
+        raise SweepVersionChangedError(
+            f"{out}: holds units computed with other versions; refusing to mix them. Changed: " + "; ".join(changed)
+            + ". Resume with the versions above, or accept the mix with dualmpc sweep --allow-version-change "
+            "(recorded in the manifest), or use another --out"
+        )  # fmt: skip
+    if say is not None:
+        say(f"versions changed since this sweep's units were computed ({'; '.join(changed)}); resuming as asked "
+            f"(--allow-version-change), recorded in {path}")  # fmt: skip
+    if accept:
+        manifest.setdefault("version_changes", []).append(
+            {"from": known[-1] if known else None, "to": now, "at": datetime.now(UTC).isoformat(timespec="seconds")}
+        )
+        write_text_atomic(path, json.dumps(manifest, indent=1) + "\n")
+
+
+def open_folder(
+    out: Path, sweep: SweepConfig, *, allow_version_change: bool = False, say: Callable[[str], None] | None = None
+) -> bool:
     """Start or resume ``sweep`` in ``out`` (call it holding :func:`folder_lock`).
 
-    Checks the manifest (:func:`check_manifest`), writes it for a new sweep, writes the canonical
-    ``sweep_config.toml`` and removes temporary unit files a killed run left behind.
+    Checks the manifest (:func:`check_manifest`) and the versions its units were computed with
+    (:func:`check_versions`), writes it for a new sweep, writes the canonical ``sweep_config.toml``
+    and removes temporary unit files a killed run left behind.
 
     Returns
     -------
     bool
         True when the folder already held this sweep (a resume).
+
+    Raises
+    ------
+    SweepVersionChangedError
+        A resume with other versions of dualmpc, numpy, numba or Python, not allowed.
     """
     resumed = check_manifest(out, sweep)
+    if resumed:
+        check_versions(out, allow_version_change=allow_version_change, say=say)
     if not resumed:
         write_text_atomic(out / MANIFEST, json.dumps(_manifest(sweep), indent=1) + "\n")
     write_text_atomic(out / CONFIG_FILE, sweep.to_toml())

@@ -45,6 +45,7 @@ from dualmpc.study.config import StudyConfig
 from dualmpc.study.run import run_study
 
 __all__ = [
+    "runtime_versions",
     "EP_MODEL_VARIABLES",
     "Moments",
     "Unit",
@@ -278,4 +279,22 @@ def compute_unit(task: UnitTask) -> dict[str, Any]:
         out["traces"] = values
     out["_backend"] = str(ds.attrs.get("backend", "?"))
     out["_seconds"] = time.perf_counter() - t0
+    out["_versions"] = runtime_versions()  # the worker's: on a cluster it may differ from the coordinator's
     return out
+
+
+def runtime_versions() -> dict[str, str | None]:
+    """The versions that decide a unit's bits: ``dualmpc``, ``numpy``, ``numba`` (None if missing), ``python``.
+
+    Looked up without importing numba (its metadata only).
+    """
+    import platform
+    from importlib import metadata
+
+    from dualmpc._version import __version__
+
+    try:
+        numba: str | None = metadata.version("numba")
+    except metadata.PackageNotFoundError:
+        numba = None
+    return {"dualmpc": __version__, "numpy": np.__version__, "numba": numba, "python": platform.python_version()}
