@@ -19,7 +19,7 @@ import inspect
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -36,6 +36,7 @@ __all__ = [
     "Policy",
     "PolicyResult",
     "as_policy",
+    "builtin_policy",
     "check_belief",
     "check_call",
     "check_cost",
@@ -464,13 +465,22 @@ class FunctionPolicy:
         return PolicyResult(u=u)
 
 
-def _builtin_policies() -> tuple[type, ...]:
-    """The built-in policy classes (imported here: their modules import this one)."""
-    from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
-    from dualmpc.policies.horizon import HorizonDualPolicy
-    from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
+_C = TypeVar("_C", bound=type)
 
-    return (CEPolicy, DualPolicy, OraclePolicy, ExcitedCEPolicy, ThompsonPolicy, HorizonDualPolicy)
+_BUILTIN: list[type] = []
+"""The built-in policy classes, registered by :func:`builtin_policy` (no import of their modules here: they import
+this one)."""
+
+
+def builtin_policy(cls: _C) -> _C:
+    """Class decorator: register a built-in policy class (one with a ``cost``), which :func:`as_policy` passes through."""
+    _BUILTIN.append(cls)
+    return cls
+
+
+def _builtin_policies() -> tuple[type, ...]:
+    """The built-in policy classes (those defined so far: an instance's class is always among them)."""
+    return tuple(_BUILTIN)
 
 
 def as_policy(fn: Callable[..., Any] | Policy, *, m: int) -> Policy:

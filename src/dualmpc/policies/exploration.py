@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike, NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import NotPositiveDefiniteError
 from dualmpc.model.belief import Belief, mat
-from dualmpc.policies.base import MPCCost, PolicyResult, check_call, check_cost, require_rng
+from dualmpc.policies.base import MPCCost, PolicyResult, builtin_policy, check_call, check_cost, require_rng
 from dualmpc.policies.mpc import CEPolicy
 
 __all__ = ["ExcitedCEPolicy", "ThompsonPolicy", "posterior_sample"]
@@ -36,6 +36,7 @@ __all__ = ["ExcitedCEPolicy", "ThompsonPolicy", "posterior_sample"]
 F64 = NDArray[np.float64]
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class ExcitedCEPolicy:
     """CE MPC with additive Gaussian excitation, clipped to the input box (module docstring).
@@ -115,6 +116,7 @@ def posterior_sample(theta: F64, Sigma: F64, xi: F64) -> F64:
     return out
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class ThompsonPolicy:
     """Thompson-sampling MPC: eq. (10) with a model drawn from the posterior every step (module docstring).

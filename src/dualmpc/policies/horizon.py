@@ -53,7 +53,7 @@ from dualmpc import _validate as v
 from dualmpc.exceptions import OutOfRangeError
 from dualmpc.model.belief import Belief, phi_times, sigma_phi_t
 from dualmpc.model.information import info_weight_unchecked
-from dualmpc.policies.base import MPCCost, PolicyResult, check_call
+from dualmpc.policies.base import MPCCost, PolicyResult, builtin_policy, check_call
 from dualmpc.policies.mpc import DualPolicy
 from dualmpc.qp.box import solve_box_qp
 from dualmpc.qp.condense import condense_stages, predict_states
@@ -226,6 +226,7 @@ def _residual(U: F64, g: F64, lb: F64, ub: F64) -> F64:
     return out
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class HorizonDualPolicy:
     """Dual MPC with the covariance propagated over the horizon, solved by SQP (module docstring).

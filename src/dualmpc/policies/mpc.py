@@ -30,6 +30,7 @@ from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import (
     MPCCost,
     PolicyResult,
+    builtin_policy,
     check_belief,
     check_call,
     check_cost,
@@ -96,6 +97,7 @@ class _PlansWithTheBelief:
         raise NotImplementedError  # pragma: no cover - every subclass plans
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class CEPolicy(_PlansWithTheBelief):
     """Certainty-equivalent MPC, eq. (10): plans with the posterior mean ``[A_hat B_hat] = mat(theta_hat)`` (eq. (9)).
@@ -121,6 +123,7 @@ class CEPolicy(_PlansWithTheBelief):
         return res
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class DualPolicy(_PlansWithTheBelief):
     """Information-weighted dual MPC, eq. (22), with stage matrix ``L(Sigma) = blkdiag(Q, R) - alpha W(Sigma)`` (eq. (20)).
@@ -207,6 +210,7 @@ class DualPolicy(_PlansWithTheBelief):
         return PolicyResult(u=res.u, U=res.U, qp=sol, lambda_min_L=lam_L, alpha=alpha)
 
 
+@builtin_policy
 @dataclass(frozen=True, eq=False)
 class OraclePolicy:
     """Oracle MPC (Section IV-E): eq. (10) with the true ``[A* B*]``, ``u^orc = pi_CE(x, theta*)``.
