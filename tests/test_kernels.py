@@ -447,7 +447,7 @@ def test_size_specialised_kernels_give_the_same_numbers_bit_for_bit(name, monkey
 
 def test_specialised_kernels_are_chosen_for_large_studies_only(monkeypatch):
     from dualmpc._numba import closed_loop as K
-    from dualmpc.study import closed_loop as CL
+    from dualmpc.study import kernels as CL  # SPECIALIZE_WORK lives there since the study split
 
     used: list[str] = []
     for attr in ("learn_kernel", "learn_kernel_fixed", "post_kernel", "post_kernel_fixed"):
