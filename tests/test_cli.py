@@ -172,3 +172,106 @@ def test_reproducible_from_the_command(tmp_path):
         Path(tmp_path / "a" / "report.md").read_text().split("\n", 3)[2]
         == Path(tmp_path / "b" / "report.md").read_text().split("\n", 3)[2]
     )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# messages and exit 2 instead of tracebacks
+
+
+@pytest.mark.parametrize("command", ["paper", "sweep"])
+def test_a_config_file_that_is_not_utf8_exits_2(tmp_path, capsys, command):
+    cfg = tmp_path / "latin1.toml"
+    cfg.write_bytes("[study]\n# Gr\xfc\xdfe\nsteps = 3\n".encode("latin-1"))
+    out = tmp_path / "o"
+    assert main([command, "--config", str(cfg), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dualmpc: error: ") and "expected UTF-8 text, found an undecodable byte at offset" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("command", [["paper"], ["sweep", "--preset", "alpha"]])
+def test_a_bad_dualmpc_threads_exits_2_naming_it(tmp_path, capsys, monkeypatch, command):
+    monkeypatch.setenv("DUALMPC_THREADS", "lots")
+    out = tmp_path / "o"
+    assert main([*command, "--steps", "2", "--episodes", "1", "--out", str(out)]) == 2
+    assert "dualmpc: error: DUALMPC_THREADS: expected a positive integer, found 'lots'" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_full_study_far_too_large_for_memory_exits_2_with_the_summary_hint(tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["paper", "--full", "--episodes", str(10**9), "--no-figures", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "study.episodes: expected a full-form study that fits in memory, found about" in err
+    assert "--summary" in err
+    assert list(out.iterdir()) == []
+
+
+def test_a_seed_the_results_file_cannot_hold_exits_2_before_the_study(tmp_path, capsys):
+    cfg = tmp_path / "big_seed.toml"
+    cfg.write_text(f"[study]\nseed = {2**70}\nsteps = 2\nepisodes = 1\n")
+    out = tmp_path / "o"
+    assert main(["paper", "--config", str(cfg), "--no-figures", "--out", str(out)]) == 2
+    assert f"dualmpc: error: study.seed: expected an integer <= {2**63 - 1}, found {2**70}" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_an_argument_that_is_not_utf8_fails_before_the_study_not_at_the_write(tmp_path, capsys):
+    out = tmp_path / "o\udcff"  # a folder name with an undecodable byte: fine on Linux, not in a netCDF attribute
+    assert main(["paper", "--steps", "2", "--episodes", "1", "--no-figures", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "dualmpc: error: command: expected a value a netCDF attribute can hold" in err
+    assert not (out / "results.nc").exists()
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# report and plot on a file that is not a study's results
+
+
+def _tiny_sweep_file(tmp_path: Path) -> Path:
+    from dualmpc.sweep import SweepConfig, run_sweep
+
+    base = paper_config().replace(steps=3, episodes=2)
+    out = tmp_path / "sw"
+    run_sweep(SweepConfig.create(base, grid={"study.alpha": [1e-3, 1.0]}), out=out, scheduler="serial")
+    return out / "sweep.nc"
+
+
+@pytest.mark.parametrize("command", ["report", "plot"])
+def test_report_and_plot_refuse_a_sweep_file_and_say_which_command_reads_it(tmp_path, capsys, command):
+    path = _tiny_sweep_file(tmp_path)
+    before = sorted(p.name for p in path.parent.iterdir())
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(
+        f"dualmpc: error: results file {path}: expected a study's results (form 'full' or 'summary'), "
+    )
+    assert "found a sweep's merged file (form 'sweep', 2 points over alpha)" in err
+    assert f"`dualmpc sweep --config {path.parent / 'sweep_config.toml'}`" in err
+    assert sorted(p.name for p in path.parent.iterdir()) == before  # no report.md, no figures
+
+
+@pytest.mark.parametrize("command", ["report", "plot"])
+def test_report_and_plot_refuse_a_netcdf_file_of_another_program(tmp_path, capsys, command):
+    import xarray as xr
+
+    path = tmp_path / "other.nc"
+    xr.Dataset({"temperature": ("time", np.arange(3.0))}, attrs={"institution": "elsewhere"}).to_netcdf(
+        path, engine="h5netcdf"
+    )
+    assert main([command, str(path)]) == 2
+    err = capsys.readouterr().err
+    assert f"results file {path}: expected a dualmpc results file (attribute form = 'full' or 'summary'), " in err
+    assert "found a netCDF file of another program (attributes: institution)" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["other.nc"]
+
+
+def test_a_stale_temporary_file_is_removed_by_the_next_run_and_said_so(tmp_path, capsys):
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    out = tmp_path / "o"
+    out.mkdir()
+    stale = out / f".results.nc.{int(done.stdout)}.tmp"  # as a SIGKILLed run leaves it
+    stale.write_bytes(b"partial")
+    assert main(["paper", "--steps", "2", "--episodes", "1", "--no-figures", "--out", str(out)]) == 0
+    assert f"dualmpc: removed {stale}, a temporary file left by a run that was killed" in capsys.readouterr().err
+    assert not stale.exists() and not list(out.glob(".*.tmp"))

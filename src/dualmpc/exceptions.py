@@ -24,6 +24,8 @@ __all__ = [
     "SweepConfigChangedError",
     "SweepError",
     "SweepIncompleteError",
+    "SweepVersionChangedError",
+    "Terminated",
     "UncertifiedSolutionError",
     "UnknownKeywordError",
 ]
@@ -100,5 +102,21 @@ class SweepConfigChangedError(SweepError):
     """The output folder holds a sweep of another configuration; the message lists what changed."""
 
 
+class SweepVersionChangedError(SweepError):
+    """The output folder's units were computed by other versions of dualmpc, numpy, numba or Python.
+
+    Resuming would mix units of different code; ``dualmpc sweep --allow-version-change`` (or
+    ``run_sweep(..., allow_version_change=True)``) accepts it, and the manifest records it.
+    """
+
+
 class SweepIncompleteError(SweepError):
     """Units are missing and a partial result was not asked for."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised by the ``dualmpc`` command's handler (exit code 143).
+
+    A subclass of :class:`KeyboardInterrupt`, so that every clean-up that runs on Ctrl-C (stopping
+    worker pools and threads, removing temporary files) runs on SIGTERM too.
+    """

@@ -192,3 +192,57 @@ def test_mpccost_from_dict_and_derived_arrays(paper):
         c.Q[0, 0] = 1.0
     c2 = dm.MPCCost(Q=np.eye(2), R=np.eye(2), P=np.eye(2), N=2, u_min=[-1.0, -2.0], u_max=[1.0, 2.0])
     np.testing.assert_array_equal(c2.lb, [-1.0, -2.0, -1.0, -2.0])  # time-major stacking of U
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# MPCCost: infinite input bounds
+
+
+def test_mpccost_accepts_infinite_bounds_and_ce_mpc_solves_unbounded_inputs(paper):
+    cost = dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=-np.inf, u_max=np.inf)
+    assert cost.u_min.tolist() == [-np.inf] and cost.u_max.tolist() == [np.inf]
+    belief = dm.Belief(np.concatenate([dm.vec(np.hstack([paper.A0, paper.B0]))]), np.eye(6), 2)
+    res = dm.CEPolicy(cost)(np.array([[5.0, 1.0]]), belief)
+    assert np.all(np.isfinite(res.u)) and int(res.qp.status[0]) == 0  # certified (0 = optimal)
+    one_sided = dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=-np.inf, u_max=1.0)
+    assert one_sided.u_max.tolist() == [1.0]
+
+
+@pytest.mark.parametrize(
+    ("u_min", "u_max", "exc", "named"),
+    [
+        (np.nan, 1.0, dm.NonFiniteError, "u_min: expected numbers or +-inf, found NaN"),
+        (-1.0, np.nan, dm.NonFiniteError, "u_max: expected numbers or +-inf, found NaN"),
+        (np.inf, np.inf, OutOfRangeError, "u_min: expected u_min < +inf"),
+        (-np.inf, -np.inf, OutOfRangeError, "u_max: expected u_max > -inf"),
+        (1.0, -np.inf, OutOfRangeError, "u_max: expected u_max > -inf"),
+        (2.0, 1.0, OutOfRangeError, "expected u_min <= u_max"),
+    ],
+)
+def test_mpccost_refuses_nan_and_empty_boxes(paper, u_min, u_max, exc, named):
+    with pytest.raises(exc, match=named.replace("+", r"\+").replace("(", r"\(")):
+        dm.MPCCost(Q=paper.Q, R=paper.R, P=paper.P, N=paper.N, u_min=u_min, u_max=u_max)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# batches that do not broadcast; zero states or inputs
+
+
+@pytest.mark.parametrize("kind", ["ce", "dual", "function"])
+def test_policy_call_refuses_a_state_batch_that_does_not_broadcast_with_the_belief(paper, kind):
+    belief = dm.Belief(np.zeros((4, 6)), np.eye(6), 2)
+    pol = {
+        "ce": dm.CEPolicy(paper.cost),
+        "dual": dm.DualPolicy(paper.cost, alpha=1e-4, sigma_w2=paper.system.sigma_w2),
+        "function": dm.as_policy(lambda x, b: np.zeros((*x.shape[:-1], 1)), m=1),
+    }[kind]
+    with pytest.raises(ShapeError) as info:
+        pol(np.zeros((5, 2)), belief)
+    assert str(info.value) == "x, belief: expected batch shapes that broadcast together, found x (5,), belief (4,)"
+
+
+def test_mpccost_refuses_zero_states_or_inputs():
+    with pytest.raises(ShapeError, match=r"^Q: expected shape \(n, n\) with n >= 1 states, found \(0, 0\)$"):
+        dm.MPCCost(Q=np.zeros((0, 0)), R=[[1.0]], P=np.zeros((0, 0)), N=2, u_min=-1.0, u_max=1.0)
+    with pytest.raises(ShapeError, match=r"^R: expected shape \(m, m\) with m >= 1 inputs, found \(0, 0\)$"):
+        dm.MPCCost(Q=np.eye(2), R=np.zeros((0, 0)), P=np.eye(2), N=2, u_min=np.zeros(0), u_max=np.zeros(0))

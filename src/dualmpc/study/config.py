@@ -282,12 +282,12 @@ class StudyConfig:
                 f"cost.Q, cost.R: expected sizes n = {system.n}, m = {system.m} to match the system, "
                 f"found n = {cost.n}, m = {cost.m}"
             )
-        self.prior.build(system)
+        _theta0, Sigma0 = self.prior.build(system)
         s = self.study
         v.array("study.x0", s.x0, (system.n,), batch=False)
         v.integer("study.steps", s.steps, low=1)
         v.integer("study.episodes", s.episodes, low=1)
-        v.integer("study.seed", s.seed, low=0)
+        v.integer("study.seed", s.seed, low=0, high=SEED_MAX)  # TOML and the results file hold 64-bit integers
         v.scalar("study.alpha", s.alpha, low=0.0)
         v.scalar("study.eps", s.eps, low=0.0, low_open=True)
         if not s.methods or any(mth not in ALL_METHODS for mth in s.methods) or len(set(s.methods)) != len(s.methods):
@@ -310,7 +310,36 @@ class StudyConfig:
         v.integer("study.horizon_max_iter", s.horizon_max_iter, low=1)
         v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
+        _check_infinite_bounds(cost, Sigma0, s.alpha, s.nonconvex, system.sigma_w2)
 
+
+def _check_infinite_bounds(cost: MPCCost, Sigma0: np.ndarray, alpha: float, nonconvex: str, sigma_w2: float) -> None:
+    """Refuse infinite input bounds where a dual QP of the study may be non-convex.
+
+    The exact non-convex path (face enumeration) needs finite bounds. Every study computes the dual
+    QP (for ``S_t``, even when ``dual`` is not an applied method). ``L(Sigma)`` only grows as the
+    posterior covariance shrinks, so ``L(Sigma_0)`` positive definite keeps every dual QP convex and
+    infinite bounds work; otherwise they are refused here, before any work, instead of failing (or
+    giving NaN) in the closed loop.
+    """
+    infinite = [k for k, b in (("cost.u_min", cost.u_min), ("cost.u_max", cost.u_max)) if not np.all(np.isfinite(b))]
+    if not infinite or alpha == 0.0 or nonconvex == "clip":
+        return
+    from dualmpc.model.information import max_alpha_stage
+
+    amax = float(max_alpha_stage(Sigma0, Q=cost.Q, R=cost.R, sigma_w2=sigma_w2))
+    if alpha < amax:
+        return
+    raise ConfigError(
+        f"{', '.join(infinite)}: expected finite input bounds where the dual QP may be non-convex "
+        f"(study.alpha = {alpha:g} >= {amax:.6g}, the largest alpha that keeps L(Sigma_0) positive definite; "
+        "its exact global solution enumerates the faces of a finite box), found an infinite bound; "
+        f'give finite bounds, or study.nonconvex = "clip", or study.alpha < {amax:.6g}'
+    )
+
+
+SEED_MAX = 2**63 - 1
+"""The largest ``study.seed``: a TOML integer is 64-bit signed, so ``config.toml`` can give it back."""
 
 _SECTION_DOC = {
     "system": "true system x+ = A x + B u + w, w ~ N(0, sigma_w2 I); name = 'double_integrator', 'custom' (give A, B) "
@@ -334,6 +363,10 @@ def toml_value(val: Any) -> str:
     if isinstance(val, dict):  # an inline table (sweep grids)
         return "{ " + ", ".join(f"{json.dumps(k)} = {toml_value(x)}" for k, x in val.items()) + " }"
     raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
+
+
+_INFINITE_OK = ("cost.u_min", "cost.u_max")
+"""The config keys whose values may be +-inf."""
 
 
 def _coerce(key: str, value: Any, annotation: Any) -> Any:
@@ -367,7 +400,8 @@ def _coerce(key: str, value: Any, annotation: Any) -> Any:
     if isinstance(value, (str, bool)) or not isinstance(value, (list, tuple, np.ndarray)):
         raise InvalidTypeError(f"{key}: expected a list of numbers, found {type(value).__name__} {value!r}")
     try:
-        arr = v.array(key, value, ())
+        # input bounds may be infinite (unbounded inputs; TOML writes inf and -inf), NaN is refused by MPCCost
+        arr = v.array(key, value, (), finite=key not in _INFINITE_OK)
     except DualMPCError:
         raise
     except Exception as exc:

@@ -17,7 +17,9 @@ import logging
 import multiprocessing
 import os
 import signal
+import sys
 import threading
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from pathlib import Path
@@ -26,11 +28,26 @@ from typing import Any, NamedTuple
 import xarray as xr
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, SweepError
+from dualmpc.exceptions import (
+    ConfigError,
+    DualMPCError,
+    InvalidTypeError,
+    OutOfRangeError,
+    SweepError,
+    SweepVersionChangedError,
+)
 from dualmpc.sweep.config import SweepConfig, SweepPoint
 from dualmpc.sweep.merge import merge_folder, write_sweep
-from dualmpc.sweep.store import UNITS_DIR, folder_lock, open_folder, prepare_out, units_to_compute, write_unit
-from dualmpc.sweep.units import UnitTask, compute_unit
+from dualmpc.sweep.store import (
+    UNITS_DIR,
+    folder_lock,
+    open_folder,
+    prepare_out,
+    units_to_compute,
+    version_changes,
+    write_unit,
+)
+from dualmpc.sweep.units import UnitTask, compute_unit, runtime_versions
 
 __all__ = ["SweepProgress", "check_scheduler", "run_sweep"]
 
@@ -104,8 +121,42 @@ def check_scheduler(scheduler: Any) -> str:
     )
 
 
-def _ignore_sigint() -> None:  # pragma: no cover - runs in the worker processes
+ORPHAN_POLL_S = 1.0
+"""How often a worker checks that its coordinator is alive (the fallback of ``PR_SET_PDEATHSIG``)."""
+
+
+def _exit_with_coordinator(coordinator: int) -> None:  # pragma: no cover - runs in the worker processes
+    """End this worker when the coordinator (process ``coordinator``) dies, even by SIGKILL.
+
+    On Linux the kernel sends SIGTERM at the parent's death (``prctl(PR_SET_PDEATHSIG)``); the parent is
+    checked right after, since it may have died before the call. Everywhere, a daemon thread also compares
+    ``os.getppid()`` with the coordinator every :data:`ORPHAN_POLL_S` seconds and exits at once
+    (``os._exit``) when it differs: an orphan is adopted by another process.
+    """
+    if os.getppid() != coordinator:
+        os._exit(143)
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(Exception):
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            pr_set_pdeathsig = 1
+            libc.prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+            if os.getppid() != coordinator:  # died before prctl took effect
+                os._exit(143)
+
+    def watch() -> None:
+        while True:
+            time.sleep(ORPHAN_POLL_S)
+            if os.getppid() != coordinator:
+                os._exit(143)
+
+    threading.Thread(target=watch, name="dualmpc-orphan-watch", daemon=True).start()
+
+
+def _init_worker(coordinator: int) -> None:  # pragma: no cover - runs in the worker processes
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _exit_with_coordinator(coordinator)
 
 
 OnResult = Callable[[UnitTask, dict[str, Any]], None]
@@ -141,7 +192,9 @@ def _run_serial(tasks: list[UnitTask], points: Sequence[SweepPoint], on_result: 
 
 def _run_processes(tasks: list[UnitTask], points: Sequence[SweepPoint], workers: int, on_result: OnResult) -> None:
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
-    pool = ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_ignore_sigint)
+    pool = ProcessPoolExecutor(
+        max_workers=min(workers, len(tasks)), mp_context=ctx, initializer=_init_worker, initargs=(os.getpid(),)
+    )
     # Workers are spawned by submit(); with SIGINT ignored meanwhile they start with it ignored (kept across
     # exec), so Ctrl-C reaches only this process, which stops them (below) instead of tracebacks from each.
     main_thread = threading.current_thread() is threading.main_thread()
@@ -211,6 +264,7 @@ def run_sweep(
     progress: Callable[[SweepProgress], None] | None = None,
     log: Callable[[str], None] | None = None,
     command: str | None = None,
+    allow_version_change: bool = False,
 ) -> xr.Dataset:
     """Run (or resume) a sweep, write ``sweep.nc`` into ``out`` and return the merged Dataset.
 
@@ -232,6 +286,10 @@ def run_sweep(
         Receives one line for resumed and recomputed units (default: the ``logging`` logger of this module).
     command : str, optional
         Stored in the Dataset's attributes.
+    allow_version_change : bool
+        Resume a folder whose units were computed with other versions of dualmpc, numpy, numba or
+        Python (mixing units of different code; said in ``log`` and recorded in the manifest). Refused
+        by default (:class:`~dualmpc.exceptions.SweepVersionChangedError`).
 
     Returns
     -------
@@ -260,7 +318,8 @@ def run_sweep(
     units = sweep.units()
     points = sweep.points
     with folder_lock(folder):
-        resumed = open_folder(folder, sweep)
+        resumed = open_folder(folder, sweep, allow_version_change=allow_version_change, say=say)
+        versions = runtime_versions()
         todo = units_to_compute(folder, sweep, say)
         done_units = len(units) - len(todo)
         if resumed:
@@ -276,6 +335,13 @@ def run_sweep(
                 progress(SweepProgress(state["done"], len(units), len(points) - left, len(points), state["run"]))
 
         def on_result(task: UnitTask, res: dict[str, Any]) -> None:
+            worker = res.get("_versions")
+            if worker and worker != versions and not allow_version_change:  # a cluster's worker of other versions
+                raise SweepVersionChangedError(
+                    f"unit {task.unit.name}: computed with other versions than this process ("
+                    + "; ".join(version_changes(versions, worker))
+                    + "); refusing to mix them (dualmpc sweep --allow-version-change accepts it)"
+                )
             write_unit(folder / UNITS_DIR / task.unit.name, res, config_hash=config_hash, unit=task.unit)
             state["done"] += 1
             state["run"] += 1
