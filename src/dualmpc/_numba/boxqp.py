@@ -1,54 +1,41 @@
-"""Compiled batch kernel of :func:`dualmpc.qp.box.solve_box_qp`: index-based, nothing allocated per problem.
+"""The compiled box-QP solver: batch, single-problem and closed-loop entry points of one algorithm.
 
-:func:`boxqp_range` solves problems ``a0 .. a1 - 1`` of a flat batch ``H (nb, k, k)``, ``f, lb, ub (nb, k)`` and
-writes every result (minimiser, objective, status, path, KKT residual, lambda_min, iterations, active set, error
-code) into preallocated output arrays, so that :func:`dualmpc.qp.box._solve_numba` hands blocks of one batch to its
-threads without slicing, copying or post-processing in numpy.
+``minimise 1/2 u' H u + f' u  subject to  lb <= u <= ub``, the algorithm of :func:`dualmpc.qp.box.solve_box_qp`:
+convexity from the eigenvalues (``want_lam``) or from a Cholesky factorisation with pivots
+``> pd_tol * max(1, max|H|)``; the primal-dual active-set iteration (each face by Cholesky of ``H_FF`` and one step
+of iterative refinement); the primal active-set fallback with Bland's rule; face enumeration (non-convex problems,
+the fallback's last resort and ``force_enum``); the certificate ``kkt <= tol`` on the relative residual of
+:func:`dualmpc.qp.box.kkt_residual` ([D-CERTIFIED](decisions.md#d-certified)).
 
-The algorithm, operation by operation, is that of ``dualmpc._numba.closed_loop.boxqp_batch`` (``_boxqp_one``): convexity
-from the eigenvalues (``want_lam``) or from a Cholesky factorisation with pivots ``> pd_tol * max(1, max|H|)``; the
-primal-dual active-set iteration (each face by Cholesky of ``H_FF`` and one step of iterative refinement); the
-primal active-set fallback with Bland's rule; face enumeration (non-convex problems, the fallback's last resort and
-``force_enum``); the certificate ``kkt <= tol`` on the relative residual of :func:`dualmpc.qp.box.kkt_residual`.
-The floating-point operations are the same ones in the same order, so for finite data every result equals the old
-kernel's (and hence :class:`dualmpc.qp.box.BoxQPWorkspace`'s) bit for bit; ``tests/test_boxqp_fast.py`` checks
-that. What changed is the bookkeeping, which is where the time of a small QP went:
+Entry points, all on :func:`solve_one` (any k) and :func:`qp3` (k = 3):
 
-* no arrays are passed to functions per problem or per iteration on the paths that solve most problems (the
-  convex one, the enumeration): in numba every array argument of a call costs a reference-count increment and
-  decrement (atomic, and contended when two threads share the batch arrays), ~15 ns each, and every view ``H[b]``
-  costs the same plus a new array struct; that was more than the arithmetic of a 3-variable QP. Inlining does not
-  remove them reliably (``inline="always"`` leaves the calls inside loops, where numba's reference-count pruning
-  gives up), so those paths are written out in the loop bodies, problems are addressed by index
-  (``H[b, i, j]``), the helpers they call take scalars only, and scratch is allocated once per call (one thread's
-  block). The helpers with array arguments serve the rare paths (the primal fallback, the eigenvalues by Jacobi
-  rotations) and state what the written-out code does;
+* :func:`boxqp_range`: problems ``a0 .. a1 - 1`` of a flat batch into preallocated outputs
+  (:func:`dualmpc.qp.box.solve_box_qp`'s compiled path hands blocks of one batch to its threads);
+* :func:`boxqp_single`: one problem per call, everything in one work array (:class:`dualmpc.qp.box.BoxQPWorkspace`);
+* :func:`solve_warm`: one problem of the closed-loop kernels (:mod:`dualmpc._numba.closed_loop`), warm-started
+  from the active set of the previous step.
+
+Problems are addressed by index (``H[b, i, j]`` for ``H`` of shape (nb, k, k); a single problem is an array of
+shape (1, k, k) with b = 0), and the paths that solve most problems (the convex one, the enumeration) are written
+out in the loop bodies: in numba every array argument of a call costs a reference-count increment and decrement
+(atomic, and contended when two threads share the batch arrays), ~15 ns each, more than the arithmetic of a
+3-variable QP. The helpers with array arguments serve the rare paths (the primal fallback, the eigenvalues by
+Jacobi rotations). Further:
+
 * k = 3 (the paper's QP) runs the primal-dual iteration in straight-line code on scalars (:func:`_pdas3`), with
   one branch on the number of free variables per iteration in place of a dozen loops whose trip counts change with
   the face, so that its cost is close to the latency of its divisions and square roots;
 * the Cholesky factor of the convexity test is the first face of a cold start (all variables free), and every
   face keeps the rows of the previous face's factor that it shares (the leading ones), instead of factorising
   anew (:func:`_chol_rows`: the same entries by the same operations);
-* ``H u`` of the last active-set classification gives the KKT residual and the objective, and the active set of
-  the result is computed here (the rule of ``dualmpc.qp.box._state_from_u``);
-* the call returns a summary of the block (which error codes and failures occurred), so the caller need not scan
-  the outputs.
+* ``H u`` of the last active-set classification gives the KKT residual and the objective.
 
-Deliberate differences, none of which touches finite data that the old kernel solved:
-
-* the residual propagates NaN (numba's ``max(0.0, nan)`` is 0.0, so a residual built on ``max`` can drop it and
-  NaN data come back certified; ``_kernels._kkt`` now returns NaN for NaN data too), and a residual whose scale
-  ``1 + max|f| + max|H u|`` is not finite is NaN as well (infinite data: a finite residual divided by an infinite
-  scale would be 0). A NaN residual is never ``<= tol``: such a problem is ``STATUS_FAILED``;
-* when no face qualifies in the enumeration (only possible for non-finite data) the minimiser is NaN, where the
-  old kernel left whatever its output held;
-* the primal fallback's target starts at 0 for every problem, where the old kernel's scratch could carry numbers
-  over from the previous problem of its block if a face factorisation failed (a matrix at the edge of the
-  convexity threshold), so that no result can depend on the blocks a batch is cut into.
-
-The module imports nothing from ``dualmpc._numba.closed_loop``: numba's on-disk cache of a function is not invalidated when a
-function it calls changes in another file, so a shared helper edited there could leave a stale compiled kernel
-here.
+Non-finite data: the residual propagates NaN (numba's ``max(0.0, nan)`` is 0.0, so a residual built on ``max``
+could drop it and NaN data come back certified), and a residual whose scale ``1 + max|f| + max|H u|`` is not finite
+is NaN as well (a finite residual divided by an infinite scale would be 0). A NaN residual is never ``<= tol``:
+such a problem is ``STATUS_FAILED``. When no face qualifies in the enumeration (only possible for non-finite data)
+the minimiser is NaN. The primal fallback's target starts at 0 for every problem, so no result depends on the
+blocks a batch is cut into.
 """
 
 # mypy: allow-untyped-defs
@@ -60,37 +47,45 @@ import math
 import numpy as np
 from numba import njit
 
-# status and path codes, as in dualmpc.qp.box
-_OPTIMAL = 0
-_GLOBAL = 1
-_FAILED = -1
-_P_ACTIVE = 0
-_P_FALLBACK = 1
-_P_ENUM = 2
-
-# per-problem error codes (the `code` output), as in dualmpc._numba.closed_loop
-CODE_NONE = 0
-CODE_NONCONVEX = 1  # not positive definite and nonconvex_raise
-CODE_TOO_LARGE = 3  # not positive definite and k > max_enum
-
-# bits of the summary boxqp_range returns for its block
-FLAG_NONCONVEX = 1  # some problem has CODE_NONCONVEX
-FLAG_TOO_LARGE = 2  # some problem has CODE_TOO_LARGE
-FLAG_FAILED = 4  # some problem has STATUS_FAILED
-
-FEAS_TOL = 1e-9  # feasibility slack of a face's stationary point in the enumeration (as both other paths)
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# scalar helpers
-@njit(cache=True, nogil=True)
-def _nmax(a, b):  # pragma: no cover - compiled
-    """max(a, b), NaN if either is NaN (numba's max drops a NaN second argument)."""
-    if a >= b:
-        return a
-    if a < b:
-        return b
-    return np.nan
+from dualmpc._codes import (
+    ERR_INFINITE_BOUND,
+    ERR_INVALID,
+    ERR_NONCONVEX,
+    ERR_NONE,
+    ERR_SHAPE_F,
+    ERR_SHAPE_H,
+    ERR_SHAPE_LB,
+    ERR_SHAPE_OUT,
+    ERR_SHAPE_UB,
+    ERR_TOO_LARGE,
+    ERR_UNCERTIFIED,
+    FEAS_TOL,
+    FLAG_FAILED,
+    FLAG_NONCONVEX,
+    FLAG_TOO_LARGE,
+    PATH_ACTIVE_SET,
+    PATH_ENUMERATION,
+    PATH_FALLBACK,
+    STATUS_FAILED,
+    STATUS_GLOBAL,
+    STATUS_OPTIMAL,
+    W_ITERS,
+    W_K,
+    W_KKT,
+    W_LAM,
+    W_MAX_ENUM,
+    W_MAX_ITER,
+    W_NONCONVEX_RAISE,
+    W_OBJECTIVE,
+    W_PATH,
+    W_PD_TOL,
+    W_SCRATCH,
+    W_STATUS,
+    W_TOL,
+    W_WANT_LAM,
+    W_WARM,
+)
+from dualmpc._numba.linalg import eig3, eig_min_max, nmax
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -99,7 +94,7 @@ def _nmax(a, b):  # pragma: no cover - compiled
 def _chol_rows(H, b, fidx, m, nf, L, k, thr):  # pragma: no cover - compiled
     """Rows m .. nf - 1 of the lower Cholesky factor of H[b][F, F] (F = fidx[:nf]) into L, rows < m given.
 
-    Column by column, as ``_kernels._chol``: each entry ``(H_ij - sum_{q<j} L_iq L_jq) / L_jj`` (q ascending) by the
+    Column by column, as :func:`dualmpc._numba.linalg.chol`: each entry ``(H_ij - sum_{q<j} L_iq L_jq) / L_jj`` (q ascending) by the
     same operations in the same order, so the factor is the same bit for bit; rows < m depend only on F[:m], so they
     can be kept from the factor of another face with the same first m free variables. (Within a column the rows
     are independent, which keeps the dependency chains short; a row-by-row order would chain every entry of a row
@@ -191,7 +186,7 @@ def _face(lb, ub, b, k, st, x, fidx):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True)
 def _solve_face(H, f, lb, ub, b, k, st, x, L, rhs, sol, fidx):  # pragma: no cover - compiled
-    """Minimise over face st into x (``_kernels._solve_face``); False if H_FF is not positive definite."""
+    """Minimise over face st into x; False if H_FF is not positive definite."""
     nf = _face(lb, ub, b, k, st, x, fidx)
     if nf == 0:
         return True
@@ -206,7 +201,7 @@ def _solve_face(H, f, lb, ub, b, k, st, x, L, rhs, sol, fidx):  # pragma: no cov
 
 @njit(cache=True, nogil=True)
 def _matvec(H, b, k, x, hu):  # pragma: no cover - compiled
-    """hu = H[b] x (each entry summed from 0 in column order, as ``_kernels._kkt``)."""
+    """hu = H[b] x (each entry summed from 0 in column order)."""
     for i in range(k):
         s = 0.0
         for j in range(k):
@@ -223,25 +218,25 @@ def _kkt_term(xi, lo, hi, hui, fi):  # pragma: no cover - compiled
     if at_lb and at_ub:
         r = 0.0
     elif at_lb:
-        r = _nmax(-g, 0.0)
+        r = nmax(-g, 0.0)
     elif at_ub:
-        r = _nmax(g, 0.0)
+        r = nmax(g, 0.0)
     else:
         r = abs(g)
-    return _nmax(r, _nmax(_nmax(lo - xi, xi - hi), 0.0))
+    return nmax(r, nmax(nmax(lo - xi, xi - hi), 0.0))
 
 
 @njit(cache=True, nogil=True)
 def _residual(f, lb, ub, b, k, x, hu):  # pragma: no cover - compiled
-    """Relative KKT residual of x given hu = H x (``boxqp.kkt_residual``), NaN-propagating (module docstring)."""
+    """Relative KKT residual of x given hu = H x (:func:`dualmpc.qp.box.kkt_residual`), NaN-propagating (module docstring)."""
     res = 0.0
     fmax = 0.0
     humax = 0.0
     for i in range(k):
         fi = f[b, i]
-        humax = _nmax(humax, abs(hu[i]))
-        fmax = _nmax(fmax, abs(fi))
-        res = _nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
+        humax = nmax(humax, abs(hu[i]))
+        fmax = nmax(fmax, abs(fi))
+        res = nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
     return _scaled(res, fmax, humax)
 
 
@@ -252,92 +247,6 @@ def _scaled(res, fmax, humax):  # pragma: no cover - compiled
     if not scale < np.inf:  # infinite or NaN
         return np.nan
     return res / scale
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# eigenvalues (lambda_min and the convexity test with want_lam), as _kernels._eig_min_max
-@njit(cache=True, nogil=True)
-def _eig3(a00, a11, a22, a01, a02, a12):  # pragma: no cover - compiled
-    """Smallest and largest eigenvalue of a symmetric 3 x 3 matrix in closed form (``_kernels._eig3``): NaN where
-    two eigenvalues nearly coincide (``acos`` would lose half the digits), for the caller to use Jacobi instead."""
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    if p1 == 0.0:
-        lo = min(a00, min(a11, a22))
-        hi = max(a00, max(a11, a22))
-        return lo, hi
-    q = (a00 + a11 + a22) / 3.0
-    d0 = a00 - q
-    d1 = a11 - q
-    d2 = a22 - q
-    p = math.sqrt((d0 * d0 + d1 * d1 + d2 * d2 + 2.0 * p1) / 6.0)
-    b00 = d0 / p
-    b11 = d1 / p
-    b22 = d2 / p
-    b01 = a01 / p
-    b02 = a02 / p
-    b12 = a12 / p
-    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
-    r = min(1.0, max(-1.0, 0.5 * det))
-    if abs(r) > 0.999:
-        return np.nan, np.nan
-    phi = math.acos(r) / 3.0
-    hi = q + 2.0 * p * math.cos(phi)
-    lo = q + 2.0 * p * math.cos(phi + 2.0 * math.pi / 3.0)
-    return lo, hi
-
-
-@njit(cache=True, nogil=True)
-def _eig_min_max(H, b, k, W):  # pragma: no cover - compiled
-    """Smallest and largest eigenvalue of H[b]: closed form for k <= 3, else cyclic Jacobi rotations on W."""
-    if k == 1:
-        return H[b, 0, 0], H[b, 0, 0]
-    if k == 2:
-        h = 0.5 * (H[b, 0, 0] + H[b, 1, 1])
-        r = math.sqrt((0.5 * (H[b, 0, 0] - H[b, 1, 1])) ** 2 + H[b, 0, 1] * H[b, 1, 0])
-        return h - r, h + r
-    if k == 3:
-        lo, hi = _eig3(H[b, 0, 0], H[b, 1, 1], H[b, 2, 2], H[b, 0, 1], H[b, 0, 2], H[b, 1, 2])
-        if not math.isnan(lo):
-            return lo, hi
-    for i in range(k):
-        for j in range(k):
-            W[i * k + j] = H[b, i, j]
-    for _sweep in range(60):
-        off = 0.0
-        tot = 0.0
-        for i in range(k):
-            for j in range(k):
-                w = W[i * k + j]
-                if i != j:
-                    off += w * w
-                tot += w * w
-        if off <= 1e-30 * tot or off == 0.0:
-            break
-        for p in range(k - 1):
-            for q in range(p + 1, k):
-                apq = W[p * k + q]
-                if apq == 0.0:
-                    continue
-                theta = (W[q * k + q] - W[p * k + p]) / (2.0 * apq)
-                t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
-                c = 1.0 / math.sqrt(t * t + 1.0)
-                s = t * c
-                for r in range(k):
-                    wrp = W[r * k + p]
-                    wrq = W[r * k + q]
-                    W[r * k + p] = c * wrp - s * wrq
-                    W[r * k + q] = s * wrp + c * wrq
-                for r in range(k):
-                    wpr = W[p * k + r]
-                    wqr = W[q * k + r]
-                    W[p * k + r] = c * wpr - s * wqr
-                    W[q * k + r] = s * wpr + c * wqr
-    lo = W[0]
-    hi = W[0]
-    for i in range(1, k):
-        lo = min(lo, W[i * k + i])
-        hi = max(hi, W[i * k + i])
-    return lo, hi
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -410,7 +319,7 @@ def _active_set(H, f, lb, ub, b, k, x, st, max_iter, tgt, L, rhs, sol, fidx):  #
 def _enumerate(H, f, lb, ub, b, k, pd_tol, best, cand, L, rhs, sol, fidx, pidx):  # pragma: no cover - compiled
     """Exact global minimiser over the box by enumerating its faces into best (NaN if no face qualifies).
 
-    The order and the arithmetic of ``_kernels._enumerate`` (and of the numpy path's face order): free sets by
+    The face order of the numpy path (:func:`dualmpc.qp.box._enumerate`): free sets by
     ``itertools.product`` order (variable i free when bit k - 1 - i of the mask is set), a free set skipped when
     the Cholesky pivots of H_FF are not > pd_tol * max(1, max|H|), the fixed variables' bound choices with the
     first fixed variable most significant, a face's stationary point kept when within FEAS_TOL of the box (then
@@ -541,10 +450,10 @@ def _enumerate(H, f, lb, ub, b, k, pd_tol, best, cand, L, rhs, sol, fidx, pidx):
 # k = 3: the common case, a convex problem that the primal-dual iteration certifies, on scalars
 @njit(cache=True, nogil=True)
 def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no cover - compiled
-    """``_pdas`` for k = 3 from face (s0, s1, s2) and x = 0, in straight-line code on scalars, bit for bit.
+    """The primal-dual active-set iteration for k = 3 from face (s0, s1, s2) and x = 0, in straight-line code on scalars, bit for bit.
 
     ``hh`` = H row by row, ``ff``, ``lo``, ``hi`` = f, lb, ub (tuples: no arrays, hence no reference counting per
-    call). The same operations in the same order as ``_pdas`` (and ``_kernels._pdas``), with one branch on the
+    call). The same operations in the same order as the primal-dual loop of :func:`solve_one`, with one branch on the
     number of free variables per iteration instead of a dozen loops whose trip counts change with the face, and
     everything in registers. ``factored``: ``fac`` = (d0, d1, d2, l10, l20, l21) is the Cholesky factor of the
     whole H (the convexity test's) and the face is all free. Returns (iterations, converged, x0, x1, x2, hu0, hu1,
@@ -678,7 +587,7 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
                 x1 = y0
             else:
                 x2 = y0
-        # classify: g summed from f, hu from 0 (as _pdas)
+        # classify: g summed from f, hu from 0 (as solve_one)
         p00 = h00 * x0
         p01 = h01 * x1
         p02 = h02 * x2
@@ -707,338 +616,363 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
     return it, conv, x0, x1, x2, u0, u1, u2
 
 
-@njit(cache=True, nogil=True)
-def _solve3(
-    H, f, lb, ub, warm, use_warm, a0, a1, pd_tol, tol, max_iter, want_lam,
-    u, objective, status, path, kkt, lam, iters, code, active, todo,
-):  # fmt: skip  # pragma: no cover - compiled
-    """k = 3: solve problems a0 .. a1 - 1 that are convex and that the primal-dual iteration certifies, writing
-    their outputs; list the others in ``todo`` (for ``_solve_list``, which solves them from the start, the same
-    way); return how many were listed.
+@njit(cache=True, nogil=True, inline="always")
+def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pragma: no cover - compiled
+    """Problem b of size 3 if it is convex and the primal-dual iteration certifies it, on scalars.
 
-    The convexity test (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the eigenvalues), residual,
-    objective and active set of ``_solve_list``, on scalars: the loop passes no arrays to functions.
+    The convexity test of :func:`solve_one` (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the
+    eigenvalues; ``W``: 9 entries of scratch for Jacobi rotations), its iteration from the face (s0, s1, s2) and
+    x = 0 (:func:`_pdas3`) and its certificate, the same operations in the same order. Inlined: the arrays cost
+    no reference counting per call.
+
+    Returns
+    -------
+    tuple
+        (solved, iterations, residual, lambda_min, x0, x1, x2, hu0, hu1, hu2), hu = H x. When ``solved`` is False
+        (not convex, not converged or not certified) the caller solves the problem by :func:`solve_one`, which
+        takes the same steps and goes on from there; ``lambda_min`` is then NaN or the eigenvalue it found.
     """
-    n = 0
-    W = np.empty(9)
-    for b in range(a0, a1):
-        h00 = H[b, 0, 0]
-        h01 = H[b, 0, 1]
-        h02 = H[b, 0, 2]
-        h10 = H[b, 1, 0]
-        h11 = H[b, 1, 1]
-        h12 = H[b, 1, 2]
-        h20 = H[b, 2, 0]
-        h21 = H[b, 2, 1]
-        h22 = H[b, 2, 2]
-        lv = np.nan
-        d0 = d1 = d2 = l10 = l20 = l21 = 1.0
-        factored = False
-        if want_lam:
-            lo, hi = _eig3(h00, h11, h22, h01, h02, h12)
-            if math.isnan(lo):  # near-repeated eigenvalues: Jacobi rotations (as _eig_min_max)
-                lo, hi = _eig_min_max(H, b, 3, W)
-            lv = lo
-            ok = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
-        else:
-            hmax = max(
-                max(max(max(1.0, abs(h00)), abs(h01)), abs(h02)),
-                max(max(max(abs(h10), abs(h11)), abs(h12)), max(max(abs(h20), abs(h21)), abs(h22))),
-            )
-            thr = pd_tol * hmax
-            d0 = h00
-            ok = d0 > thr
-            if ok:
-                d0 = math.sqrt(d0)
-                l10 = h10 / d0
-                l20 = h20 / d0
-                d1 = h11 - l10 * l10
-                ok = d1 > thr
-                if ok:
-                    d1 = math.sqrt(d1)
-                    l21 = (h21 - l20 * l10) / d1
-                    d2 = h22 - l20 * l20 - l21 * l21
-                    ok = d2 > thr
-                    if ok:
-                        d2 = math.sqrt(d2)
-            factored = ok
+    h00 = H[b, 0, 0]
+    h01 = H[b, 0, 1]
+    h02 = H[b, 0, 2]
+    h10 = H[b, 1, 0]
+    h11 = H[b, 1, 1]
+    h12 = H[b, 1, 2]
+    h20 = H[b, 2, 0]
+    h21 = H[b, 2, 1]
+    h22 = H[b, 2, 2]
+    lv = np.nan
+    d0 = d1 = d2 = l10 = l20 = l21 = 1.0
+    factored = False
+    if want_lam:
+        lo, hi = eig3(h00, h11, h22, h01, h02, h12)
+        if math.isnan(lo):  # near-repeated eigenvalues: Jacobi rotations
+            lo, hi = eig_min_max(H, b, 3, W)
+        lv = lo
+        ok = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
+    else:
+        hmax = max(
+            max(max(max(1.0, abs(h00)), abs(h01)), abs(h02)),
+            max(max(max(abs(h10), abs(h11)), abs(h12)), max(max(abs(h20), abs(h21)), abs(h22))),
+        )
+        thr = pd_tol * hmax
+        d0 = h00
+        ok = d0 > thr
         if ok:
-            s0 = s1 = s2 = 0
-            if use_warm:
-                s0 = warm[b, 0]
-                s1 = warm[b, 1]
-                s2 = warm[b, 2]
-                factored = factored and s0 == 0 and s1 == 0 and s2 == 0
-            f0 = f[b, 0]
-            f1 = f[b, 1]
-            f2 = f[b, 2]
-            lo0 = lb[b, 0]
-            lo1 = lb[b, 1]
-            lo2 = lb[b, 2]
-            hi0 = ub[b, 0]
-            hi1 = ub[b, 1]
-            hi2 = ub[b, 2]
-            it, conv, x0, x1, x2, u0, u1, u2 = _pdas3(
-                (h00, h01, h02, h10, h11, h12, h20, h21, h22), (f0, f1, f2), (lo0, lo1, lo2), (hi0, hi1, hi2),
-                s0, s1, s2, max_iter, factored, (d0, d1, d2, l10, l20, l21),
-            )  # fmt: skip
-            if conv:
-                humax = _nmax(_nmax(_nmax(0.0, abs(u0)), abs(u1)), abs(u2))
-                fmax = _nmax(_nmax(_nmax(0.0, abs(f0)), abs(f1)), abs(f2))
-                res = _nmax(0.0, _kkt_term(x0, lo0, hi0, u0, f0))
-                res = _nmax(res, _kkt_term(x1, lo1, hi1, u1, f1))
-                res = _nmax(res, _kkt_term(x2, lo2, hi2, u2, f2))
-                r = _scaled(res, fmax, humax)
-                if r <= tol:
-                    u[b, 0] = x0
-                    u[b, 1] = x1
-                    u[b, 2] = x2
-                    J = 0.0
-                    J += x0 * (0.5 * u0 + f0)
-                    J += x1 * (0.5 * u1 + f1)
-                    J += x2 * (0.5 * u2 + f2)
-                    objective[b] = J
-                    active[b, 0] = -1 if x0 <= lo0 else (1 if x0 >= hi0 else 0)
-                    active[b, 1] = -1 if x1 <= lo1 else (1 if x1 >= hi1 else 0)
-                    active[b, 2] = -1 if x2 <= lo2 else (1 if x2 >= hi2 else 0)
-                    status[b] = _OPTIMAL
-                    path[b] = _P_ACTIVE
-                    kkt[b] = r
-                    lam[b] = lv
-                    iters[b] = it
-                    code[b] = CODE_NONE
-                    continue
-        todo[n] = b
-        n += 1
-    return n
+            d0 = math.sqrt(d0)
+            l10 = h10 / d0
+            l20 = h20 / d0
+            d1 = h11 - l10 * l10
+            ok = d1 > thr
+            if ok:
+                d1 = math.sqrt(d1)
+                l21 = (h21 - l20 * l10) / d1
+                d2 = h22 - l20 * l20 - l21 * l21
+                ok = d2 > thr
+                if ok:
+                    d2 = math.sqrt(d2)
+        factored = ok
+    x0 = x1 = x2 = u0 = u1 = u2 = r = 0.0
+    it = 0
+    if ok:
+        factored = factored and s0 == 0 and s1 == 0 and s2 == 0
+        f0 = f[b, 0]
+        f1 = f[b, 1]
+        f2 = f[b, 2]
+        lo0 = lb[b, 0]
+        lo1 = lb[b, 1]
+        lo2 = lb[b, 2]
+        hi0 = ub[b, 0]
+        hi1 = ub[b, 1]
+        hi2 = ub[b, 2]
+        it, conv, x0, x1, x2, u0, u1, u2 = _pdas3(
+            (h00, h01, h02, h10, h11, h12, h20, h21, h22), (f0, f1, f2), (lo0, lo1, lo2), (hi0, hi1, hi2),
+            s0, s1, s2, max_iter, factored, (d0, d1, d2, l10, l20, l21),
+        )  # fmt: skip
+        ok = conv
+        if ok:
+            humax = nmax(nmax(nmax(0.0, abs(u0)), abs(u1)), abs(u2))
+            fmax = nmax(nmax(nmax(0.0, abs(f0)), abs(f1)), abs(f2))
+            res = nmax(0.0, _kkt_term(x0, lo0, hi0, u0, f0))
+            res = nmax(res, _kkt_term(x1, lo1, hi1, u1, f1))
+            res = nmax(res, _kkt_term(x2, lo2, hi2, u2, f2))
+            r = _scaled(res, fmax, humax)
+            ok = r <= tol
+    return ok, it, r, lv, x0, x1, x2, u0, u1, u2
 
 
 # ----------------------------------------------------------------------------------------------------------------------
 # any k, every path
 @njit(cache=True, nogil=True)
+def scratch(k):  # pragma: no cover - compiled
+    """The scratch arrays of :func:`solve_one` for k variables: (L, W, hu, rhs, sol, tgt, cand, fidx, pidx)."""
+    return (
+        np.empty(k * k),
+        np.empty(k * k),
+        np.empty(k),
+        np.empty(k),
+        np.empty(k),
+        np.empty(k),
+        np.empty(k),
+        np.empty(k, dtype=np.int64),
+        np.empty(k, dtype=np.int64),
+    )
+
+
+@njit(cache=True, nogil=True)
+def solve_one(
+    H, f, lb, ub, b, x, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
+):  # pragma: no cover - compiled
+    """Solve problem b of ``H (nb, k, k)``, ``f, lb, ub (nb, k)`` by every path.
+
+    Parameters
+    ----------
+    H, f, lb, ub : ndarray
+        The problems (float64, indexed ``[b, ...]``).
+    b : int
+        The problem.
+    x : float64 (k,)
+        In: the point the primal fallback starts from where the primal-dual iteration stops at a face whose
+        factorisation fails (0 for a cold solve); out: the minimiser (untouched when ``code`` is not ERR_NONE).
+    st : int8 (k,)
+        In: the face the primal-dual iteration starts from (-1, 0, +1); out: the face it settled on (path
+        active set), else scratch.
+    S : tuple
+        :func:`scratch` of size k; ``S[2]`` holds ``H x`` on return (``code`` ERR_NONE).
+    pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
+        Convexity threshold, certificate threshold, primal-dual iterations, largest k for enumeration,
+        convexity from the eigenvalues (and lambda_min reported), raise on a non-convex problem, and
+        ``method="enumerate"`` (the caller sets ``want_lam`` with it).
+
+    Returns
+    -------
+    tuple
+        (status, path, kkt, lambda_min, iterations, code, objective); ``code`` is ERR_NONE, ERR_NONCONVEX or
+        ERR_TOO_LARGE (then nothing is solved: status failed, kkt and objective NaN).
+    """
+    L, W, hu, rhs, sol, tgt, cand, fidx, pidx = S
+    k = f.shape[1]
+    lv = np.nan
+    convex = False
+    c = ERR_NONE
+    it = 0
+    r = np.nan
+    sta = STATUS_FAILED
+    pa = PATH_ENUMERATION
+    nvalid = 0  # valid rows of L, the Cholesky factor of the face pidx[:nvalid]
+    for i in range(k):
+        pidx[i] = i
+    if want_lam:
+        lo, hi = eig_min_max(H, b, k, W)
+        lv = lo
+        convex = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
+    elif not force_enum:
+        # the convexity test: the Cholesky factor of the whole H[b], pivots > pd_tol * max(1, max|H|)
+        # (as _chol_rows; written out here and below: no arrays are passed to functions on this path)
+        hmax = 1.0
+        for i in range(k):
+            for j in range(k):
+                hmax = max(hmax, abs(H[b, i, j]))
+        thr = pd_tol * hmax
+        convex = True
+        for j in range(k):
+            rj = j * k
+            sd = H[b, j, j]
+            for q in range(j):
+                sd -= L[rj + q] * L[rj + q]
+            if not sd > thr:
+                convex = False
+                break
+            L[rj + j] = math.sqrt(sd)
+            dj = L[rj + j]
+            for i in range(j + 1, k):
+                ri = i * k
+                s2 = H[b, i, j]
+                for q in range(j):
+                    s2 -= L[ri + q] * L[rj + q]
+                L[ri + j] = s2 / dj
+        if convex:
+            nvalid = k  # the factor of the all-free face: a cold start's first
+    if force_enum:
+        _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
+        _matvec(H, b, k, x, hu)
+        r = _residual(f, lb, ub, b, k, x, hu)
+        sta = (STATUS_OPTIMAL if convex else STATUS_GLOBAL) if r <= tol else STATUS_FAILED
+    elif convex:
+        # the primal-dual active-set iteration from the face st
+        conv = False
+        it = max_iter
+        for itr in range(max_iter):
+            # the face: fixed variables to their bounds (selects, no branches), the free ones into fidx
+            nf = 0
+            for i in range(k):
+                si = st[i]
+                x[i] = lb[b, i] if si < 0 else (ub[b, i] if si > 0 else x[i])
+                fidx[nf] = i
+                nf += 1 if si == 0 else 0
+            if nf:
+                # rhs_a = -f_i - sum over the fixed j of H_ij x_j (r - 0.0 is r bit for bit: free j skipped)
+                for a in range(nf):
+                    i = fidx[a]
+                    ra = -f[b, i]
+                    if nf < k:
+                        for j in range(k):
+                            tj = H[b, i, j] * x[j]
+                            ra -= tj if st[j] != 0 else 0.0
+                    rhs[a] = ra
+                # the factor of H_FF: rows shared with the previous face kept (_chol_rows)
+                m = 0
+                top = min(nf, nvalid)
+                while m < top and fidx[m] == pidx[m]:
+                    m += 1
+                nvalid = nf
+                for j in range(nf):
+                    rj = j * k
+                    cj = fidx[j]
+                    if j >= m:
+                        sd = H[b, cj, cj]
+                        for q in range(j):
+                            sd -= L[rj + q] * L[rj + q]
+                        if not sd > 0.0:
+                            nvalid = j
+                            break
+                        L[rj + j] = math.sqrt(sd)
+                    dj = L[rj + j]
+                    for i in range(max(j + 1, m), nf):
+                        ri = i * k
+                        s2 = H[b, fidx[i], cj]
+                        for q in range(j):
+                            s2 -= L[ri + q] * L[rj + q]
+                        L[ri + j] = s2 / dj
+                for a in range(nf):
+                    pidx[a] = fidx[a]
+                if nvalid < nf:
+                    it = itr + 1
+                    break
+                # solve, the residual of the reduced system, its correction (_solve_refined)
+                for a in range(nf):
+                    sol[a] = rhs[a]
+                for i in range(nf):
+                    ri = i * k
+                    sv = sol[i]
+                    for q in range(i):
+                        sv -= L[ri + q] * sol[q]
+                    sol[i] = sv / L[ri + i]
+                for i in range(nf - 1, -1, -1):
+                    sv = sol[i]
+                    for q in range(i + 1, nf):
+                        sv -= L[q * k + i] * sol[q]
+                    sol[i] = sv / L[i * k + i]
+                for a in range(nf):
+                    ia = fidx[a]
+                    ra = rhs[a]
+                    for cc in range(nf):
+                        ra -= H[b, ia, fidx[cc]] * sol[cc]
+                    rhs[a] = ra
+                for i in range(nf):
+                    ri = i * k
+                    sv = rhs[i]
+                    for q in range(i):
+                        sv -= L[ri + q] * rhs[q]
+                    rhs[i] = sv / L[ri + i]
+                for i in range(nf - 1, -1, -1):
+                    sv = rhs[i]
+                    for q in range(i + 1, nf):
+                        sv -= L[q * k + i] * rhs[q]
+                    rhs[i] = sv / L[i * k + i]
+                for a in range(nf):
+                    x[fidx[a]] = sol[a] + rhs[a]
+            # classify: w = x - g / diag(H), g summed from f; hu = H x summed from 0
+            same = True
+            for i in range(k):
+                g = f[b, i]
+                sx = 0.0
+                for j in range(k):
+                    hx = H[b, i, j] * x[j]
+                    g += hx
+                    sx += hx
+                hu[i] = sx
+                w = x[i] - g / H[b, i, i]
+                sc = -1 if w < lb[b, i] else (1 if w > ub[b, i] else 0)
+                same = same and sc == st[i]
+                st[i] = sc
+            if same:
+                it = itr + 1
+                conv = True
+                break
+        if conv:  # the residual (_residual) from hu of the last classification
+            res = 0.0
+            fmax = 0.0
+            humax = 0.0
+            for i in range(k):
+                fi = f[b, i]
+                humax = nmax(humax, abs(hu[i]))
+                fmax = nmax(fmax, abs(fi))
+                res = nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
+            r = _scaled(res, fmax, humax)
+        sta = STATUS_OPTIMAL
+        pa = PATH_ACTIVE_SET
+        if not (conv and r <= tol):
+            it += _active_set(H, f, lb, ub, b, k, x, st, 50 * k + 50, tgt, L, rhs, sol, fidx)
+            _matvec(H, b, k, x, hu)
+            r = _residual(f, lb, ub, b, k, x, hu)
+            pa = PATH_FALLBACK
+            if not r <= tol and k <= max_enum:
+                _enumerate(H, f, lb, ub, b, k, pd_tol, tgt, cand, L, rhs, sol, fidx, pidx)
+                _matvec(H, b, k, tgt, hu)
+                re = _residual(f, lb, ub, b, k, tgt, hu)
+                if re < r:
+                    for i in range(k):
+                        x[i] = tgt[i]
+                    r = re
+                else:
+                    _matvec(H, b, k, x, hu)
+            if not r <= tol:
+                sta = STATUS_FAILED
+    elif nonconvex_raise:
+        c = ERR_NONCONVEX
+    elif k > max_enum:
+        c = ERR_TOO_LARGE
+    else:
+        _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
+        _matvec(H, b, k, x, hu)
+        r = _residual(f, lb, ub, b, k, x, hu)
+        sta = STATUS_GLOBAL if r <= tol else STATUS_FAILED
+    J = np.nan
+    if c == ERR_NONE:
+        J = 0.0
+        for i in range(k):
+            J += x[i] * (0.5 * hu[i] + f[b, i])
+    return sta, pa, r, lv, it, c, J
+
+
+@njit(cache=True, nogil=True)
 def _solve_list(
     H, f, lb, ub, warm, use_warm, todo, n, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum,
     u, objective, status, path, kkt, lam, iters, code, active,
 ):  # fmt: skip  # pragma: no cover - compiled
-    """Solve problems todo[:n] by every path (``_kernels._boxqp_one``, and the ``force_enum`` branch of
-    ``_kernels.boxqp_batch``), writing their outputs; return the FLAG_* bits of what occurred."""
+    """Solve problems todo[:n] by :func:`solve_one`, cold or from ``warm``, writing their outputs; return the
+    FLAG_* bits of what occurred."""
     k = f.shape[1]
-    L = np.empty(k * k)
-    W = np.empty(k * k)
-    x = np.zeros(k)
-    hu = np.empty(k)
-    rhs = np.empty(k)
-    sol = np.empty(k)
-    tgt = np.empty(k)
-    cand = np.empty(k)
-    fidx = np.empty(k, dtype=np.int64)
-    pidx = np.empty(k, dtype=np.int64)
+    S = scratch(k)
+    x = np.empty(k)
     st = np.empty(k, dtype=np.int8)
     flags = 0
     for t in range(n):
         b = todo[t]
-        lv = np.nan
-        convex = False
-        c = CODE_NONE
-        it = 0
-        r = np.nan
-        sta = _FAILED
-        pa = _P_ENUM
-        nvalid = 0  # valid rows of L, the Cholesky factor of the face pidx[:nvalid]
         for i in range(k):
             x[i] = 0.0
-            pidx[i] = i
-        if want_lam:
-            lo, hi = _eig_min_max(H, b, k, W)
-            lv = lo
-            convex = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
-        elif not force_enum:
-            # the convexity test: the Cholesky factor of the whole H[b], pivots > pd_tol * max(1, max|H|)
-            # (as _chol_rows; written out here and below: no arrays are passed to functions on this path)
-            hmax = 1.0
-            for i in range(k):
-                for j in range(k):
-                    hmax = max(hmax, abs(H[b, i, j]))
-            thr = pd_tol * hmax
-            convex = True
-            for j in range(k):
-                rj = j * k
-                sd = H[b, j, j]
-                for q in range(j):
-                    sd -= L[rj + q] * L[rj + q]
-                if not sd > thr:
-                    convex = False
-                    break
-                L[rj + j] = math.sqrt(sd)
-                dj = L[rj + j]
-                for i in range(j + 1, k):
-                    ri = i * k
-                    s2 = H[b, i, j]
-                    for q in range(j):
-                        s2 -= L[ri + q] * L[rj + q]
-                    L[ri + j] = s2 / dj
-            if convex:
-                nvalid = k  # the factor of the all-free face: a cold start's first
-        if force_enum:
-            _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
-            _matvec(H, b, k, x, hu)
-            r = _residual(f, lb, ub, b, k, x, hu)
-            sta = (_OPTIMAL if convex else _GLOBAL) if r <= tol else _FAILED
-        elif convex:
-            # the primal-dual active-set iteration (_kernels._pdas, operation by operation)
-            for i in range(k):
-                st[i] = warm[b, i] if use_warm else 0
-            conv = False
-            it = max_iter
-            for itr in range(max_iter):
-                # the face: fixed variables to their bounds (selects, no branches), the free ones into fidx
-                nf = 0
-                for i in range(k):
-                    si = st[i]
-                    x[i] = lb[b, i] if si < 0 else (ub[b, i] if si > 0 else x[i])
-                    fidx[nf] = i
-                    nf += 1 if si == 0 else 0
-                if nf:
-                    # rhs_a = -f_i - sum over the fixed j of H_ij x_j (r - 0.0 is r bit for bit: free j skipped)
-                    for a in range(nf):
-                        i = fidx[a]
-                        ra = -f[b, i]
-                        if nf < k:
-                            for j in range(k):
-                                tj = H[b, i, j] * x[j]
-                                ra -= tj if st[j] != 0 else 0.0
-                        rhs[a] = ra
-                    # the factor of H_FF: rows shared with the previous face kept (_chol_rows)
-                    m = 0
-                    top = min(nf, nvalid)
-                    while m < top and fidx[m] == pidx[m]:
-                        m += 1
-                    nvalid = nf
-                    for j in range(nf):
-                        rj = j * k
-                        cj = fidx[j]
-                        if j >= m:
-                            sd = H[b, cj, cj]
-                            for q in range(j):
-                                sd -= L[rj + q] * L[rj + q]
-                            if not sd > 0.0:
-                                nvalid = j
-                                break
-                            L[rj + j] = math.sqrt(sd)
-                        dj = L[rj + j]
-                        for i in range(max(j + 1, m), nf):
-                            ri = i * k
-                            s2 = H[b, fidx[i], cj]
-                            for q in range(j):
-                                s2 -= L[ri + q] * L[rj + q]
-                            L[ri + j] = s2 / dj
-                    for a in range(nf):
-                        pidx[a] = fidx[a]
-                    if nvalid < nf:
-                        it = itr + 1
-                        break
-                    # solve, the residual of the reduced system, its correction (_solve_refined)
-                    for a in range(nf):
-                        sol[a] = rhs[a]
-                    for i in range(nf):
-                        ri = i * k
-                        sv = sol[i]
-                        for q in range(i):
-                            sv -= L[ri + q] * sol[q]
-                        sol[i] = sv / L[ri + i]
-                    for i in range(nf - 1, -1, -1):
-                        sv = sol[i]
-                        for q in range(i + 1, nf):
-                            sv -= L[q * k + i] * sol[q]
-                        sol[i] = sv / L[i * k + i]
-                    for a in range(nf):
-                        ia = fidx[a]
-                        ra = rhs[a]
-                        for cc in range(nf):
-                            ra -= H[b, ia, fidx[cc]] * sol[cc]
-                        rhs[a] = ra
-                    for i in range(nf):
-                        ri = i * k
-                        sv = rhs[i]
-                        for q in range(i):
-                            sv -= L[ri + q] * rhs[q]
-                        rhs[i] = sv / L[ri + i]
-                    for i in range(nf - 1, -1, -1):
-                        sv = rhs[i]
-                        for q in range(i + 1, nf):
-                            sv -= L[q * k + i] * rhs[q]
-                        rhs[i] = sv / L[i * k + i]
-                    for a in range(nf):
-                        x[fidx[a]] = sol[a] + rhs[a]
-                # classify: w = x - g / diag(H), g summed from f (the old kernel's order); hu = H x summed from 0
-                same = True
-                for i in range(k):
-                    g = f[b, i]
-                    sx = 0.0
-                    for j in range(k):
-                        hx = H[b, i, j] * x[j]
-                        g += hx
-                        sx += hx
-                    hu[i] = sx
-                    w = x[i] - g / H[b, i, i]
-                    sc = -1 if w < lb[b, i] else (1 if w > ub[b, i] else 0)
-                    same = same and sc == st[i]
-                    st[i] = sc
-                if same:
-                    it = itr + 1
-                    conv = True
-                    break
-            if conv:  # the residual (_residual) from hu of the last classification
-                res = 0.0
-                fmax = 0.0
-                humax = 0.0
-                for i in range(k):
-                    fi = f[b, i]
-                    humax = _nmax(humax, abs(hu[i]))
-                    fmax = _nmax(fmax, abs(fi))
-                    res = _nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
-                r = _scaled(res, fmax, humax)
-            sta = _OPTIMAL
-            pa = _P_ACTIVE
-            if not (conv and r <= tol):
-                it += _active_set(H, f, lb, ub, b, k, x, st, 50 * k + 50, tgt, L, rhs, sol, fidx)
-                _matvec(H, b, k, x, hu)
-                r = _residual(f, lb, ub, b, k, x, hu)
-                pa = _P_FALLBACK
-                if not r <= tol and k <= max_enum:
-                    _enumerate(H, f, lb, ub, b, k, pd_tol, tgt, cand, L, rhs, sol, fidx, pidx)
-                    _matvec(H, b, k, tgt, hu)
-                    re = _residual(f, lb, ub, b, k, tgt, hu)
-                    if re < r:
-                        for i in range(k):
-                            x[i] = tgt[i]
-                        r = re
-                    else:
-                        _matvec(H, b, k, x, hu)
-                if not r <= tol:
-                    sta = _FAILED
-        elif nonconvex_raise:
-            c = CODE_NONCONVEX
-        elif k > max_enum:
-            c = CODE_TOO_LARGE
-        else:
-            _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
-            _matvec(H, b, k, x, hu)
-            r = _residual(f, lb, ub, b, k, x, hu)
-            sta = _GLOBAL if r <= tol else _FAILED
-        if c != CODE_NONE:
-            # nothing solved (the caller raises): u = 0 as the old kernel leaves it, NaN residual and objective
-            flags |= FLAG_NONCONVEX if c == CODE_NONCONVEX else FLAG_TOO_LARGE
-            J = np.nan
-        else:
-            J = 0.0
-            for i in range(k):
-                J += x[i] * (0.5 * hu[i] + f[b, i])
+            st[i] = warm[b, i] if use_warm else 0
+        sta, pa, r, lv, it, c, J = solve_one(
+            H, f, lb, ub, b, x, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
+        )
+        if c != ERR_NONE:  # nothing solved (the caller raises): u = 0
+            flags |= FLAG_NONCONVEX if c == ERR_NONCONVEX else FLAG_TOO_LARGE
         for i in range(k):
             xi = x[i]
             u[b, i] = xi
             active[b, i] = -1 if xi <= lb[b, i] else (1 if xi >= ub[b, i] else 0)
-        if sta == _FAILED:
+        if sta == STATUS_FAILED:
             flags |= FLAG_FAILED
         objective[b] = J
         status[b] = sta
@@ -1048,6 +982,53 @@ def _solve_list(
         iters[b] = it
         code[b] = c
     return flags
+
+
+@njit(cache=True, nogil=True)
+def _solve3(
+    H, f, lb, ub, warm, use_warm, a0, a1, pd_tol, tol, max_iter, want_lam,
+    u, objective, status, path, kkt, lam, iters, code, active, todo,
+):  # fmt: skip  # pragma: no cover - compiled
+    """k = 3: solve problems a0 .. a1 - 1 that :func:`qp3` settles, writing their outputs; list the others in
+    ``todo`` (for :func:`_solve_list`, which solves them from the start, the same way); return how many were
+    listed."""
+    n = 0
+    W = np.empty(9)
+    for b in range(a0, a1):
+        s0 = s1 = s2 = 0
+        if use_warm:
+            s0 = warm[b, 0]
+            s1 = warm[b, 1]
+            s2 = warm[b, 2]
+        ok, it, r, lv, x0, x1, x2, u0, u1, u2 = qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W)
+        if ok:
+            lo0 = lb[b, 0]
+            lo1 = lb[b, 1]
+            lo2 = lb[b, 2]
+            hi0 = ub[b, 0]
+            hi1 = ub[b, 1]
+            hi2 = ub[b, 2]
+            u[b, 0] = x0
+            u[b, 1] = x1
+            u[b, 2] = x2
+            J = 0.0
+            J += x0 * (0.5 * u0 + f[b, 0])
+            J += x1 * (0.5 * u1 + f[b, 1])
+            J += x2 * (0.5 * u2 + f[b, 2])
+            objective[b] = J
+            active[b, 0] = -1 if x0 <= lo0 else (1 if x0 >= hi0 else 0)
+            active[b, 1] = -1 if x1 <= lo1 else (1 if x1 >= hi1 else 0)
+            active[b, 2] = -1 if x2 <= lo2 else (1 if x2 >= hi2 else 0)
+            status[b] = STATUS_OPTIMAL
+            path[b] = PATH_ACTIVE_SET
+            kkt[b] = r
+            lam[b] = lv
+            iters[b] = it
+            code[b] = ERR_NONE
+        else:
+            todo[n] = b
+            n += 1
+    return n
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -1066,13 +1047,11 @@ def boxqp_range(
     warm : int8 (nb, k), or any (n, k) int8 array when ``use_warm`` is False
         Warm-start active sets (-1, 0, +1), read only.
     pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
-        As ``_kernels.boxqp_batch``: convexity threshold, certificate threshold, primal-dual iterations, largest
-        k for enumeration, convexity from the eigenvalues (and lambda_min reported), raise-on-non-convex, and
-        ``method="enumerate"`` (every problem by enumeration; the caller sets ``want_lam`` with it).
+        As :func:`solve_one`.
     u (nb, k), objective, kkt, lam (nb,) float64; status, path, code (nb,) int8; iters (nb,) int32; active (nb, k)
     int8
-        Outputs. ``active`` is the rule of ``dualmpc.qp.box._state_from_u`` on ``u``; ``code`` 0, CODE_NONCONVEX or
-        CODE_TOO_LARGE (with ``status`` failed and ``kkt``, ``objective`` NaN).
+        Outputs. ``active`` is the rule of ``dualmpc.qp.box._state_from_u`` on ``u``; ``code`` ERR_NONE,
+        ERR_NONCONVEX or ERR_TOO_LARGE (with ``status`` failed, ``u`` 0 and ``kkt``, ``objective`` NaN).
 
     Returns
     -------
@@ -1093,3 +1072,137 @@ def boxqp_range(
         H, f, lb, ub, warm, use_warm, todo, n, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum,
         u, objective, status, path, kkt, lam, iters, code, active,
     )  # fmt: skip
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# one problem of a closed loop
+@njit(cache=True, nogil=True, inline="always")
+def solve_warm(
+    H, f, lb, ub, b, k, st, u, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise
+):  # pragma: no cover - compiled
+    """Solve problem b warm-started from the face ``st``, into ``u``: the closed-loop kernels' QP solve.
+
+    k = 3 by :func:`qp3` first (inlined, like this function, so that the common case passes no arrays to
+    functions), anything it does not settle by :func:`solve_one` from the point ``u`` (the previous step's
+    solution). ``st`` becomes the warm start of the next step: the face the primal-dual iteration settled on
+    (path active set; for k = 3 the active set of ``u``), else the active set of ``u``; it and ``u`` are left
+    as they were when ``code`` is not ERR_NONE.
+
+    Returns
+    -------
+    tuple
+        (status, path, kkt, lambda_min, iterations, code) as :func:`solve_one`.
+    """
+    if k == 3:
+        ok, it, r, lv, x0, x1, x2, _u0, _u1, _u2 = qp3(
+            H, f, lb, ub, b, st[0], st[1], st[2], pd_tol, tol, max_iter, want_lam, S[1]
+        )
+        if ok:
+            u[0] = x0
+            u[1] = x1
+            u[2] = x2
+            st[0] = -1 if x0 <= lb[b, 0] else (1 if x0 >= ub[b, 0] else 0)
+            st[1] = -1 if x1 <= lb[b, 1] else (1 if x1 >= ub[b, 1] else 0)
+            st[2] = -1 if x2 <= lb[b, 2] else (1 if x2 >= ub[b, 2] else 0)
+            return STATUS_OPTIMAL, PATH_ACTIVE_SET, r, lv, it, ERR_NONE
+    sta, pa, r, lv, it, c, _J = solve_one(
+        H, f, lb, ub, b, u, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, False
+    )
+    if c == ERR_NONE and pa != PATH_ACTIVE_SET:
+        for i in range(k):
+            st[i] = -1 if u[i] <= lb[b, i] else (1 if u[i] >= ub[b, i] else 0)
+    return sta, pa, r, lv, it, c
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# one problem per call (dualmpc.qp.box.BoxQPWorkspace)
+@njit(cache=True)
+def single_layout(k):  # pragma: no cover - compiled
+    """The work array of :func:`boxqp_single` for k variables: (length, start of the 2 k int64 face indices in
+    int64 units, start of the k int8 states in bytes).
+
+    float64 slots: the ``W_*`` header, then L, W (k x k each), hu, rhs, sol, tgt, cand (k each: the arrays of
+    :func:`scratch`), then the same memory viewed as int64 (fidx, pidx) and as int8 (the warm start / active set).
+    """
+    o_int = W_SCRATCH + 2 * k * k + 5 * k
+    o_byte = 8 * (o_int + 2 * k)
+    return o_int + 2 * k + (k + 7) // 8, o_int, o_byte
+
+
+@njit(cache=True)
+def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
+    """Solve one box QP with :func:`solve_one` (the algorithm of :func:`boxqp_range`), into ``u``.
+
+    ``work`` (see :func:`single_layout`) holds the options, the results (``W_STATUS`` .. ``W_OBJECTIVE``), the
+    warm start (read when ``work[W_WARM]`` is set) that is replaced by the active set of ``u`` (the rule of
+    ``dualmpc.qp.box._state_from_u``), and all scratch. One array, because numba's dispatch costs ~0.1 us per array
+    argument (0.4 us for these six, 0.6 us for eight); no ``nogil``, which costs another ~0.07 us per call.
+
+    Returns
+    -------
+    int
+        ERR_NONE, ERR_UNCERTIFIED (``u`` is set, status failed), ERR_NONCONVEX, ERR_TOO_LARGE,
+        ERR_INFINITE_BOUND, or, with nothing solved, ERR_SHAPE_* when an argument's size is not k and ERR_INVALID
+        for data the checks of ``solve_box_qp(validate=True)`` reject (symmetry aside).
+    """
+    k = int(work[W_K])
+    warm = work[W_WARM] != 0.0
+    work[W_WARM] = 0.0
+    if H.shape[0] != k or H.shape[1] != k:
+        return ERR_SHAPE_H
+    if f.shape[0] != k:
+        return ERR_SHAPE_F
+    if lb.shape[0] != k:
+        return ERR_SHAPE_LB
+    if ub.shape[0] != k:
+        return ERR_SHAPE_UB
+    if u.shape[0] != k:
+        return ERR_SHAPE_OUT
+    finite = True  # every bound finite (infinite ones are allowed on convex problems)
+    for i in range(k):
+        lo = lb[i]
+        hi = ub[i]
+        if not (math.isfinite(f[i]) and lo <= hi and lo < np.inf and hi > -np.inf):  # False for NaN too
+            return ERR_INVALID
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            finite = False
+        for j in range(k):
+            if not math.isfinite(H[i, j]):
+                return ERR_INVALID
+    _n, o_int, o_byte = single_layout(k)
+    kk = k * k
+    o = W_SCRATCH
+    L = work[o : o + kk]
+    W = work[o + kk : o + 2 * kk]
+    o += 2 * kk
+    ints = work.view(np.int64)
+    S = (
+        L, W, work[o : o + k], work[o + k : o + 2 * k], work[o + 2 * k : o + 3 * k], work[o + 3 * k : o + 4 * k],
+        work[o + 4 * k : o + 5 * k], ints[o_int : o_int + k], ints[o_int + k : o_int + 2 * k],
+    )  # fmt: skip
+    st = work.view(np.int8)[o_byte : o_byte + k]
+    for i in range(k):
+        u[i] = 0.0
+        if not warm:
+            st[i] = 0
+    # the numpy path enumerates faces only over a finite box: with an infinite bound the convex fallback skips
+    # enumeration and a non-convex problem is an error (told apart from "too large" below)
+    max_enum = int(work[W_MAX_ENUM])
+    sta, pa, r, lv, it, c, J = solve_one(
+        H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), 0, u, st, S,
+        work[W_PD_TOL], work[W_TOL], int(work[W_MAX_ITER]), max_enum if finite else -1, work[W_WANT_LAM] != 0.0,
+        work[W_NONCONVEX_RAISE] != 0.0, False,
+    )  # fmt: skip
+    work[W_STATUS] = sta
+    work[W_PATH] = pa
+    work[W_KKT] = r
+    work[W_LAM] = lv
+    work[W_ITERS] = it
+    work[W_OBJECTIVE] = J
+    if c == ERR_TOO_LARGE and k <= max_enum:
+        return ERR_INFINITE_BOUND
+    if c != ERR_NONE:
+        return c
+    for i in range(k):
+        st[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
+    return ERR_UNCERTIFIED if sta == STATUS_FAILED else ERR_NONE

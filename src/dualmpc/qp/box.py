@@ -671,21 +671,19 @@ def _finish(
 
 _SINGLE_SIGNATURE = "(float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[::1], float64[::1])"
 _SINGLE_KERNEL: list[Any] = []
-# slots of a workspace's float64 array, as dualmpc._numba.closed_loop.W_* (spelled out so that importing this module does not
-# import numba; tests/test_boxqp_single.py checks that they agree)
 
 
 def _single_kernel() -> Any:
-    """``_kernels.boxqp_single`` for C-contiguous float64 arrays, compiled (or loaded from numba's cache) once.
+    """:func:`dualmpc._numba.boxqp.boxqp_single` for C-contiguous float64 arrays, compiled (or loaded) once.
 
     Compiling further signatures is then disabled, so numba's dispatch, which types every argument anyway, is the
     dtype / ndim / layout check of :meth:`BoxQPWorkspace.solve`: any other argument type raises ``TypeError``
     (turned into one of our exceptions there) instead of compiling a new specialization.
     """
     if not _SINGLE_KERNEL:
-        from dualmpc._numba import closed_loop as K
+        from dualmpc._numba import boxqp as FK
 
-        fn = K.boxqp_single
+        fn = FK.boxqp_single
         fn.compile(_SINGLE_SIGNATURE)
         fn.disable_compile()
         _SINGLE_KERNEL.append(fn)
@@ -779,7 +777,7 @@ class BoxQPWorkspace:
         compute_lambda_min: bool = False,
         check: bool = False,
     ) -> None:
-        from dualmpc._numba import closed_loop as K
+        from dualmpc._numba import boxqp as FK
 
         k = v.integer("k", k, low=1)
         if nonconvex not in ("global", "raise"):
@@ -799,7 +797,7 @@ class BoxQPWorkspace:
         self._on_failure = on_failure
         self._tol = tol
         self._check = bool(check)
-        size, _o_int, o_byte = K.single_layout(k)
+        size, _o_int, o_byte = FK.single_layout(k)
         work = np.zeros(size)
         work[C.W_PD_TOL] = pd_tol
         work[C.W_TOL] = tol

@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc._numba.closed_loop`: the compiled (numba) backend against the numpy reference path.
+"""Tests of :mod:`dualmpc._numba`: the compiled (numba) backend against the numpy reference path.
 
 The numpy path of :func:`dualmpc.solve_box_qp` and of the closed loop is the reference implementation; the
 compiled kernels must take the same decisions (active sets, solver paths, convexity verdicts) and agree with it to
@@ -398,16 +398,21 @@ def test_store_belief_false_drops_only_the_belief_traces():
 
 
 def test_nan_data_is_never_certified_by_the_compiled_residual():
-    from dualmpc._numba import closed_loop as K
+    from dualmpc._numba import boxqp as FK
+
+    def residual(H, f, lb, ub, u):  # the kernels' residual of problem 0 of a one-problem batch
+        hu = np.empty(3)
+        FK._matvec(H[None], 0, 3, u, hu)
+        return FK._residual(f[None], lb[None], ub[None], 0, 3, u, hu)
 
     eye = np.eye(3)
     ones = np.ones(3)
-    assert K._kkt(eye, -ones, -ones, ones, ones, 3) == 0.0  # u = 1 is the exact solution
+    assert residual(eye, -ones, -ones, ones, ones) == 0.0  # u = 1 is the exact solution
     for name in ("H", "f", "lb", "ub", "u"):
         args = {"H": eye.copy(), "f": -ones.copy(), "lb": -ones.copy(), "ub": ones.copy(), "u": ones.copy()}
         arr = args[name]
         arr.flat[1] = np.nan
-        r = K._kkt(args["H"], args["f"], args["lb"], args["ub"], args["u"], 3)
+        r = residual(args["H"], args["f"], args["lb"], args["ub"], args["u"])
         assert np.isnan(r), name  # numba's max(0.0, nan) is 0.0: the residual must not drop it
 
 

@@ -1,0 +1,1 @@
+"""Tests of the compiled kernels, :mod:`dualmpc._numba`."""
