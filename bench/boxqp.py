@@ -7,9 +7,6 @@ Prints QPs per second and microseconds per QP of
 * ``kernel``: the compiled batch kernel of ``solve_box_qp``'s numba path, ``dualmpc._numba.boxqp.boxqp_range``,
   called directly, single-threaded, on the whole batch in preallocated contiguous arrays (outputs included),
   without lambda_min (what the kernel itself costs per QP);
-* ``kernel_old``: the same for the previous batch kernel, ``dualmpc._numba.closed_loop.boxqp_batch`` (the baseline of the
-  index-based rewrite; its outputs are allocated by the kernel, and objective and active set are not computed);
-  ``new/old`` = kernel_old's time per QP / kernel's, in the same run;
 * ``single`` (batch 1 rows only): ``dualmpc.BoxQPWorkspace(k).solve(H, f, lb, ub, out=...)``, the single-problem
   entry point, one problem at a time in a Python loop like DAQP's, cold starts, outputs preallocated (one
   ``(pool, k)`` array, ``out`` a row of it), the workspace built before timing; its defaults (convexity by Cholesky,
@@ -18,9 +15,9 @@ Prints QPs per second and microseconds per QP of
 
 for random strictly convex problems of 3, 12 and 50 variables and a "paper-like" 3-variable set (the CE
 condensed QP of the paper's double integrator), at batch sizes 1, 100, 10^4 and 10^5, and the ratio
-ours/DAQP in QPs/s (> 1: ours is faster). Every measured solution is checked against DAQP's to 1e-8, and the
-two kernels' solutions against each other bit for bit (the new kernel performs the old one's floating-point
-operations in the same order).
+ours/DAQP in QPs/s (> 1: ours is faster), DAQP being timed in the same process and run. Every measured solution
+is checked against DAQP's to 1e-8, and the workspace's against the batch kernel's bit for bit (the same kernel
+code).
 
 Problems (seeded with ``numpy.random.SeedSequence(seed, spawn_key=(set,))``):
 
@@ -71,12 +68,15 @@ from dataclasses import dataclass, field
 from importlib.metadata import version
 from typing import Any
 
+# isort: split
+import _cache  # noqa: F401  (numba's cache folder keyed on the compiled sources, before numba is imported)
+
+# isort: split
 import daqp
 import numba
 import numpy as np
 
 from dualmpc._numba import boxqp as FK
-from dualmpc._numba import closed_loop as K
 from dualmpc._runtime import default_threads
 from dualmpc.qp.box import BoxQPSolution, BoxQPWorkspace, solve_box_qp
 from dualmpc.qp.condense import condense
@@ -86,8 +86,8 @@ TOL = 1e-10
 MAX_ENUM = 12
 AGREE_TOL = 1e-8  # max |u_ours - u_daqp| accepted
 ACTIVE_TARGET = 0.4  # fraction of active bounds the f scaling aims at
-METHODS = ("default", "lean", "kernel", "kernel_old", "single", "daqp")
-PRIORITY = ("daqp", "single", "lean", "kernel", "kernel_old", "default")  # order in which a row's budget is handed out
+METHODS = ("default", "lean", "kernel", "single", "daqp")
+PRIORITY = ("daqp", "single", "lean", "kernel", "default")  # order in which a row's budget is handed out
 SINGLE_ONLY_AT = 1  # the batch size whose rows time the single-problem workspace (its cost per QP ignores b)
 TARGETS = {3: 5e6, 12: 5e5}  # QPs/s at large batches (from the issue)
 # DAQP's default primal_tol = 1e-6 lets a bound be violated by up to 1e-6 on near-degenerate problems (seen:
@@ -297,34 +297,6 @@ def kernel_runner(ps: ProblemSet, n: int, b: int) -> Runner:
     return Runner(run, solutions, n=n)
 
 
-def kernel_old_runner(ps: ProblemSet, n: int, b: int) -> Runner:
-    """``_kernels.boxqp_batch`` (the previous batch kernel) on calls of b problems, 1 thread."""
-    k = ps.k
-    mi = max(10, 2 * k)
-    state = np.zeros((n, k), dtype=np.int8)
-    H, f, lb, ub = (np.ascontiguousarray(a[:n]) for a in (ps.H, ps.f, ps.lb, ps.ub))
-    chunks = [(H[a : a + b], f[a : a + b], lb[a : a + b], ub[a : a + b], state[a : a + b]) for a in range(0, n, b)]
-    fn = K.boxqp_batch
-
-    def run() -> list[tuple[np.ndarray, ...]]:
-        out = []
-        append = out.append
-        for Hc, fc, lc, uc, sc in chunks:
-            append(fn(Hc, fc, lc, uc, sc, PD_TOL, TOL, mi, MAX_ENUM, False, False, False))
-        return out
-
-    def solutions(out: list[tuple[np.ndarray, ...]]) -> np.ndarray:
-        status = np.concatenate([o[1] for o in out])
-        if np.any(status != 0):
-            raise RuntimeError(f"kernel_old: {int(np.sum(status != 0))} problems not certified optimal")
-        return np.concatenate([o[0] for o in out])
-
-    def reset() -> None:  # cold start every repeat (the kernel overwrites the warm-start state)
-        state[:] = 0
-
-    return Runner(run, solutions, reset, n=n)
-
-
 def daqp_runner(ps: ProblemSet, n: int) -> Runner:
     k = ps.k
     A = np.zeros((0, k))
@@ -375,8 +347,6 @@ def make_runner(method: str, ps: ProblemSet, n: int, b: int, threads: int | None
         return sbqp_runner(ps, n, b, threads, lean=True)
     if method == "kernel":
         return kernel_runner(ps, n, b)
-    if method == "kernel_old":
-        return kernel_old_runner(ps, n, b)
     if method == "single":
         return single_runner(ps, n)
     return daqp_runner(ps, n)
@@ -427,7 +397,7 @@ class Row:
     maxdiff: float = np.nan
     diffs: dict[str, float] = field(default_factory=dict)
     runs: list[dict[str, float]] = field(default_factory=list)  # best seconds per QP of each run (--repeat)
-    kernels_differ: int = -1  # problems whose u differs between kernel and kernel_old in any bit (-1: not compared)
+    kernels_differ: int = -1  # problems whose u differs between workspace and kernel in any bit (-1: not compared)
 
 
 def merge_runs(runs: Sequence[Row]) -> Row:
@@ -458,10 +428,6 @@ def print_repeats(rows: Sequence[Row]) -> None:
             if m != "daqp":
                 ratios = [run["daqp"] / run[m] for run in r.runs if m in run and "daqp" in run]
                 line += f"   vs DAQP {min(ratios):.2f}x .. {max(ratios):.2f}x"
-            if m == "kernel":
-                ratios = [run["kernel_old"] / run[m] for run in r.runs if m in run and "kernel_old" in run]
-                if ratios:
-                    line += f"   new/old {min(ratios):.2f}x .. {max(ratios):.2f}x"
             print(line)
 
 
@@ -532,10 +498,10 @@ def bench_row(
                 f"DAQP J = {J[1]:.15g}, bound violation {viol[1]:.1e}"
             )
     row.maxdiff = worst
-    if "kernel" in outs and "kernel_old" in outs:  # the same floating-point operations: the same bits
-        un = runners["kernel"].solutions(outs["kernel"])
-        uo = runners["kernel_old"].solutions(outs["kernel_old"])
-        row.kernels_differ = int(np.sum(np.any(un != uo, axis=1)))
+    if "kernel" in outs and "single" in outs:  # the same kernel code: the same bits
+        un = runners["kernel"].solutions(outs["kernel"])[: runners["single"].n]
+        us = runners["single"].solutions(outs["single"])
+        row.kernels_differ = int(np.sum(np.any(un != us, axis=1)))
     return row
 
 
@@ -560,7 +526,6 @@ HEADER = [
     "default QP/s", "us/QP", "vs DAQP",
     "lean QP/s", "us/QP", "vs DAQP",
     "kernel 1T QP/s", "us/QP", "vs DAQP",
-    "kernel_old QP/s", "us/QP", "new/old",
     "single QP/s", "us/QP", "vs DAQP",
     "DAQP QP/s", "us/QP",
     "max|du|",
@@ -573,14 +538,10 @@ def table_cells(rows: Sequence[Row]) -> tuple[list[list[str]], list[str]]:
     for r in rows:
         c = [r.set_name, f"{r.batch:,}"]
         td = r.best.get("daqp", np.nan)
-        for meth in ("default", "lean", "kernel", "kernel_old", "single"):
+        for meth in ("default", "lean", "kernel", "single"):
             if meth in r.best:
                 t = r.best[meth]
-                if meth == "kernel_old":  # its third column: the new kernel's speed-up over it
-                    ratio = f"{t / r.best['kernel']:.2f}x" if "kernel" in r.best else "-"
-                    c += [_rate(1 / t), _us(t), ratio]
-                else:
-                    c += [_rate(1 / t), _us(t), f"{td / t:.2f}x"]
+                c += [_rate(1 / t), _us(t), f"{td / t:.2f}x"]
             elif meth == "single" and r.batch != SINGLE_ONLY_AT:
                 c += ["-", "-", "-"]  # one problem per call: timed at batch 1 only
             else:
@@ -598,7 +559,7 @@ def table_cells(rows: Sequence[Row]) -> tuple[list[list[str]], list[str]]:
             notes.append(f"{r.set_name} x {r.batch:,}: * DAQP timed on the first {r.n_daqp:,} of the {r.n:,} problems")
         notes += [f"{r.set_name} x {r.batch:,}: MISMATCH {m}" for m in r.mismatch]
         if r.kernels_differ > 0:
-            notes.append(f"{r.set_name} x {r.batch:,}: kernel and kernel_old differ on {r.kernels_differ} problems")
+            notes.append(f"{r.set_name} x {r.batch:,}: kernel and workspace differ on {r.kernels_differ} problems")
         if r.daqp_failed:
             notes.append(f"{r.set_name} x {r.batch:,}: DAQP exitflag != 1 on {r.daqp_failed} problems (not compared)")
     return cells, notes
@@ -611,7 +572,6 @@ def print_plain(cells: list[list[str]]) -> None:
         ("(a) default", 3),
         ("(b) lean", 3),
         ("(c) raw kernel, 1 thread", 3),
-        ("(c') previous kernel", 3),
         ("(e) BoxQPWorkspace loop", 3),
         ("(d) DAQP loop", 2),
         ("", 1),
@@ -631,8 +591,8 @@ def print_plain(cells: list[list[str]]) -> None:
 
 def print_markdown(cells: list[list[str]]) -> None:
     hdr = ["set", "batch"]
-    for g in ("default", "lean", "kernel (1 thread)", "kernel_old (1 thread)", "single (BoxQPWorkspace)"):
-        hdr += [f"{g} QP/s", "us/QP", "new/old" if g.startswith("kernel_old") else "vs DAQP"]
+    for g in ("default", "lean", "kernel (1 thread)", "single (BoxQPWorkspace)"):
+        hdr += [f"{g} QP/s", "us/QP", "vs DAQP"]
     hdr += ["DAQP QP/s", "us/QP", "max abs du"]
     print("| " + " | ".join(hdr) + " |")
     print("|" + "|".join(["---"] + ["---:"] * (len(hdr) - 1)) + "|")
@@ -646,7 +606,7 @@ def print_targets(rows: Sequence[Row], ps_by_name: dict[str, ProblemSet]) -> Non
         big = [r for r in rows if ps_by_name[r.set_name].k == k and r.batch >= 10_000]
         if not big:
             continue
-        for meth in ("lean", "default", "kernel", "kernel_old"):
+        for meth in ("lean", "default", "kernel"):
             vals = [(1 / r.best[meth], r) for r in big if meth in r.best]
             if not vals:
                 continue
@@ -691,8 +651,8 @@ def _per_call(fn: Callable[[], Any], n: int = 5000, repeats: int = 5) -> float:
 def workspace_overhead(ps: ProblemSet) -> None:
     """Where the time of one ``BoxQPWorkspace.solve`` goes: Python wrapper, numba dispatch, the solve itself."""
     k = ps.k
-    # the cost per QP of the code the workspace runs (_kernels._boxqp_one): boxqp_batch over the whole set, 1 thread
-    kr = kernel_old_runner(ps, ps.n, ps.n)
+    # the cost per QP of the code the workspace runs (the batch kernel's): boxqp_range over the whole set, 1 thread
+    kr = kernel_runner(ps, ps.n, ps.n)
     kr.run()
     per_qp_batch = np.inf
     for _ in range(3):
@@ -703,7 +663,7 @@ def workspace_overhead(ps: ProblemSet) -> None:
     H1, f1, l1, u1 = ps.H[0], ps.f[0], ps.lb[0], ps.ub[0]
     ws = BoxQPWorkspace(k)
     out = np.empty(k)
-    fn = K.boxqp_single
+    fn = FK.boxqp_single
     work = ws._work  # the workspace's own array, for the raw kernel calls
     f_short = np.zeros(k + 1)  # the kernel returns ERR_SHAPE_F before any work: what dispatch alone costs
     pieces: list[tuple[str, Callable[[], Any]]] = [
@@ -711,8 +671,8 @@ def workspace_overhead(ps: ProblemSet) -> None:
         ("ws.solve(H, f, lb, ub) (a new output array per call)", lambda: ws.solve(H1, f1, l1, u1)),
         ("ws.solve(..., out=out, warm_start=ws.active) (from its own last active set)",
          lambda: ws.solve(H1, f1, l1, u1, out=out, warm_start=ws.active)),
-        ("  K.boxqp_single(6 arrays) called directly (dispatch + solve)", lambda: fn(H1, f1, l1, u1, out, work)),
-        ("  K.boxqp_single with a wrong-size f (dispatch + shape checks only)",
+        ("  FK.boxqp_single(6 arrays) called directly (dispatch + solve)", lambda: fn(H1, f1, l1, u1, out, work)),
+        ("  FK.boxqp_single with a wrong-size f (dispatch + shape checks only)",
          lambda: fn(H1, f_short, l1, u1, out, work)),
         ("  np.empty(k)", lambda: np.empty(k)),
     ]  # fmt: skip
@@ -727,7 +687,7 @@ def workspace_overhead(ps: ProblemSet) -> None:
     total, raw, disp = (res[pieces[i][0]] for i in (0, 3, 4))
     print(
         f"    -> Python wrapper ~{(total - raw) * 1e6:.2f} us, numba dispatch ~{disp * 1e6:.2f} us, solve "
-        f"~{(raw - disp) * 1e6:.2f} us on this problem (inside a large batch the old kernel, _kernels.boxqp_batch, averages "
+        f"~{(raw - disp) * 1e6:.2f} us on this problem (inside a large batch the batch kernel, boxqp_range, averages "
         f"{per_qp_batch * 1e6:.3f} us per QP over the {kr.n:,} problems of the set)"
     )
 
@@ -798,7 +758,7 @@ def overhead_report(ps: ProblemSet, threads: int | None, large: int) -> None:
     require = ("C", "W", "A")
 
     def imports() -> None:
-        from dualmpc import _boxqp_fast  # noqa: F401
+        from dualmpc._numba import boxqp  # noqa: F401
         from dualmpc._runtime import default_threads, resolve_backend, run_split  # noqa: F401
 
     def solution() -> BoxQPSolution:
@@ -951,8 +911,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(
         "  (a) default = solve_box_qp(H, f, lb, ub); (b) lean = validate=False, compute_lambda_min=False; "
-        "(c) kernel = _boxqp_fast.boxqp_range\n      (solve_box_qp's numba kernel), 1 thread, no lambda_min; "
-        "(c') kernel_old = _kernels.boxqp_batch (the previous one), likewise; 'new/old' = its time / kernel's;\n"
+        "(c) kernel = dualmpc._numba.boxqp.boxqp_range\n      (solve_box_qp's numba kernel), 1 thread, no lambda_min;\n"
         "      (e) single = BoxQPWorkspace(k).solve(H, f, lb, ub, out=...) in a Python loop (batch-1 rows); "
         f"(d) daqp.solve in a Python loop,\n      settings {DAQP_KW} (else its defaults). "
         "'vs DAQP' = our QPs/s / DAQP's (> 1: faster)."
@@ -976,7 +935,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         need = pool
         for b in batches:
             n = max(b, pool)
-            if any(estimate(est[m], n, b) <= budget for m in ("lean", "kernel", "kernel_old", "default")):
+            if any(estimate(est[m], n, b) <= budget for m in ("lean", "kernel", "default")):
                 need = max(need, n)
         ps = small if need <= small.n else mk(need)
         ps.rescale(small.scale)
@@ -1009,9 +968,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if compared:
         differ = sum(r.kernels_differ for r in compared)
         print(
-            f"kernel vs kernel_old: u bit for bit equal on {len(compared)} rows"
+            f"workspace vs batch kernel: u bit for bit equal on {len(compared)} rows"
             if differ == 0
-            else f"kernel vs kernel_old: u differs in some bit on {differ} problems (see the notes)"
+            else f"workspace vs batch kernel: u differs in some bit on {differ} problems (see the notes)"
         )
     if args.markdown:
         print()

@@ -8,6 +8,7 @@ non-convex steps the baseline calls our exact solver, so agreement there is not 
 
     python bench/paper.py                      # the paper's study: E = 20, T = 100 (about 5 min)
     python bench/paper.py --episodes 2 --steps 20
+    python bench/paper.py --no-baseline        # dualmpc's side only (seconds; cvxpy need not be installed)
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+import _cache  # noqa: F401  (numba's cache folder keyed on the compiled sources, before numba is imported)
 
 
 def _load_baseline():
@@ -37,6 +40,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=5, help="repeats of the dualmpc run (best is reported)")
+    ap.add_argument("--no-baseline", action="store_true", help="time dualmpc only (skip the cvxpy+OSQP baseline)")
     args = ap.parse_args()
 
     import dualmpc
@@ -57,6 +61,10 @@ def main() -> None:
         results[backend] = (min(times), ds)
         print(f"dualmpc run_study(backend={backend!r}) [ran on {ds.attrs['backend']}]: {min(times):.4f} s "
               f"(best of {args.repeats}; all: {', '.join(f'{t:.4f}' for t in times)})")  # fmt: skip
+    ratio = results["numpy"][0] / results["numba"][0]
+    print(f"ratio numpy path / compiled kernels, same process: {ratio:.1f}x")
+    if args.no_baseline:
+        return
     ds = results["numba"][1]  # compared with the baseline below
     base = _load_baseline()
     t0 = time.perf_counter()

@@ -20,6 +20,8 @@ import os
 import subprocess
 import sys
 
+import _cache  # noqa: F401  (numba's cache folder keyed on the compiled sources, inherited by the children)
+
 CHILD = r"""
 import json, resource, sys, time
 from dualmpc.study.config import paper_config

@@ -5,9 +5,9 @@ convexity from the eigenvalues (``want_lam``) or from a Cholesky factorisation w
 ``> pd_tol * max(1, max|H|)``; the primal-dual active-set iteration (each face by Cholesky of ``H_FF`` and one step
 of iterative refinement); the primal active-set fallback with Bland's rule; face enumeration (non-convex problems,
 the fallback's last resort and ``force_enum``); the certificate ``kkt <= tol`` on the relative residual of
-:func:`dualmpc.qp.box.kkt_residual` ([D-CERTIFIED](decisions.md#d-certified)).
+:func:`dualmpc.qp.box.kkt_residual` (decision D-CERTIFIED in docs/decisions.md).
 
-Entry points, all on :func:`solve_one` (any k) and :func:`qp3` (k = 3):
+Entry points, all on :func:`solve_list` (any k) and :func:`qp3` (k = 3):
 
 * :func:`boxqp_range`: problems ``a0 .. a1 - 1`` of a flat batch into preallocated outputs
   (:func:`dualmpc.qp.box.solve_box_qp`'s compiled path hands blocks of one batch to its threads);
@@ -453,7 +453,7 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
     """The primal-dual active-set iteration for k = 3 from face (s0, s1, s2) and x = 0, in straight-line code on scalars, bit for bit.
 
     ``hh`` = H row by row, ``ff``, ``lo``, ``hi`` = f, lb, ub (tuples: no arrays, hence no reference counting per
-    call). The same operations in the same order as the primal-dual loop of :func:`solve_one`, with one branch on the
+    call). The same operations in the same order as the primal-dual loop of :func:`solve_list`, with one branch on the
     number of free variables per iteration instead of a dozen loops whose trip counts change with the face, and
     everything in registers. ``factored``: ``fac`` = (d0, d1, d2, l10, l20, l21) is the Cholesky factor of the
     whole H (the convexity test's) and the face is all free. Returns (iterations, converged, x0, x1, x2, hu0, hu1,
@@ -587,7 +587,7 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
                 x1 = y0
             else:
                 x2 = y0
-        # classify: g summed from f, hu from 0 (as solve_one)
+        # classify: g summed from f, hu from 0 (as solve_list)
         p00 = h00 * x0
         p01 = h01 * x1
         p02 = h02 * x2
@@ -620,7 +620,7 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
 def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pragma: no cover - compiled
     """Problem b of size 3 if it is convex and the primal-dual iteration certifies it, on scalars.
 
-    The convexity test of :func:`solve_one` (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the
+    The convexity test of :func:`solve_list` (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the
     eigenvalues; ``W``: 9 entries of scratch for Jacobi rotations), its iteration from the face (s0, s1, s2) and
     x = 0 (:func:`_pdas3`) and its certificate, the same operations in the same order. Inlined: the arrays cost
     no reference counting per call.
@@ -629,7 +629,7 @@ def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pra
     -------
     tuple
         (solved, iterations, residual, lambda_min, x0, x1, x2, hu0, hu1, hu2), hu = H x. When ``solved`` is False
-        (not convex, not converged or not certified) the caller solves the problem by :func:`solve_one`, which
+        (not convex, not converged or not certified) the caller solves the problem by :func:`solve_list`, which
         takes the same steps and goes on from there; ``lambda_min`` is then NaN or the eigenvalue it found.
     """
     h00 = H[b, 0, 0]
@@ -705,7 +705,7 @@ def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pra
 # any k, every path
 @njit(cache=True, nogil=True)
 def scratch(k):  # pragma: no cover - compiled
-    """The scratch arrays of :func:`solve_one` for k variables: (L, W, hu, rhs, sol, tgt, cand, fidx, pidx)."""
+    """The scratch arrays of :func:`solve_list` for k variables: (L, W, hu, rhs, sol, tgt, cand, fidx, pidx, x, st)."""
     return (
         np.empty(k * k),
         np.empty(k * k),
@@ -716,264 +716,265 @@ def scratch(k):  # pragma: no cover - compiled
         np.empty(k),
         np.empty(k, dtype=np.int64),
         np.empty(k, dtype=np.int64),
+        np.empty(k),
+        np.empty(k, dtype=np.int8),
     )
 
 
 @njit(cache=True, nogil=True)
-def solve_one(
-    H, f, lb, ub, b, x, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
-):  # pragma: no cover - compiled
-    """Solve problem b of ``H (nb, k, k)``, ``f, lb, ub (nb, k)`` by every path.
+def solve_list(
+    H, f, lb, ub, warm, use_warm, todo, n, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum,
+    keep, u, objective, status, path, kkt, lam, iters, code, active,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Solve problems ``todo[:n]`` of ``H (nb, k, k)``, ``f, lb, ub (nb, k)`` by every path, writing their outputs.
+
+    The loop over problems is inside (a call per problem would pass a dozen arrays, a reference-count pair each,
+    ~15 ns, more than a small QP's arithmetic); one problem is a call with ``n = 1``.
 
     Parameters
     ----------
     H, f, lb, ub : ndarray
         The problems (float64, indexed ``[b, ...]``).
-    b : int
-        The problem.
-    x : float64 (k,)
-        In: the point the primal fallback starts from where the primal-dual iteration stops at a face whose
-        factorisation fails (0 for a cold solve); out: the minimiser (untouched when ``code`` is not ERR_NONE).
-    st : int8 (k,)
-        In: the face the primal-dual iteration starts from (-1, 0, +1); out: the face it settled on (path
-        active set), else scratch.
+    warm : int8 (nb, k), or any (n, k) int8 array when ``use_warm`` is False
+        The faces the primal-dual iteration starts from (-1, 0, +1); else all free.
+    todo : int64 (>= n,)
+        The problems to solve.
     S : tuple
-        :func:`scratch` of size k; ``S[2]`` holds ``H x`` on return (``code`` ERR_NONE).
+        :func:`scratch` of size k.
     pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
         Convexity threshold, certificate threshold, primal-dual iterations, largest k for enumeration,
         convexity from the eigenvalues (and lambda_min reported), raise on a non-convex problem, and
         ``method="enumerate"`` (the caller sets ``want_lam`` with it).
+    keep : bool
+        False: a cold solve from x = 0, and ``active`` the active set of ``u`` (the rule of
+        ``dualmpc.qp.box._state_from_u``). True, the closed loop's warm start: x starts from ``u[b]`` (where the
+        primal fallback starts if a face factorisation stops the primal-dual iteration), ``active[b]`` becomes the
+        face that iteration settled on (path active set) or else the active set of ``u``, and ``u[b]`` and
+        ``active[b]`` are left as they were for a problem not solved (``code`` set). ``active`` may be ``warm``.
+    u (nb, k), objective, kkt, lam (nb,) float64; status, path, code (nb,) int8; iters (nb,) int32; active (nb, k)
+    int8
+        Outputs; ``code`` ERR_NONE, ERR_NONCONVEX or ERR_TOO_LARGE (then nothing is solved: status failed, ``kkt``
+        and ``objective`` NaN, and without ``keep`` u = 0).
 
     Returns
     -------
-    tuple
-        (status, path, kkt, lambda_min, iterations, code, objective); ``code`` is ERR_NONE, ERR_NONCONVEX or
-        ERR_TOO_LARGE (then nothing is solved: status failed, kkt and objective NaN).
+    int
+        The FLAG_* bits of what occurred.
     """
-    L, W, hu, rhs, sol, tgt, cand, fidx, pidx = S
+    L, W, hu, rhs, sol, tgt, cand, fidx, pidx, x, st = S
     k = f.shape[1]
-    lv = np.nan
-    convex = False
-    c = ERR_NONE
-    it = 0
-    r = np.nan
-    sta = STATUS_FAILED
-    pa = PATH_ENUMERATION
-    nvalid = 0  # valid rows of L, the Cholesky factor of the face pidx[:nvalid]
-    for i in range(k):
-        pidx[i] = i
-    if want_lam:
-        lo, hi = eig_min_max(H, b, k, W)
-        lv = lo
-        convex = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
-    elif not force_enum:
-        # the convexity test: the Cholesky factor of the whole H[b], pivots > pd_tol * max(1, max|H|)
-        # (as _chol_rows; written out here and below: no arrays are passed to functions on this path)
-        hmax = 1.0
-        for i in range(k):
-            for j in range(k):
-                hmax = max(hmax, abs(H[b, i, j]))
-        thr = pd_tol * hmax
-        convex = True
-        for j in range(k):
-            rj = j * k
-            sd = H[b, j, j]
-            for q in range(j):
-                sd -= L[rj + q] * L[rj + q]
-            if not sd > thr:
-                convex = False
-                break
-            L[rj + j] = math.sqrt(sd)
-            dj = L[rj + j]
-            for i in range(j + 1, k):
-                ri = i * k
-                s2 = H[b, i, j]
-                for q in range(j):
-                    s2 -= L[ri + q] * L[rj + q]
-                L[ri + j] = s2 / dj
-        if convex:
-            nvalid = k  # the factor of the all-free face: a cold start's first
-    if force_enum:
-        _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
-        _matvec(H, b, k, x, hu)
-        r = _residual(f, lb, ub, b, k, x, hu)
-        sta = (STATUS_OPTIMAL if convex else STATUS_GLOBAL) if r <= tol else STATUS_FAILED
-    elif convex:
-        # the primal-dual active-set iteration from the face st
-        conv = False
-        it = max_iter
-        for itr in range(max_iter):
-            # the face: fixed variables to their bounds (selects, no branches), the free ones into fidx
-            nf = 0
-            for i in range(k):
-                si = st[i]
-                x[i] = lb[b, i] if si < 0 else (ub[b, i] if si > 0 else x[i])
-                fidx[nf] = i
-                nf += 1 if si == 0 else 0
-            if nf:
-                # rhs_a = -f_i - sum over the fixed j of H_ij x_j (r - 0.0 is r bit for bit: free j skipped)
-                for a in range(nf):
-                    i = fidx[a]
-                    ra = -f[b, i]
-                    if nf < k:
-                        for j in range(k):
-                            tj = H[b, i, j] * x[j]
-                            ra -= tj if st[j] != 0 else 0.0
-                    rhs[a] = ra
-                # the factor of H_FF: rows shared with the previous face kept (_chol_rows)
-                m = 0
-                top = min(nf, nvalid)
-                while m < top and fidx[m] == pidx[m]:
-                    m += 1
-                nvalid = nf
-                for j in range(nf):
-                    rj = j * k
-                    cj = fidx[j]
-                    if j >= m:
-                        sd = H[b, cj, cj]
-                        for q in range(j):
-                            sd -= L[rj + q] * L[rj + q]
-                        if not sd > 0.0:
-                            nvalid = j
-                            break
-                        L[rj + j] = math.sqrt(sd)
-                    dj = L[rj + j]
-                    for i in range(max(j + 1, m), nf):
-                        ri = i * k
-                        s2 = H[b, fidx[i], cj]
-                        for q in range(j):
-                            s2 -= L[ri + q] * L[rj + q]
-                        L[ri + j] = s2 / dj
-                for a in range(nf):
-                    pidx[a] = fidx[a]
-                if nvalid < nf:
-                    it = itr + 1
-                    break
-                # solve, the residual of the reduced system, its correction (_solve_refined)
-                for a in range(nf):
-                    sol[a] = rhs[a]
-                for i in range(nf):
-                    ri = i * k
-                    sv = sol[i]
-                    for q in range(i):
-                        sv -= L[ri + q] * sol[q]
-                    sol[i] = sv / L[ri + i]
-                for i in range(nf - 1, -1, -1):
-                    sv = sol[i]
-                    for q in range(i + 1, nf):
-                        sv -= L[q * k + i] * sol[q]
-                    sol[i] = sv / L[i * k + i]
-                for a in range(nf):
-                    ia = fidx[a]
-                    ra = rhs[a]
-                    for cc in range(nf):
-                        ra -= H[b, ia, fidx[cc]] * sol[cc]
-                    rhs[a] = ra
-                for i in range(nf):
-                    ri = i * k
-                    sv = rhs[i]
-                    for q in range(i):
-                        sv -= L[ri + q] * rhs[q]
-                    rhs[i] = sv / L[ri + i]
-                for i in range(nf - 1, -1, -1):
-                    sv = rhs[i]
-                    for q in range(i + 1, nf):
-                        sv -= L[q * k + i] * rhs[q]
-                    rhs[i] = sv / L[i * k + i]
-                for a in range(nf):
-                    x[fidx[a]] = sol[a] + rhs[a]
-            # classify: w = x - g / diag(H), g summed from f; hu = H x summed from 0
-            same = True
-            for i in range(k):
-                g = f[b, i]
-                sx = 0.0
-                for j in range(k):
-                    hx = H[b, i, j] * x[j]
-                    g += hx
-                    sx += hx
-                hu[i] = sx
-                w = x[i] - g / H[b, i, i]
-                sc = -1 if w < lb[b, i] else (1 if w > ub[b, i] else 0)
-                same = same and sc == st[i]
-                st[i] = sc
-            if same:
-                it = itr + 1
-                conv = True
-                break
-        if conv:  # the residual (_residual) from hu of the last classification
-            res = 0.0
-            fmax = 0.0
-            humax = 0.0
-            for i in range(k):
-                fi = f[b, i]
-                humax = nmax(humax, abs(hu[i]))
-                fmax = nmax(fmax, abs(fi))
-                res = nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
-            r = _scaled(res, fmax, humax)
-        sta = STATUS_OPTIMAL
-        pa = PATH_ACTIVE_SET
-        if not (conv and r <= tol):
-            it += _active_set(H, f, lb, ub, b, k, x, st, 50 * k + 50, tgt, L, rhs, sol, fidx)
-            _matvec(H, b, k, x, hu)
-            r = _residual(f, lb, ub, b, k, x, hu)
-            pa = PATH_FALLBACK
-            if not r <= tol and k <= max_enum:
-                _enumerate(H, f, lb, ub, b, k, pd_tol, tgt, cand, L, rhs, sol, fidx, pidx)
-                _matvec(H, b, k, tgt, hu)
-                re = _residual(f, lb, ub, b, k, tgt, hu)
-                if re < r:
-                    for i in range(k):
-                        x[i] = tgt[i]
-                    r = re
-                else:
-                    _matvec(H, b, k, x, hu)
-            if not r <= tol:
-                sta = STATUS_FAILED
-    elif nonconvex_raise:
-        c = ERR_NONCONVEX
-    elif k > max_enum:
-        c = ERR_TOO_LARGE
-    else:
-        _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
-        _matvec(H, b, k, x, hu)
-        r = _residual(f, lb, ub, b, k, x, hu)
-        sta = STATUS_GLOBAL if r <= tol else STATUS_FAILED
-    J = np.nan
-    if c == ERR_NONE:
-        J = 0.0
-        for i in range(k):
-            J += x[i] * (0.5 * hu[i] + f[b, i])
-    return sta, pa, r, lv, it, c, J
-
-
-@njit(cache=True, nogil=True)
-def _solve_list(
-    H, f, lb, ub, warm, use_warm, todo, n, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum,
-    u, objective, status, path, kkt, lam, iters, code, active,
-):  # fmt: skip  # pragma: no cover - compiled
-    """Solve problems todo[:n] by :func:`solve_one`, cold or from ``warm``, writing their outputs; return the
-    FLAG_* bits of what occurred."""
-    k = f.shape[1]
-    S = scratch(k)
-    x = np.empty(k)
-    st = np.empty(k, dtype=np.int8)
     flags = 0
     for t in range(n):
         b = todo[t]
         for i in range(k):
-            x[i] = 0.0
+            x[i] = u[b, i] if keep else 0.0
             st[i] = warm[b, i] if use_warm else 0
-        sta, pa, r, lv, it, c, J = solve_one(
-            H, f, lb, ub, b, x, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
-        )
-        if c != ERR_NONE:  # nothing solved (the caller raises): u = 0
-            flags |= FLAG_NONCONVEX if c == ERR_NONCONVEX else FLAG_TOO_LARGE
+        lv = np.nan
+        convex = False
+        c = ERR_NONE
+        it = 0
+        r = np.nan
+        sta = STATUS_FAILED
+        pa = PATH_ENUMERATION
+        nvalid = 0  # valid rows of L, the Cholesky factor of the face pidx[:nvalid]
         for i in range(k):
-            xi = x[i]
-            u[b, i] = xi
-            active[b, i] = -1 if xi <= lb[b, i] else (1 if xi >= ub[b, i] else 0)
+            pidx[i] = i
+        if want_lam:
+            lo, hi = eig_min_max(H, b, k, W)
+            lv = lo
+            convex = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
+        elif not force_enum:
+            # the convexity test: the Cholesky factor of the whole H[b], pivots > pd_tol * max(1, max|H|)
+            # (as _chol_rows; written out here and below: no arrays are passed to functions on this path)
+            hmax = 1.0
+            for i in range(k):
+                for j in range(k):
+                    hmax = max(hmax, abs(H[b, i, j]))
+            thr = pd_tol * hmax
+            convex = True
+            for j in range(k):
+                rj = j * k
+                sd = H[b, j, j]
+                for q in range(j):
+                    sd -= L[rj + q] * L[rj + q]
+                if not sd > thr:
+                    convex = False
+                    break
+                L[rj + j] = math.sqrt(sd)
+                dj = L[rj + j]
+                for i in range(j + 1, k):
+                    ri = i * k
+                    s2 = H[b, i, j]
+                    for q in range(j):
+                        s2 -= L[ri + q] * L[rj + q]
+                    L[ri + j] = s2 / dj
+            if convex:
+                nvalid = k  # the factor of the all-free face: a cold start's first
+        if force_enum:
+            _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
+            _matvec(H, b, k, x, hu)
+            r = _residual(f, lb, ub, b, k, x, hu)
+            sta = (STATUS_OPTIMAL if convex else STATUS_GLOBAL) if r <= tol else STATUS_FAILED
+        elif convex:
+            # the primal-dual active-set iteration from the face st
+            conv = False
+            it = max_iter
+            for itr in range(max_iter):
+                # the face: fixed variables to their bounds (selects, no branches), the free ones into fidx
+                nf = 0
+                for i in range(k):
+                    si = st[i]
+                    x[i] = lb[b, i] if si < 0 else (ub[b, i] if si > 0 else x[i])
+                    fidx[nf] = i
+                    nf += 1 if si == 0 else 0
+                if nf:
+                    # rhs_a = -f_i - sum over the fixed j of H_ij x_j (r - 0.0 is r bit for bit: free j skipped)
+                    for a in range(nf):
+                        i = fidx[a]
+                        ra = -f[b, i]
+                        if nf < k:
+                            for j in range(k):
+                                tj = H[b, i, j] * x[j]
+                                ra -= tj if st[j] != 0 else 0.0
+                        rhs[a] = ra
+                    # the factor of H_FF: rows shared with the previous face kept (_chol_rows)
+                    m = 0
+                    top = min(nf, nvalid)
+                    while m < top and fidx[m] == pidx[m]:
+                        m += 1
+                    nvalid = nf
+                    for j in range(nf):
+                        rj = j * k
+                        cj = fidx[j]
+                        if j >= m:
+                            sd = H[b, cj, cj]
+                            for q in range(j):
+                                sd -= L[rj + q] * L[rj + q]
+                            if not sd > 0.0:
+                                nvalid = j
+                                break
+                            L[rj + j] = math.sqrt(sd)
+                        dj = L[rj + j]
+                        for i in range(max(j + 1, m), nf):
+                            ri = i * k
+                            s2 = H[b, fidx[i], cj]
+                            for q in range(j):
+                                s2 -= L[ri + q] * L[rj + q]
+                            L[ri + j] = s2 / dj
+                    for a in range(nf):
+                        pidx[a] = fidx[a]
+                    if nvalid < nf:
+                        it = itr + 1
+                        break
+                    # solve, the residual of the reduced system, its correction (_solve_refined)
+                    for a in range(nf):
+                        sol[a] = rhs[a]
+                    for i in range(nf):
+                        ri = i * k
+                        sv = sol[i]
+                        for q in range(i):
+                            sv -= L[ri + q] * sol[q]
+                        sol[i] = sv / L[ri + i]
+                    for i in range(nf - 1, -1, -1):
+                        sv = sol[i]
+                        for q in range(i + 1, nf):
+                            sv -= L[q * k + i] * sol[q]
+                        sol[i] = sv / L[i * k + i]
+                    for a in range(nf):
+                        ia = fidx[a]
+                        ra = rhs[a]
+                        for cc in range(nf):
+                            ra -= H[b, ia, fidx[cc]] * sol[cc]
+                        rhs[a] = ra
+                    for i in range(nf):
+                        ri = i * k
+                        sv = rhs[i]
+                        for q in range(i):
+                            sv -= L[ri + q] * rhs[q]
+                        rhs[i] = sv / L[ri + i]
+                    for i in range(nf - 1, -1, -1):
+                        sv = rhs[i]
+                        for q in range(i + 1, nf):
+                            sv -= L[q * k + i] * rhs[q]
+                        rhs[i] = sv / L[i * k + i]
+                    for a in range(nf):
+                        x[fidx[a]] = sol[a] + rhs[a]
+                # classify: w = x - g / diag(H), g summed from f; hu = H x summed from 0
+                same = True
+                for i in range(k):
+                    g = f[b, i]
+                    sx = 0.0
+                    for j in range(k):
+                        hx = H[b, i, j] * x[j]
+                        g += hx
+                        sx += hx
+                    hu[i] = sx
+                    w = x[i] - g / H[b, i, i]
+                    sc = -1 if w < lb[b, i] else (1 if w > ub[b, i] else 0)
+                    same = same and sc == st[i]
+                    st[i] = sc
+                if same:
+                    it = itr + 1
+                    conv = True
+                    break
+            if conv:  # the residual (_residual) from hu of the last classification
+                res = 0.0
+                fmax = 0.0
+                humax = 0.0
+                for i in range(k):
+                    fi = f[b, i]
+                    humax = nmax(humax, abs(hu[i]))
+                    fmax = nmax(fmax, abs(fi))
+                    res = nmax(res, _kkt_term(x[i], lb[b, i], ub[b, i], hu[i], fi))
+                r = _scaled(res, fmax, humax)
+            sta = STATUS_OPTIMAL
+            pa = PATH_ACTIVE_SET
+            if not (conv and r <= tol):
+                it += _active_set(H, f, lb, ub, b, k, x, st, 50 * k + 50, tgt, L, rhs, sol, fidx)
+                _matvec(H, b, k, x, hu)
+                r = _residual(f, lb, ub, b, k, x, hu)
+                pa = PATH_FALLBACK
+                if not r <= tol and k <= max_enum:
+                    _enumerate(H, f, lb, ub, b, k, pd_tol, tgt, cand, L, rhs, sol, fidx, pidx)
+                    _matvec(H, b, k, tgt, hu)
+                    re = _residual(f, lb, ub, b, k, tgt, hu)
+                    if re < r:
+                        for i in range(k):
+                            x[i] = tgt[i]
+                        r = re
+                    else:
+                        _matvec(H, b, k, x, hu)
+                if not r <= tol:
+                    sta = STATUS_FAILED
+        elif nonconvex_raise:
+            c = ERR_NONCONVEX
+        elif k > max_enum:
+            c = ERR_TOO_LARGE
+        else:
+            _enumerate(H, f, lb, ub, b, k, pd_tol, x, cand, L, rhs, sol, fidx, pidx)
+            _matvec(H, b, k, x, hu)
+            r = _residual(f, lb, ub, b, k, x, hu)
+            sta = STATUS_GLOBAL if r <= tol else STATUS_FAILED
+        J = np.nan
+        if c == ERR_NONE:
+            J = 0.0
+            for i in range(k):
+                J += x[i] * (0.5 * hu[i] + f[b, i])
+        J = np.nan
+        if c == ERR_NONE:
+            J = 0.0
+            for i in range(k):
+                J += x[i] * (0.5 * hu[i] + f[b, i])
+        else:
+            flags |= FLAG_NONCONVEX if c == ERR_NONCONVEX else FLAG_TOO_LARGE
         if sta == STATUS_FAILED:
             flags |= FLAG_FAILED
+        if c == ERR_NONE or not keep:
+            face = keep and pa == PATH_ACTIVE_SET
+            for i in range(k):
+                xi = x[i]
+                u[b, i] = xi
+                active[b, i] = st[i] if face else (-1 if xi <= lb[b, i] else (1 if xi >= ub[b, i] else 0))
         objective[b] = J
         status[b] = sta
         path[b] = pa
@@ -990,7 +991,7 @@ def _solve3(
     u, objective, status, path, kkt, lam, iters, code, active, todo,
 ):  # fmt: skip  # pragma: no cover - compiled
     """k = 3: solve problems a0 .. a1 - 1 that :func:`qp3` settles, writing their outputs; list the others in
-    ``todo`` (for :func:`_solve_list`, which solves them from the start, the same way); return how many were
+    ``todo`` (for :func:`solve_list`, which solves them from the start, the same way); return how many were
     listed."""
     n = 0
     W = np.empty(9)
@@ -1047,7 +1048,7 @@ def boxqp_range(
     warm : int8 (nb, k), or any (n, k) int8 array when ``use_warm`` is False
         Warm-start active sets (-1, 0, +1), read only.
     pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum
-        As :func:`solve_one`.
+        As :func:`solve_list`.
     u (nb, k), objective, kkt, lam (nb,) float64; status, path, code (nb,) int8; iters (nb,) int32; active (nb, k)
     int8
         Outputs. ``active`` is the rule of ``dualmpc.qp.box._state_from_u`` on ``u``; ``code`` ERR_NONE,
@@ -1068,70 +1069,88 @@ def boxqp_range(
     else:
         todo = np.arange(a0, max(a0, a1))
         n = todo.shape[0]
-    return _solve_list(
-        H, f, lb, ub, warm, use_warm, todo, n, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, force_enum,
-        u, objective, status, path, kkt, lam, iters, code, active,
+    return solve_list(
+        H, f, lb, ub, warm, use_warm, todo, n, scratch(k), pd_tol, tol, max_iter, max_enum, want_lam,
+        nonconvex_raise, force_enum, False, u, objective, status, path, kkt, lam, iters, code, active,
     )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------------
 # one problem of a closed loop
+@njit(cache=True, nogil=True)
+def warm_scratch(k):  # pragma: no cover - compiled
+    """The arrays of :func:`solve_warm`: :func:`scratch` and the one-problem outputs and problem list of
+    :func:`solve_list` (objective, status, path, kkt, lam, iters, code, todo)."""
+    return (
+        scratch(k),
+        np.empty(1),
+        np.empty(1, dtype=np.int8),
+        np.empty(1, dtype=np.int8),
+        np.empty(1),
+        np.empty(1),
+        np.empty(1, dtype=np.int32),
+        np.empty(1, dtype=np.int8),
+        np.zeros(1, dtype=np.int64),
+    )
+
+
 @njit(cache=True, nogil=True, inline="always")
 def solve_warm(
-    H, f, lb, ub, b, k, st, u, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise
+    H, f, lb, ub, k, st, u, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise
 ):  # pragma: no cover - compiled
-    """Solve problem b warm-started from the face ``st``, into ``u``: the closed-loop kernels' QP solve.
+    """Solve the one problem of ``H (1, k, k)``, ``f, lb, ub (1, k)`` from the face ``st (1, k)`` into ``u (1, k)``:
+    the closed-loop kernels' QP solve.
 
     k = 3 by :func:`qp3` first (inlined, like this function, so that the common case passes no arrays to
-    functions), anything it does not settle by :func:`solve_one` from the point ``u`` (the previous step's
-    solution). ``st`` becomes the warm start of the next step: the face the primal-dual iteration settled on
-    (path active set; for k = 3 the active set of ``u``), else the active set of ``u``; it and ``u`` are left
-    as they were when ``code`` is not ERR_NONE.
+    functions), anything it does not settle by :func:`solve_list` with ``keep``: from the point ``u`` (the previous
+    step's solution), and ``st`` becomes the warm start of the next step (the face the primal-dual iteration
+    settled on, for k = 3 the active set of ``u``; else the active set of ``u``); both are left as they were when
+    ``code`` is not ERR_NONE. ``S`` is :func:`warm_scratch` of size k.
 
     Returns
     -------
     tuple
-        (status, path, kkt, lambda_min, iterations, code) as :func:`solve_one`.
+        (status, path, kkt, lambda_min, iterations, code) as :func:`solve_list` writes them.
     """
     if k == 3:
         ok, it, r, lv, x0, x1, x2, _u0, _u1, _u2 = qp3(
-            H, f, lb, ub, b, st[0], st[1], st[2], pd_tol, tol, max_iter, want_lam, S[1]
+            H, f, lb, ub, 0, st[0, 0], st[0, 1], st[0, 2], pd_tol, tol, max_iter, want_lam, S[0][1]
         )
         if ok:
-            u[0] = x0
-            u[1] = x1
-            u[2] = x2
-            st[0] = -1 if x0 <= lb[b, 0] else (1 if x0 >= ub[b, 0] else 0)
-            st[1] = -1 if x1 <= lb[b, 1] else (1 if x1 >= ub[b, 1] else 0)
-            st[2] = -1 if x2 <= lb[b, 2] else (1 if x2 >= ub[b, 2] else 0)
+            u[0, 0] = x0
+            u[0, 1] = x1
+            u[0, 2] = x2
+            st[0, 0] = -1 if x0 <= lb[0, 0] else (1 if x0 >= ub[0, 0] else 0)
+            st[0, 1] = -1 if x1 <= lb[0, 1] else (1 if x1 >= ub[0, 1] else 0)
+            st[0, 2] = -1 if x2 <= lb[0, 2] else (1 if x2 >= ub[0, 2] else 0)
             return STATUS_OPTIMAL, PATH_ACTIVE_SET, r, lv, it, ERR_NONE
-    sta, pa, r, lv, it, c, _J = solve_one(
-        H, f, lb, ub, b, u, st, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, False
-    )
-    if c == ERR_NONE and pa != PATH_ACTIVE_SET:
-        for i in range(k):
-            st[i] = -1 if u[i] <= lb[b, i] else (1 if u[i] >= ub[b, i] else 0)
-    return sta, pa, r, lv, it, c
+    scr, objective, status, path, kkt, lam, iters, code, todo = S
+    solve_list(
+        H, f, lb, ub, st, True, todo, 1, scr, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, False,
+        True, u, objective, status, path, kkt, lam, iters, code, st,
+    )  # fmt: skip
+    return status[0], path[0], kkt[0], lam[0], iters[0], code[0]
 
 
 # ----------------------------------------------------------------------------------------------------------------------
 # one problem per call (dualmpc.qp.box.BoxQPWorkspace)
 @njit(cache=True)
 def single_layout(k):  # pragma: no cover - compiled
-    """The work array of :func:`boxqp_single` for k variables: (length, start of the 2 k int64 face indices in
-    int64 units, start of the k int8 states in bytes).
+    """The work array of :func:`boxqp_single` for k variables: (length, start of its int64 part in int64 units,
+    start of its int8 part in bytes).
 
-    float64 slots: the ``W_*`` header, then L, W (k x k each), hu, rhs, sol, tgt, cand (k each: the arrays of
-    :func:`scratch`), then the same memory viewed as int64 (fidx, pidx) and as int8 (the warm start / active set).
+    float64: the ``W_*`` header, then L, W (k x k each), hu, rhs, sol, tgt, cand, x (k each: the float arrays of
+    :func:`scratch`); int64: fidx, pidx (k each), the problem list (1), iterations (1, viewed as int32); int8: the
+    warm start / active set (k, the workspace's ``active``), st (k), status, path, code (1 each).
     """
-    o_int = W_SCRATCH + 2 * k * k + 5 * k
-    o_byte = 8 * (o_int + 2 * k)
-    return o_int + 2 * k + (k + 7) // 8, o_int, o_byte
+    o_int = W_SCRATCH + 2 * k * k + 6 * k
+    o_byte = 8 * (o_int + 2 * k + 2)
+    return o_int + 2 * k + 2 + (2 * k + 3 + 7) // 8, o_int, o_byte
 
 
 @njit(cache=True)
 def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
-    """Solve one box QP with :func:`solve_one` (the algorithm of :func:`boxqp_range`), into ``u``.
+    """Solve one box QP with :func:`solve_list` (the algorithm of :func:`boxqp_range`), into ``u``.
 
     ``work`` (see :func:`single_layout`) holds the options, the results (``W_STATUS`` .. ``W_OBJECTIVE``), the
     warm start (read when ``work[W_WARM]`` is set) that is replaced by the active set of ``u`` (the rule of
@@ -1171,38 +1190,37 @@ def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
                 return ERR_INVALID
     _n, o_int, o_byte = single_layout(k)
     kk = k * k
-    o = W_SCRATCH
-    L = work[o : o + kk]
-    W = work[o + kk : o + 2 * kk]
-    o += 2 * kk
+    o = W_SCRATCH + 2 * kk
     ints = work.view(np.int64)
+    i8 = work.view(np.int8)
     S = (
-        L, W, work[o : o + k], work[o + k : o + 2 * k], work[o + 2 * k : o + 3 * k], work[o + 3 * k : o + 4 * k],
-        work[o + 4 * k : o + 5 * k], ints[o_int : o_int + k], ints[o_int + k : o_int + 2 * k],
+        work[W_SCRATCH : W_SCRATCH + kk], work[W_SCRATCH + kk : o], work[o : o + k], work[o + k : o + 2 * k],
+        work[o + 2 * k : o + 3 * k], work[o + 3 * k : o + 4 * k], work[o + 4 * k : o + 5 * k],
+        ints[o_int : o_int + k], ints[o_int + k : o_int + 2 * k], work[o + 5 * k : o + 6 * k],
+        i8[o_byte + k : o_byte + 2 * k],
     )  # fmt: skip
-    st = work.view(np.int8)[o_byte : o_byte + k]
-    for i in range(k):
-        u[i] = 0.0
-        if not warm:
-            st[i] = 0
+    todo = ints[o_int + 2 * k : o_int + 2 * k + 1]
+    todo[0] = 0
+    iters = work.view(np.int32)[2 * (o_int + 2 * k + 1) : 2 * (o_int + 2 * k + 1) + 1]
+    active = i8[o_byte : o_byte + k].reshape((1, k))
+    status = i8[o_byte + 2 * k : o_byte + 2 * k + 1]
+    path = i8[o_byte + 2 * k + 1 : o_byte + 2 * k + 2]
+    code = i8[o_byte + 2 * k + 2 : o_byte + 2 * k + 3]
     # the numpy path enumerates faces only over a finite box: with an infinite bound the convex fallback skips
     # enumeration and a non-convex problem is an error (told apart from "too large" below)
     max_enum = int(work[W_MAX_ENUM])
-    sta, pa, r, lv, it, c, J = solve_one(
-        H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), 0, u, st, S,
+    solve_list(
+        H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), active, warm, todo, 1, S,
         work[W_PD_TOL], work[W_TOL], int(work[W_MAX_ITER]), max_enum if finite else -1, work[W_WANT_LAM] != 0.0,
-        work[W_NONCONVEX_RAISE] != 0.0, False,
+        work[W_NONCONVEX_RAISE] != 0.0, False, False, u.reshape((1, k)), work[W_OBJECTIVE : W_OBJECTIVE + 1],
+        status, path, work[W_KKT : W_KKT + 1], work[W_LAM : W_LAM + 1], iters, code, active,
     )  # fmt: skip
-    work[W_STATUS] = sta
-    work[W_PATH] = pa
-    work[W_KKT] = r
-    work[W_LAM] = lv
-    work[W_ITERS] = it
-    work[W_OBJECTIVE] = J
+    c = code[0]
+    work[W_STATUS] = status[0]
+    work[W_PATH] = path[0]
+    work[W_ITERS] = iters[0]
     if c == ERR_TOO_LARGE and k <= max_enum:
         return ERR_INFINITE_BOUND
     if c != ERR_NONE:
         return c
-    for i in range(k):
-        st[i] = -1 if u[i] <= lb[i] else (1 if u[i] >= ub[i] else 0)
-    return ERR_UNCERTIFIED if sta == STATUS_FAILED else ERR_NONE
+    return ERR_UNCERTIFIED if status[0] == STATUS_FAILED else ERR_NONE

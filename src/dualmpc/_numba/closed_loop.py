@@ -45,7 +45,7 @@ from dualmpc._codes import (
     PD_TOL,
     STATUS_FAILED,
 )
-from dualmpc._numba.boxqp import scratch, solve_warm
+from dualmpc._numba.boxqp import solve_warm, warm_scratch
 from dualmpc._numba.condense import apply_f, condense_full, condense_hf, prediction
 from dualmpc._numba.linalg import chol, chol_solve, eig_min_max
 from dualmpc._numba.specialize import renamed
@@ -145,7 +145,7 @@ def learn_kernel(
     for pr in range(lo, hi):
         e = episode_idx[pr]
         meth = method_code[pr]
-        S = scratch(k)
+        S = warm_scratch(k)
         x = x0.copy()
         th = theta0.copy()
         Sig = Sigma0.copy()
@@ -176,14 +176,18 @@ def learn_kernel(
         Lm = Lm3[0]
         Wd = np.empty(d * d)
         Zp = np.zeros((n, n))
-        u_ce = np.empty(k)
-        u_du = np.empty(k)
-        u_de = np.empty(k)
-        u_or = np.empty(k)
-        st_ce = np.zeros(k, dtype=np.int8)
-        st_du = np.zeros(k, dtype=np.int8)
-        st_de = np.zeros(k, dtype=np.int8)
-        st_or = np.zeros(k, dtype=np.int8)
+        u_ce2 = np.empty((1, k))
+        u_ce = u_ce2[0]
+        u_du2 = np.empty((1, k))
+        u_du = u_du2[0]
+        u_de2 = np.empty((1, k))
+        u_de = u_de2[0]
+        u_or2 = np.empty((1, k))
+        u_or = u_or2[0]
+        st_ce = np.zeros((1, k), dtype=np.int8)
+        st_du = np.zeros((1, k), dtype=np.int8)
+        st_de = np.zeros((1, k), dtype=np.int8)
+        st_or = np.zeros((1, k), dtype=np.int8)
         z = np.empty(d)
         SPt = np.empty((p, n))
         Nm = np.empty((n, n))
@@ -207,8 +211,9 @@ def learn_kernel(
         H_ts = H_ts3[0]
         f_ts2 = np.empty((1, k))
         f_ts = f_ts2[0]
-        u_ts = np.empty(k)
-        st_ts = np.zeros(k, dtype=np.int8)
+        u_ts2 = np.empty((1, k))
+        u_ts = u_ts2[0]
+        st_ts = np.zeros((1, k), dtype=np.int8)
         prediction(A_true, B_true, n, m, N, Om_o, Ga_o)
         # the oracle's QP (true model): H once per pair, f = F_or x per step
         H_or3 = np.empty((1, k, k))
@@ -268,7 +273,7 @@ def learn_kernel(
                 for i in range(k):
                     for j in range(k):
                         T1[i, j] = 0.5 * (Wp[i, j] + Wp[j, i])
-                _lo, lmax = eig_min_max(T13, 0, k, S[1])
+                _lo, lmax = eig_min_max(T13, 0, k, S[0][1])
                 if lmax > 0.0:
                     a_eff = min(alpha, clip_fraction / lmax)
                     # the dual policy at (1 + eps) Sigma clips again: its H_w is (1 + eps) H_w
@@ -282,7 +287,7 @@ def learn_kernel(
             nraise = nonconvex_code == 1
             # CE shadow
             st, pa, r1, lv, it, c = solve_warm(
-                Hce3, fce2, lb, ub, 0, k, st_ce, u_ce, S, pd_tol, tol, max_iter, max_enum, False, False
+                Hce3, fce2, lb, ub, k, st_ce, u_ce2, S, pd_tol, tol, max_iter, max_enum, False, False
             )
             kmax = r1
             if st == STATUS_FAILED:
@@ -293,7 +298,7 @@ def learn_kernel(
                 for j in range(k):
                     Hq[i, j] = Hce[i, j] - a_eff * Hw[i, j]
             st, pa, r2, lv, it, c = solve_warm(
-                Hq3, fq2, lb, ub, 0, k, st_du, u_du, S, pd_tol, tol, max_iter, max_enum, True, nraise
+                Hq3, fq2, lb, ub, k, st_du, u_du2, S, pd_tol, tol, max_iter, max_enum, True, nraise
             )
             scal[I_LAM_H, pr, t] = lv
             scal[I_PATH_DU, pr, t] = pa
@@ -311,7 +316,7 @@ def learn_kernel(
                 for j in range(k):
                     Hq[i, j] = Hce[i, j] - ae * Hw[i, j]
             st, pa, r3, lv, it, c = solve_warm(
-                Hq3, fq2, lb, ub, 0, k, st_de, u_de, S, pd_tol, tol, max_iter, max_enum, True, nraise
+                Hq3, fq2, lb, ub, k, st_de, u_de2, S, pd_tol, tol, max_iter, max_enum, True, nraise
             )
             scal[I_LAM_HE, pr, t] = lv
             scal[I_PATH_DE, pr, t] = pa
@@ -325,7 +330,7 @@ def learn_kernel(
             # oracle
             apply_f(F_or, x, k, n, f_or)
             st, pa, r4, lv, it, c = solve_warm(
-                H_or3, f_or2, lb, ub, 0, k, st_or, u_or, S, pd_tol, tol, max_iter, max_enum, False, False
+                H_or3, f_or2, lb, ub, k, st_or, u_or2, S, pd_tol, tol, max_iter, max_enum, False, False
             )
             kmax = max(kmax, r4)
             if st == STATUS_FAILED:
@@ -349,7 +354,7 @@ def learn_kernel(
                 prediction(A_s, B_s, n, m, N, Om_s, Ga_s)
                 condense_full(Om_s, Ga_s, x, Mst, P, n, m, N, H_ts, f_ts, True, Ox, T1, Yc)
                 st, pa, r5, lv, it, c = solve_warm(
-                    H_ts3, f_ts2, lb, ub, 0, k, st_ts, u_ts, S, pd_tol, tol, max_iter, max_enum, False, False
+                    H_ts3, f_ts2, lb, ub, k, st_ts, u_ts2, S, pd_tol, tol, max_iter, max_enum, False, False
                 )
                 kmax = max(kmax, r5)
                 if st == STATUS_FAILED:
@@ -563,7 +568,7 @@ def post_kernel(
             Mst[n + i, n + j] = R[i, j]
     for pr in range(lo, hi):
         e = episode_idx[pr]
-        S = scratch(k)
+        S = warm_scratch(k)
         Om = np.empty((N + 1, n, n))
         Ga = np.empty((N + 1, n, k))
         H3 = np.empty((1, k, k))
@@ -571,8 +576,9 @@ def post_kernel(
         F = np.empty((k, n))
         f2 = np.empty((1, k))
         f = f2[0]
-        u = np.empty(k)
-        st = np.zeros(k, dtype=np.int8)
+        u2 = np.empty((1, k))
+        u = u2[0]
+        st = np.zeros((1, k), dtype=np.int8)
         x = np.empty(n)
         xn = np.empty(n)
         prediction(A_models[pr], B_models[pr], n, m, N, Om, Ga)
@@ -586,7 +592,7 @@ def post_kernel(
                 xs[pr, t, i] = x[i]
             apply_f(F, x, k, n, f)
             status, pa, r, lv, it, c = solve_warm(
-                H3, f2, lb, ub, 0, k, st, u, S, PD_TOL, CERTIFY_TOL, max(10, 2 * k), MAX_ENUM_SIZE, False, False
+                H3, f2, lb, ub, k, st, u2, S, PD_TOL, CERTIFY_TOL, max(10, 2 * k), MAX_ENUM_SIZE, False, False
             )
             if status == STATUS_FAILED:
                 err[pr] = ERR_UNCERTIFIED if c == ERR_NONE else ERR_TOO_LARGE
