@@ -89,7 +89,7 @@ ACTIVE_TARGET = 0.4  # fraction of active bounds the f scaling aims at
 METHODS = ("default", "lean", "kernel", "single", "daqp")
 PRIORITY = ("daqp", "single", "lean", "kernel", "default")  # order in which a row's budget is handed out
 SINGLE_ONLY_AT = 1  # the batch size whose rows time the single-problem workspace (its cost per QP ignores b)
-TARGETS = {3: 5e6, 12: 5e5}  # QPs/s at large batches (from the issue)
+TARGETS = {3: 5e6, 12: 5e5}  # QPs/s at large batches (the project's targets, docs/performance.md)
 # DAQP's default primal_tol = 1e-6 lets a bound be violated by up to 1e-6 on near-degenerate problems (seen:
 # 9.9e-7 on one of 10^5 random k = 12 problems, where our KKT-certified solution sits on the bound), which fails a
 # 1e-8 comparison; a tighter primal_tol costs DAQP ~2 %. Settable with --daqp-primal-tol.
@@ -267,7 +267,7 @@ def sbqp_runner(ps: ProblemSet, n: int, b: int, threads: int | None, lean: bool)
 
 
 def kernel_runner(ps: ProblemSet, n: int, b: int) -> Runner:
-    """``_boxqp_fast.boxqp_range`` (the kernel of solve_box_qp's numba path) on calls of b problems, 1 thread."""
+    """``dualmpc._numba.boxqp.boxqp_range`` (the kernel of solve_box_qp's numba path) on calls of b problems, 1 thread."""
     k = ps.k
     mi = max(10, 2 * k)
     H, f, lb, ub = (np.ascontiguousarray(a[:n]) for a in (ps.H, ps.f, ps.lb, ps.ub))
@@ -601,7 +601,7 @@ def print_markdown(cells: list[list[str]]) -> None:
 
 
 def print_targets(rows: Sequence[Row], ps_by_name: dict[str, ProblemSet]) -> None:
-    print("\ntargets (from the issue):")
+    print("\ntargets (docs/performance.md):")
     for k, target in TARGETS.items():
         big = [r for r in rows if ps_by_name[r.set_name].k == k and r.batch >= 10_000]
         if not big:

@@ -729,7 +729,9 @@ def test_work_array_layout(numba_required):
 
     for k in (1, 3, 12, 50):  # the int64 and int8 views of the work array lie after the float64 scratch, inside it
         size, o_int, o_byte = FK.single_layout(k)
-        assert o_int >= C.W_SCRATCH + 2 * k * k + 5 * k and o_byte >= 8 * (o_int + 2 * k) and 8 * size >= o_byte + k
+        # float64 scratch: L, W (k x k), six vectors; int64: fidx, pidx, the problem list, iterations; int8: 2 k + 3
+        assert o_int >= C.W_SCRATCH + 2 * k * k + 6 * k and o_byte >= 8 * (o_int + 2 * k + 2)
+        assert 8 * size >= o_byte + 2 * k + 3
     assert "BoxQPWorkspace" in dm.__all__ and dm.BoxQPWorkspace is boxqp.BoxQPWorkspace
 
 

@@ -12,8 +12,8 @@ Entry points, all on :func:`solve_list` (any k) and :func:`qp3` (k = 3):
 * :func:`boxqp_range`: problems ``a0 .. a1 - 1`` of a flat batch into preallocated outputs
   (:func:`dualmpc.qp.box.solve_box_qp`'s compiled path hands blocks of one batch to its threads);
 * :func:`boxqp_single`: one problem per call, everything in one work array (:class:`dualmpc.qp.box.BoxQPWorkspace`);
-* :func:`solve_warm`: one problem of the closed-loop kernels (:mod:`dualmpc._numba.closed_loop`), warm-started
-  from the active set of the previous step.
+* the closed-loop kernels (:mod:`dualmpc._numba.closed_loop`) call :func:`qp3` and :func:`solve_list` themselves,
+  with ``keep``: each QP warm-started from its previous step.
 
 Problems are addressed by index (``H[b, i, j]`` for ``H`` of shape (nb, k, k); a single problem is an array of
 shape (1, k, k) with b = 0), and the paths that solve most problems (the convex one, the enumeration) are written
@@ -1076,72 +1076,16 @@ def boxqp_range(
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# one problem of a closed loop
+# one problem per call: everything in one work array
 @njit(cache=True, nogil=True)
-def warm_scratch(k):  # pragma: no cover - compiled
-    """The arrays of :func:`solve_warm`: :func:`scratch` and the one-problem outputs and problem list of
-    :func:`solve_list` (objective, status, path, kkt, lam, iters, code, todo)."""
-    return (
-        scratch(k),
-        np.empty(1),
-        np.empty(1, dtype=np.int8),
-        np.empty(1, dtype=np.int8),
-        np.empty(1),
-        np.empty(1),
-        np.empty(1, dtype=np.int32),
-        np.empty(1, dtype=np.int8),
-        np.zeros(1, dtype=np.int64),
-    )
-
-
-@njit(cache=True, nogil=True, inline="always")
-def solve_warm(
-    H, f, lb, ub, k, st, u, S, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise
-):  # pragma: no cover - compiled
-    """Solve the one problem of ``H (1, k, k)``, ``f, lb, ub (1, k)`` from the face ``st (1, k)`` into ``u (1, k)``:
-    the closed-loop kernels' QP solve.
-
-    k = 3 by :func:`qp3` first (inlined, like this function, so that the common case passes no arrays to
-    functions), anything it does not settle by :func:`solve_list` with ``keep``: from the point ``u`` (the previous
-    step's solution), and ``st`` becomes the warm start of the next step (the face the primal-dual iteration
-    settled on, for k = 3 the active set of ``u``; else the active set of ``u``); both are left as they were when
-    ``code`` is not ERR_NONE. ``S`` is :func:`warm_scratch` of size k.
-
-    Returns
-    -------
-    tuple
-        (status, path, kkt, lambda_min, iterations, code) as :func:`solve_list` writes them.
-    """
-    if k == 3:
-        ok, it, r, lv, x0, x1, x2, _u0, _u1, _u2 = qp3(
-            H, f, lb, ub, 0, st[0, 0], st[0, 1], st[0, 2], pd_tol, tol, max_iter, want_lam, S[0][1]
-        )
-        if ok:
-            u[0, 0] = x0
-            u[0, 1] = x1
-            u[0, 2] = x2
-            st[0, 0] = -1 if x0 <= lb[0, 0] else (1 if x0 >= ub[0, 0] else 0)
-            st[0, 1] = -1 if x1 <= lb[0, 1] else (1 if x1 >= ub[0, 1] else 0)
-            st[0, 2] = -1 if x2 <= lb[0, 2] else (1 if x2 >= ub[0, 2] else 0)
-            return STATUS_OPTIMAL, PATH_ACTIVE_SET, r, lv, it, ERR_NONE
-    scr, objective, status, path, kkt, lam, iters, code, todo = S
-    solve_list(
-        H, f, lb, ub, st, True, todo, 1, scr, pd_tol, tol, max_iter, max_enum, want_lam, nonconvex_raise, False,
-        True, u, objective, status, path, kkt, lam, iters, code, st,
-    )  # fmt: skip
-    return status[0], path[0], kkt[0], lam[0], iters[0], code[0]
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# one problem per call (dualmpc.qp.box.BoxQPWorkspace)
-@njit(cache=True)
 def single_layout(k):  # pragma: no cover - compiled
     """The work array of :func:`boxqp_single` for k variables: (length, start of its int64 part in int64 units,
     start of its int8 part in bytes).
 
     float64: the ``W_*`` header, then L, W (k x k each), hu, rhs, sol, tgt, cand, x (k each: the float arrays of
     :func:`scratch`); int64: fidx, pidx (k each), the problem list (1), iterations (1, viewed as int32); int8: the
-    warm start / active set (k, the workspace's ``active``), st (k), status, path, code (1 each).
+    warm start / active set of :func:`boxqp_single` (k, :attr:`dualmpc.qp.box.BoxQPWorkspace.active`), st (k),
+    status, path, code (1 each).
     """
     o_int = W_SCRATCH + 2 * k * k + 6 * k
     o_byte = 8 * (o_int + 2 * k + 2)
@@ -1203,9 +1147,7 @@ def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
     todo[0] = 0
     iters = work.view(np.int32)[2 * (o_int + 2 * k + 1) : 2 * (o_int + 2 * k + 1) + 1]
     active = i8[o_byte : o_byte + k].reshape((1, k))
-    status = i8[o_byte + 2 * k : o_byte + 2 * k + 1]
-    path = i8[o_byte + 2 * k + 1 : o_byte + 2 * k + 2]
-    code = i8[o_byte + 2 * k + 2 : o_byte + 2 * k + 3]
+    flags = i8[o_byte + 2 * k : o_byte + 2 * k + 3]  # status, path, code
     # the numpy path enumerates faces only over a finite box: with an infinite bound the convex fallback skips
     # enumeration and a non-convex problem is an error (told apart from "too large" below)
     max_enum = int(work[W_MAX_ENUM])
@@ -1213,14 +1155,14 @@ def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
         H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), active, warm, todo, 1, S,
         work[W_PD_TOL], work[W_TOL], int(work[W_MAX_ITER]), max_enum if finite else -1, work[W_WANT_LAM] != 0.0,
         work[W_NONCONVEX_RAISE] != 0.0, False, False, u.reshape((1, k)), work[W_OBJECTIVE : W_OBJECTIVE + 1],
-        status, path, work[W_KKT : W_KKT + 1], work[W_LAM : W_LAM + 1], iters, code, active,
+        flags[0:1], flags[1:2], work[W_KKT : W_KKT + 1], work[W_LAM : W_LAM + 1], iters, flags[2:3], active,
     )  # fmt: skip
-    c = code[0]
-    work[W_STATUS] = status[0]
-    work[W_PATH] = path[0]
-    work[W_ITERS] = iters[0]
+    sta, pa, it, c = flags[0], flags[1], iters[0], flags[2]
+    work[W_STATUS] = sta
+    work[W_PATH] = pa
+    work[W_ITERS] = it
     if c == ERR_TOO_LARGE and k <= max_enum:
         return ERR_INFINITE_BOUND
     if c != ERR_NONE:
         return c
-    return ERR_UNCERTIFIED if status[0] == STATUS_FAILED else ERR_NONE
+    return ERR_UNCERTIFIED if sta == STATUS_FAILED else ERR_NONE

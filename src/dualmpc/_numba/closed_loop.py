@@ -4,8 +4,9 @@ These mirror the numpy reference implementation (:mod:`dualmpc.study.closed_loop
 :mod:`dualmpc.model.belief`) operation by operation, but run one (method, episode) pair per iteration of a loop
 with no temporary arrays, which is where the speed comes from. Results agree with the reference path to rounding
 (tests check 1e-10); they are not bit-identical to it because small linear systems are solved by Cholesky here
-and by LU in numpy. The QPs are solved by :func:`dualmpc._numba.boxqp.solve_warm`, the algorithm of
-``solve_box_qp(backend="numba")``, warm-started from the previous step's active set.
+and by LU in numpy. The QPs are solved by the algorithm of ``solve_box_qp(backend="numba")``
+(:func:`dualmpc._numba.boxqp.qp3` for k = 3, then :func:`dualmpc._numba.boxqp.solve_list` with ``keep``), each
+warm-started from its previous step.
 
 Every kernel works on one pair at a time, so the result for a pair does not depend on the batch it is solved
 in, on the chunking, or on the number of threads.
@@ -42,10 +43,12 @@ from dualmpc._codes import (
     I_S,
     I_STAGE,
     MAX_ENUM_SIZE,
+    PATH_ACTIVE_SET,
     PD_TOL,
     STATUS_FAILED,
+    STATUS_OPTIMAL,
 )
-from dualmpc._numba.boxqp import solve_warm, warm_scratch
+from dualmpc._numba.boxqp import qp3, scratch, solve_list
 from dualmpc._numba.condense import apply_f, condense_full, condense_hf, prediction
 from dualmpc._numba.linalg import chol, chol_solve, eig_min_max
 from dualmpc._numba.specialize import renamed
@@ -125,12 +128,16 @@ def learn_kernel(
     tol = CERTIFY_TOL
     max_iter = max(10, 2 * k)
     max_enum = MAX_ENUM_SIZE
-    lb = np.empty((1, k))  # the QPs' bounds, as problem 0 of a batch (the box-QP solver indexes problems)
-    ub = np.empty((1, k))
-    for kk in range(N):
-        for c in range(m):
-            lb[0, kk * m + c] = umin[c]
-            ub[0, kk * m + c] = umax[c]
+    # the QPs of a step, as problems q of one batch (the box-QP solver indexes problems): 0 CE, 1 dual at Sigma,
+    # 2 dual at (1 + eps) Sigma, 3 oracle, 4 Thompson sampling; the dual ones decide convexity by the eigenvalues
+    # (their lambda_min is reported) and, with nonconvex = "raise", flag a non-convex QP
+    lb = np.empty((5, k))
+    ub = np.empty((5, k))
+    for q in range(5):
+        for kk in range(N):
+            for c in range(m):
+                lb[q, kk * m + c] = umin[c]
+                ub[q, kk * m + c] = umax[c]
     theta_star = np.empty(p)
     for j in range(d):
         for i in range(n):
@@ -145,7 +152,17 @@ def learn_kernel(
     for pr in range(lo, hi):
         e = episode_idx[pr]
         meth = method_code[pr]
-        S = warm_scratch(k)
+        W = np.empty(k * k)  # scratch of the eigenvalues (Jacobi rotations)
+        S = scratch(k)  # of the QP solver; its outputs, per QP
+        Hq = np.empty((5, k, k))
+        fq = np.empty((5, k))
+        uq = np.empty((5, k))
+        stq = np.zeros((5, k), dtype=np.int8)  # warm starts
+        objs, kkts, lams = np.empty(5), np.empty(5), np.empty(5)
+        stas, pas, codes = np.empty(5, dtype=np.int8), np.empty(5, dtype=np.int8), np.empty(5, dtype=np.int8)
+        its = np.empty(5, dtype=np.int32)
+        todo = np.empty(5, dtype=np.int64)  # QPs left to the general solver: CE, oracle, Thompson ...
+        todo_lam = np.empty(2, dtype=np.int64)  # ... and the dual ones
         x = x0.copy()
         th = theta0.copy()
         Sig = Sigma0.copy()
@@ -156,18 +173,10 @@ def learn_kernel(
         Om_o = np.empty((N + 1, n, n))
         Ga_o = np.empty((N + 1, n, k))
         Ox = np.empty((N + 1, n))
-        Hce3 = np.empty((1, k, k))
-        Hce = Hce3[0]
-        fce2 = np.empty((1, k))
-        fce = fce2[0]
-        Hw3 = np.empty((1, k, k))
-        Hw = Hw3[0]
-        fw2 = np.empty((1, k))
-        fw = fw2[0]
-        Hq3 = np.empty((1, k, k))
-        Hq = Hq3[0]
-        fq2 = np.empty((1, k))
-        fq = fq2[0]
+        Hce = Hq[0]
+        fce = fq[0]
+        Hw = np.empty((k, k))
+        fw = np.empty(k)
         T13 = np.empty((1, k, k))
         T1 = T13[0]
         Yc = np.empty((n + 1, max(k, n)))
@@ -176,18 +185,11 @@ def learn_kernel(
         Lm = Lm3[0]
         Wd = np.empty(d * d)
         Zp = np.zeros((n, n))
-        u_ce2 = np.empty((1, k))
-        u_ce = u_ce2[0]
-        u_du2 = np.empty((1, k))
-        u_du = u_du2[0]
-        u_de2 = np.empty((1, k))
-        u_de = u_de2[0]
-        u_or2 = np.empty((1, k))
-        u_or = u_or2[0]
-        st_ce = np.zeros((1, k), dtype=np.int8)
-        st_du = np.zeros((1, k), dtype=np.int8)
-        st_de = np.zeros((1, k), dtype=np.int8)
-        st_or = np.zeros((1, k), dtype=np.int8)
+        u_ce = uq[0]
+        u_du = uq[1]
+        u_de = uq[2]
+        u_or = uq[3]
+        u_ts = uq[4]
         z = np.empty(d)
         SPt = np.empty((p, n))
         Nm = np.empty((n, n))
@@ -207,21 +209,10 @@ def learn_kernel(
         B_s = np.empty((n, m))
         Om_s = np.empty((N + 1, n, n))
         Ga_s = np.empty((N + 1, n, k))
-        H_ts3 = np.empty((1, k, k))
-        H_ts = H_ts3[0]
-        f_ts2 = np.empty((1, k))
-        f_ts = f_ts2[0]
-        u_ts2 = np.empty((1, k))
-        u_ts = u_ts2[0]
-        st_ts = np.zeros((1, k), dtype=np.int8)
         prediction(A_true, B_true, n, m, N, Om_o, Ga_o)
         # the oracle's QP (true model): H once per pair, f = F_or x per step
-        H_or3 = np.empty((1, k, k))
-        H_or = H_or3[0]
         F_or = np.empty((k, n))
-        condense_hf(Om_o, Ga_o, Mst, P, n, m, N, H_or, F_or, T1, np.empty((n, k)), np.empty((n, n)))
-        f_or2 = np.empty((1, k))
-        f_or = f_or2[0]
+        condense_hf(Om_o, Ga_o, Mst, P, n, m, N, Hq[3], F_or, T1, np.empty((n, k)), np.empty((n, n)))
         err[pr] = ERR_NONE
         for t in range(T):
             for i in range(n):
@@ -273,7 +264,7 @@ def learn_kernel(
                 for i in range(k):
                     for j in range(k):
                         T1[i, j] = 0.5 * (Wp[i, j] + Wp[j, i])
-                _lo, lmax = eig_min_max(T13, 0, k, S[0][1])
+                _lo, lmax = eig_min_max(T13, 0, k, W)
                 if lmax > 0.0:
                     a_eff = min(alpha, clip_fraction / lmax)
                     # the dual policy at (1 + eps) Sigma clips again: its H_w is (1 + eps) H_w
@@ -284,80 +275,97 @@ def learn_kernel(
                     Lm[a, b] = Mst[a, b] - a_eff * Wm[a, b]
             lamL, _hi = eig_min_max(Lm3, 0, d, Wd)
             scal[I_LAM_L, pr, t] = lamL
-            nraise = nonconvex_code == 1
-            # CE shadow
-            st, pa, r1, lv, it, c = solve_warm(
-                Hce3, fce2, lb, ub, k, st_ce, u_ce2, S, pd_tol, tol, max_iter, max_enum, False, False
-            )
-            kmax = r1
-            if st == STATUS_FAILED:
-                err[pr] = ERR_UNCERTIFIED
-            # dual shadow at Sigma
-            for i in range(k):
-                fq[i] = fce[i] - a_eff * fw[i]
-                for j in range(k):
-                    Hq[i, j] = Hce[i, j] - a_eff * Hw[i, j]
-            st, pa, r2, lv, it, c = solve_warm(
-                Hq3, fq2, lb, ub, k, st_du, u_du2, S, pd_tol, tol, max_iter, max_enum, True, nraise
-            )
-            scal[I_LAM_H, pr, t] = lv
-            scal[I_PATH_DU, pr, t] = pa
-            kmax = max(kmax, r2)
-            if c == ERR_NONCONVEX:
-                err[pr] = ERR_NONCONVEX
-            elif c == ERR_TOO_LARGE:
-                err[pr] = ERR_TOO_LARGE
-            elif st == STATUS_FAILED:
-                err[pr] = ERR_UNCERTIFIED
-            # dual at (1 + eps) Sigma: W scales linearly
+            # the dual QPs at Sigma and at (1 + eps) Sigma: W scales linearly
             ae = a_eps * (1.0 + eps)
             for i in range(k):
-                fq[i] = fce[i] - ae * fw[i]
+                fq[1, i] = fce[i] - a_eff * fw[i]
+                fq[2, i] = fce[i] - ae * fw[i]
                 for j in range(k):
-                    Hq[i, j] = Hce[i, j] - ae * Hw[i, j]
-            st, pa, r3, lv, it, c = solve_warm(
-                Hq3, fq2, lb, ub, k, st_de, u_de2, S, pd_tol, tol, max_iter, max_enum, True, nraise
-            )
-            scal[I_LAM_HE, pr, t] = lv
-            scal[I_PATH_DE, pr, t] = pa
-            kmax = max(kmax, r3)
-            if c == ERR_NONCONVEX:
-                err[pr] = ERR_NONCONVEX
-            elif c == ERR_TOO_LARGE:
-                err[pr] = ERR_TOO_LARGE
-            elif st == STATUS_FAILED:
-                err[pr] = ERR_UNCERTIFIED
-            # oracle
-            apply_f(F_or, x, k, n, f_or)
-            st, pa, r4, lv, it, c = solve_warm(
-                H_or3, f_or2, lb, ub, k, st_or, u_or2, S, pd_tol, tol, max_iter, max_enum, False, False
-            )
-            kmax = max(kmax, r4)
-            if st == STATUS_FAILED:
-                err[pr] = ERR_UNCERTIFIED
+                    Hq[1, i, j] = Hce[i, j] - a_eff * Hw[i, j]
+                    Hq[2, i, j] = Hce[i, j] - ae * Hw[i, j]
+            apply_f(F_or, x, k, n, fq[3])  # the oracle's (its H in Hq[3], once per pair)
+            nq = 4
+            sampled = False
             if meth == 4:
                 # a model drawn from the posterior: theta + C xi with Sigma = C C'
-                if not chol(Sig, p, Cs, 0.0):
+                sampled = chol(Sig, p, Cs, 0.0)
+                if sampled:
+                    nq = 5
+                    for i in range(p):
+                        sv = th[i]
+                        for q in range(i + 1):
+                            sv += Cs[i, q] * tsamp[e, t, q]
+                        ths_[i] = sv
+                    for j in range(d):
+                        for i in range(n):
+                            if j < n:
+                                A_s[i, j] = ths_[j * n + i]
+                            else:
+                                B_s[i, j - n] = ths_[j * n + i]
+                    prediction(A_s, B_s, n, m, N, Om_s, Ga_s)
+                    condense_full(Om_s, Ga_s, x, Mst, P, n, m, N, Hq[4], fq[4], True, Ox, T1, Yc)
+            # the shadow QPs, each warm-started from its previous step: k = 3 on the straight-line path first, the
+            # rest by the general solver (one call for the dual ones, one for the others)
+            n_todo = 0
+            n_lam = 0
+            for q in range(nq):
+                dual = q == 1 or q == 2
+                ok = False
+                if k == 3:
+                    ok, it, r, lv, v0, v1, v2, _u0, _u1, _u2 = qp3(
+                        Hq, fq, lb, ub, q, stq[q, 0], stq[q, 1], stq[q, 2], pd_tol, tol, max_iter, dual, W
+                    )
+                if ok:
+                    uq[q, 0] = v0
+                    uq[q, 1] = v1
+                    uq[q, 2] = v2
+                    stq[q, 0] = -1 if v0 <= lb[q, 0] else (1 if v0 >= ub[q, 0] else 0)
+                    stq[q, 1] = -1 if v1 <= lb[q, 1] else (1 if v1 >= ub[q, 1] else 0)
+                    stq[q, 2] = -1 if v2 <= lb[q, 2] else (1 if v2 >= ub[q, 2] else 0)
+                    stas[q] = STATUS_OPTIMAL
+                    pas[q] = PATH_ACTIVE_SET
+                    kkts[q] = r
+                    lams[q] = lv
+                    codes[q] = ERR_NONE
+                elif dual:
+                    todo_lam[n_lam] = q
+                    n_lam += 1
+                else:
+                    todo[n_todo] = q
+                    n_todo += 1
+            if n_todo:
+                solve_list(
+                    Hq, fq, lb, ub, stq, True, todo, n_todo, S, pd_tol, tol, max_iter, max_enum, False, False, False,
+                    True, uq, objs, stas, pas, kkts, lams, its, codes, stq,
+                )  # fmt: skip
+            if n_lam:
+                solve_list(
+                    Hq, fq, lb, ub, stq, True, todo_lam, n_lam, S, pd_tol, tol, max_iter, max_enum, True,
+                    nonconvex_code == 1, False, True, uq, objs, stas, pas, kkts, lams, its, codes, stq,
+                )  # fmt: skip
+            # their residuals and errors, in the order CE, dual, dual at (1 + eps) Sigma, oracle, Thompson
+            kmax = kkts[0]
+            if stas[0] == STATUS_FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            for q in range(1, 3):
+                scal[I_LAM_H if q == 1 else I_LAM_HE, pr, t] = lams[q]
+                scal[I_PATH_DU if q == 1 else I_PATH_DE, pr, t] = pas[q]
+                kmax = max(kmax, kkts[q])
+                if codes[q] == ERR_NONCONVEX:
+                    err[pr] = ERR_NONCONVEX
+                elif codes[q] == ERR_TOO_LARGE:
+                    err[pr] = ERR_TOO_LARGE
+                elif stas[q] == STATUS_FAILED:
+                    err[pr] = ERR_UNCERTIFIED
+            kmax = max(kmax, kkts[3])
+            if stas[3] == STATUS_FAILED:
+                err[pr] = ERR_UNCERTIFIED
+            if meth == 4:
+                if not sampled:
                     err[pr] = ERR_BELIEF
                     break
-                for i in range(p):
-                    sv = th[i]
-                    for q in range(i + 1):
-                        sv += Cs[i, q] * tsamp[e, t, q]
-                    ths_[i] = sv
-                for j in range(d):
-                    for i in range(n):
-                        if j < n:
-                            A_s[i, j] = ths_[j * n + i]
-                        else:
-                            B_s[i, j - n] = ths_[j * n + i]
-                prediction(A_s, B_s, n, m, N, Om_s, Ga_s)
-                condense_full(Om_s, Ga_s, x, Mst, P, n, m, N, H_ts, f_ts, True, Ox, T1, Yc)
-                st, pa, r5, lv, it, c = solve_warm(
-                    H_ts3, f_ts2, lb, ub, k, st_ts, u_ts2, S, pd_tol, tol, max_iter, max_enum, False, False
-                )
-                kmax = max(kmax, r5)
-                if st == STATUS_FAILED:
+                kmax = max(kmax, kkts[4])
+                if stas[4] == STATUS_FAILED:
                     err[pr] = ERR_UNCERTIFIED
             scal[I_KKT, pr, t] = kmax
             # record shadow inputs and metrics
@@ -568,7 +576,12 @@ def post_kernel(
             Mst[n + i, n + j] = R[i, j]
     for pr in range(lo, hi):
         e = episode_idx[pr]
-        S = warm_scratch(k)
+        W = np.empty(k * k)  # scratch of the eigenvalues (Jacobi rotations)
+        S = scratch(k)  # of the QP solver, and its outputs
+        todo = np.zeros(1, dtype=np.int64)
+        obj, kkt, lam = np.empty(1), np.empty(1), np.empty(1)
+        sta, pa, code = np.empty(1, dtype=np.int8), np.empty(1, dtype=np.int8), np.empty(1, dtype=np.int8)
+        its = np.empty(1, dtype=np.int32)
         Om = np.empty((N + 1, n, n))
         Ga = np.empty((N + 1, n, k))
         H3 = np.empty((1, k, k))
@@ -591,11 +604,26 @@ def post_kernel(
             for i in range(n):
                 xs[pr, t, i] = x[i]
             apply_f(F, x, k, n, f)
-            status, pa, r, lv, it, c = solve_warm(
-                H3, f2, lb, ub, k, st, u2, S, PD_TOL, CERTIFY_TOL, max(10, 2 * k), MAX_ENUM_SIZE, False, False
-            )
-            if status == STATUS_FAILED:
-                err[pr] = ERR_UNCERTIFIED if c == ERR_NONE else ERR_TOO_LARGE
+            # warm-started from the previous step: k = 3 on the straight-line path first, else the general solver
+            ok = False
+            if k == 3:
+                ok, it, r, lv, v0, v1, v2, _u0, _u1, _u2 = qp3(
+                    H3, f2, lb, ub, 0, st[0, 0], st[0, 1], st[0, 2], PD_TOL, CERTIFY_TOL, max(10, 2 * k), False, W
+                )
+            if ok:
+                u[0] = v0
+                u[1] = v1
+                u[2] = v2
+                st[0, 0] = -1 if v0 <= lb[0, 0] else (1 if v0 >= ub[0, 0] else 0)
+                st[0, 1] = -1 if v1 <= lb[0, 1] else (1 if v1 >= ub[0, 1] else 0)
+                st[0, 2] = -1 if v2 <= lb[0, 2] else (1 if v2 >= ub[0, 2] else 0)
+            else:
+                solve_list(
+                    H3, f2, lb, ub, st, True, todo, 1, S, PD_TOL, CERTIFY_TOL, max(10, 2 * k), MAX_ENUM_SIZE, False,
+                    False, False, True, u2, obj, sta, pa, kkt, lam, its, code, st,
+                )  # fmt: skip
+                if sta[0] == STATUS_FAILED:
+                    err[pr] = ERR_UNCERTIFIED if code[0] == ERR_NONE else ERR_TOO_LARGE
             stg = 0.0
             for i in range(n):
                 for j in range(n):
