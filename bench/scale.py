@@ -28,8 +28,8 @@ from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 E, T, chunk = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
 cfg = paper_config().replace(episodes=E, steps=T)
-for spz in (False, True):  # compile / load the generic and the size-specialised kernels
-    run_study(paper_config().replace(episodes=2, steps=3), summary=True, specialize=spz)
+for spz in (False, True):  # compile / load the generic and the size-specialised kernels (a study this small
+    run_study(paper_config().replace(episodes=2, steps=3), summary=True, specialize=spz, backend="numba")  # is numpy's)
 t0 = time.perf_counter()
 ds = run_study(cfg, summary=True, chunk_episodes=chunk)
 wall = time.perf_counter() - t0

@@ -1133,10 +1133,38 @@ def boxqp_single(H, f, lb, ub, u, work):  # pragma: no cover - compiled
             if not math.isfinite(H[i, j]):
                 return ERR_INVALID
     _n, o_int, o_byte = single_layout(k)
+    i8 = work.view(np.int8)
+    if k == 3:  # the straight-line path first (as the batch kernel): no scratch views when it settles the problem
+        st = i8[o_byte : o_byte + 3]
+        if not warm:
+            st[0] = st[1] = st[2] = 0
+        H3, f3, lb3, ub3 = H.reshape((1, 3, 3)), f.reshape((1, 3)), lb.reshape((1, 3)), ub.reshape((1, 3))
+        ok, it, r, lv, x0, x1, x2, u0, u1, u2 = qp3(
+            H3, f3, lb3, ub3, 0, st[0], st[1], st[2], work[W_PD_TOL], work[W_TOL], int(work[W_MAX_ITER]),
+            work[W_WANT_LAM] != 0.0, work[W_SCRATCH + 9 : W_SCRATCH + 18],
+        )  # fmt: skip
+        if ok:
+            u[0] = x0
+            u[1] = x1
+            u[2] = x2
+            J = 0.0
+            J += x0 * (0.5 * u0 + f[0])
+            J += x1 * (0.5 * u1 + f[1])
+            J += x2 * (0.5 * u2 + f[2])
+            st[0] = -1 if x0 <= lb[0] else (1 if x0 >= ub[0] else 0)
+            st[1] = -1 if x1 <= lb[1] else (1 if x1 >= ub[1] else 0)
+            st[2] = -1 if x2 <= lb[2] else (1 if x2 >= ub[2] else 0)
+            work[W_STATUS] = STATUS_OPTIMAL
+            work[W_PATH] = PATH_ACTIVE_SET
+            work[W_KKT] = r
+            work[W_LAM] = lv
+            work[W_ITERS] = it
+            work[W_OBJECTIVE] = J
+            return ERR_NONE
+        warm = True  # the face set above (a cold start's zeros, or the warm start)
     kk = k * k
     o = W_SCRATCH + 2 * kk
     ints = work.view(np.int64)
-    i8 = work.view(np.int8)
     S = (
         work[W_SCRATCH : W_SCRATCH + kk], work[W_SCRATCH + kk : o], work[o : o + k], work[o + k : o + 2 * k],
         work[o + 2 * k : o + 3 * k], work[o + 3 * k : o + 4 * k], work[o + 4 * k : o + 5 * k],
