@@ -397,8 +397,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(args_list)
-    with _signal_handlers(exiting=argv is None):
-        return _run(parser, args, args_list)
+    try:
+        with _signal_handlers(exiting=argv is None):
+            return _run(parser, args, args_list)
+    except KeyboardInterrupt as exc:  # a signal that came during the command's own clean-up, after _run's handler
+        print(f"dualmpc: {_interrupted(exc)}", file=sys.stderr)
+        return _interrupt_code(exc)
 
 
 def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, args_list: list[str]) -> int:
