@@ -10,7 +10,7 @@ The BLR update (eq:S .. eq:Sigma_update), ``W(Sigma)`` (eq:W), ``L(Sigma)`` (eq:
 metrics (eq:St, eq:Gt, eq:Ecr, eq:Morc, ``J_reg``, ``tr Sigma``) are all written here with
 numpy, independently of the package.
 
-Study (paper, section "Numerical results"; design note section 3): double integrator
+Study (paper, section "Numerical results"; decisions in docs/decisions.md): double integrator
 ``Ts = 0.1``, ``sigma_w^2 = 5e-4``, ``Q = diag(10, 1)``, ``R = 1``, ``P = Q``, ``N = 3``,
 ``T = 100``, ``x_0 = [0.4, 0.1]``, ``|u| <= 10``, biased prior mean, ``Sigma_0 = I_6``,
 ``alpha = 1``, ``eps = 0.05``, ``E = 20`` episodes; ``theta = vec([A B])`` column-wise,
