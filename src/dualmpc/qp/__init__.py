@@ -1,1 +1,1 @@
-"""qp."""
+"""Quadratic programs of the MPC: condensing, and the batched box-constrained solver with certificates."""

@@ -1,1 +1,1 @@
-"""study."""
+"""Studies: the applied methods, noise streams, configuration, Algorithm 1, the post-learning evaluation, runs."""
