@@ -130,3 +130,29 @@ def default_sigint() -> None:
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+_WARMED: list[bool] = []
+
+
+def warm_compiled_kernels() -> None:
+    """Compile (or load from the cache) the kernels a ``dualmpc paper`` or ``dualmpc sweep`` child will run.
+
+    A child that has to compile them first (a fresh environment: 1-2 minutes) cannot react to a signal while
+    LLVM compiles, and its first unit file comes late; tests that time a child's reaction warm the cache first
+    (once per session: the children share it through ``NUMBA_CACHE_DIR``). The summary form at this size runs
+    the closed-loop, post-learning, summary and rank kernels.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    if _WARMED:
+        return
+    with tempfile.TemporaryDirectory() as out:
+        args = ["paper", "--episodes", "3000", "--steps", "30", "--backend", "numba", "--no-figures", "--out", out]
+        done = subprocess.run(
+            [sys.executable, "-m", "dualmpc", *args], capture_output=True, text=True, env=child_env(), timeout=900
+        )
+    assert done.returncode == 0, done.stderr
+    _WARMED.append(True)

@@ -21,7 +21,7 @@ import pytest
 
 from dualmpc.results.io import read_results
 from dualmpc.sweep import read_sweep
-from tests.helpers import child_env, default_sigint, live_processes
+from tests.helpers import child_env, default_sigint, live_processes, warm_compiled_kernels
 
 pytestmark = pytest.mark.slow
 
@@ -74,6 +74,12 @@ def _check_outcome(rc: int, err: str, signum: int, target: Path, old: bytes, rea
         return outcome + ", the older results file"
     read(target)  # type: ignore[operator]  # complete and readable, else this raises
     return outcome + ", a new complete results file"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _compiled() -> None:
+    """The children load the compiled kernels from the cache: a cold compile would delay their reaction."""
+    warm_compiled_kernels()
 
 
 @pytest.fixture(scope="module")

@@ -110,8 +110,9 @@ def test_kill_9_of_the_coordinator_leaves_no_workers_and_resume_is_bit_identical
     import sys
     import time
 
-    from tests.helpers import child_env, default_sigint, live_processes
+    from tests.helpers import child_env, default_sigint, live_processes, warm_compiled_kernels
 
+    warm_compiled_kernels()  # the workers load the kernels from the cache: units come within seconds
     cfg = tmp_path / "sweep.toml"
     cfg.write_text(
         '[study]\nsteps = 30\nepisodes = 40\n[sweep]\nchunk_episodes = 5\ngrid = { "study.alpha" = [1e-3, 1e-2, 1.0] }\n'
@@ -123,12 +124,13 @@ def test_kill_9_of_the_coordinator_leaves_no_workers_and_resume_is_bit_identical
         start_new_session=True, preexec_fn=default_sigint,
     )  # fmt: skip
     # wait until units are being computed: the workers are up and the first unit files appear
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
         if len(live_processes(parent=proc.pid)) >= 2 and any((out / "units").glob("*.npz")):
             break
         time.sleep(0.05)
     assert proc.poll() is None, "the sweep finished before it could be killed"
+    assert any((out / "units").glob("*.npz")), "no unit file within 300 s"
     assert len(live_processes(parent=proc.pid)) >= 2
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait(timeout=10)
