@@ -617,39 +617,17 @@ def _pdas3(hh, ff, lo, hi, s0, s1, s2, max_iter, factored, fac):  # pragma: no c
 
 
 @njit(cache=True, nogil=True, inline="always")
-def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pragma: no cover - compiled
-    """Problem b of size 3 if it is convex and the primal-dual iteration certifies it, on scalars.
-
-    The convexity test of :func:`solve_list` (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the
-    eigenvalues; ``W``: 9 entries of scratch for Jacobi rotations), its iteration from the face (s0, s1, s2) and
-    x = 0 (:func:`_pdas3`) and its certificate, the same operations in the same order. Inlined: the arrays cost
-    no reference counting per call.
-
-    Returns
-    -------
-    tuple
-        (solved, iterations, residual, lambda_min, x0, x1, x2, hu0, hu1, hu2), hu = H x. When ``solved`` is False
-        (not convex, not converged or not certified) the caller solves the problem by :func:`solve_list`, which
-        takes the same steps and goes on from there; ``lambda_min`` is then NaN or the eigenvalue it found.
-    """
-    h00 = H[b, 0, 0]
-    h01 = H[b, 0, 1]
-    h02 = H[b, 0, 2]
-    h10 = H[b, 1, 0]
-    h11 = H[b, 1, 1]
-    h12 = H[b, 1, 2]
-    h20 = H[b, 2, 0]
-    h21 = H[b, 2, 1]
-    h22 = H[b, 2, 2]
+def _qp3s(hh, ff, lo, hi, s0, s1, s2, pd_tol, tol, max_iter, want_lam, elo, ehi):  # pragma: no cover - compiled
+    """:func:`qp3` on scalars: ``hh`` = H row by row, ``ff``, ``lo``, ``hi`` = f, lb, ub (tuples), ``elo``, ``ehi``
+    the smallest and largest eigenvalue of H when ``want_lam`` (else unused). No array arguments, so inlining it
+    into a loop over problems adds no reference counting there."""
+    h00, h01, h02, h10, h11, h12, h20, h21, h22 = hh
     lv = np.nan
     d0 = d1 = d2 = l10 = l20 = l21 = 1.0
     factored = False
     if want_lam:
-        lo, hi = eig3(h00, h11, h22, h01, h02, h12)
-        if math.isnan(lo):  # near-repeated eigenvalues: Jacobi rotations
-            lo, hi = eig_min_max(H, b, 3, W)
-        lv = lo
-        ok = lo > pd_tol * max(1.0, max(abs(lo), abs(hi)))
+        lv = elo
+        ok = elo > pd_tol * max(1.0, max(abs(elo), abs(ehi)))
     else:
         hmax = max(
             max(max(max(1.0, abs(h00)), abs(h01)), abs(h02)),
@@ -676,19 +654,12 @@ def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pra
     it = 0
     if ok:
         factored = factored and s0 == 0 and s1 == 0 and s2 == 0
-        f0 = f[b, 0]
-        f1 = f[b, 1]
-        f2 = f[b, 2]
-        lo0 = lb[b, 0]
-        lo1 = lb[b, 1]
-        lo2 = lb[b, 2]
-        hi0 = ub[b, 0]
-        hi1 = ub[b, 1]
-        hi2 = ub[b, 2]
+        f0, f1, f2 = ff
+        lo0, lo1, lo2 = lo
+        hi0, hi1, hi2 = hi
         it, conv, x0, x1, x2, u0, u1, u2 = _pdas3(
-            (h00, h01, h02, h10, h11, h12, h20, h21, h22), (f0, f1, f2), (lo0, lo1, lo2), (hi0, hi1, hi2),
-            s0, s1, s2, max_iter, factored, (d0, d1, d2, l10, l20, l21),
-        )  # fmt: skip
+            hh, ff, lo, hi, s0, s1, s2, max_iter, factored, (d0, d1, d2, l10, l20, l21)
+        )
         ok = conv
         if ok:
             humax = nmax(nmax(nmax(0.0, abs(u0)), abs(u1)), abs(u2))
@@ -699,6 +670,33 @@ def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pra
             r = _scaled(res, fmax, humax)
             ok = r <= tol
     return ok, it, r, lv, x0, x1, x2, u0, u1, u2
+
+
+@njit(cache=True, nogil=True, inline="always")
+def qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W):  # pragma: no cover - compiled
+    """Problem b of size 3 if it is convex and the primal-dual iteration certifies it, on scalars.
+
+    The convexity test of :func:`solve_list` (the Cholesky factor with pivots > pd_tol * max(1, max|H|), or the
+    eigenvalues; ``W``: 9 entries of scratch for Jacobi rotations), its iteration from the face (s0, s1, s2) and
+    x = 0 (:func:`_pdas3`) and its certificate, the same operations in the same order. Inlined.
+
+    Returns
+    -------
+    tuple
+        (solved, iterations, residual, lambda_min, x0, x1, x2, hu0, hu1, hu2), hu = H x. When ``solved`` is False
+        (not convex, not converged or not certified) the caller solves the problem by :func:`solve_list`, which
+        takes the same steps and goes on from there; ``lambda_min`` is then NaN or the eigenvalue it found.
+    """
+    hh = (H[b, 0, 0], H[b, 0, 1], H[b, 0, 2], H[b, 1, 0], H[b, 1, 1], H[b, 1, 2], H[b, 2, 0], H[b, 2, 1], H[b, 2, 2])
+    elo = ehi = np.nan
+    if want_lam:
+        elo, ehi = eig3(hh[0], hh[4], hh[8], hh[1], hh[2], hh[5])
+        if math.isnan(elo):  # near-repeated eigenvalues: Jacobi rotations
+            elo, ehi = eig_min_max(H, b, 3, W)
+    return _qp3s(
+        hh, (f[b, 0], f[b, 1], f[b, 2]), (lb[b, 0], lb[b, 1], lb[b, 2]), (ub[b, 0], ub[b, 1], ub[b, 2]),
+        s0, s1, s2, pd_tol, tol, max_iter, want_lam, elo, ehi,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -1001,14 +999,24 @@ def _solve3(
             s0 = warm[b, 0]
             s1 = warm[b, 1]
             s2 = warm[b, 2]
-        ok, it, r, lv, x0, x1, x2, u0, u1, u2 = qp3(H, f, lb, ub, b, s0, s1, s2, pd_tol, tol, max_iter, want_lam, W)
+        # the problem as scalars (an array argument of the inlined qp3 would cost reference counting per problem)
+        hh = (
+            H[b, 0, 0], H[b, 0, 1], H[b, 0, 2], H[b, 1, 0], H[b, 1, 1], H[b, 1, 2], H[b, 2, 0], H[b, 2, 1], H[b, 2, 2]
+        )  # fmt: skip
+        ff = (f[b, 0], f[b, 1], f[b, 2])
+        lo3 = (lb[b, 0], lb[b, 1], lb[b, 2])
+        hi3 = (ub[b, 0], ub[b, 1], ub[b, 2])
+        elo = ehi = np.nan
+        if want_lam:
+            elo, ehi = eig3(hh[0], hh[4], hh[8], hh[1], hh[2], hh[5])
+            if math.isnan(elo):  # near-repeated eigenvalues: Jacobi rotations
+                elo, ehi = eig_min_max(H, b, 3, W)
+        ok, it, r, lv, x0, x1, x2, u0, u1, u2 = _qp3s(
+            hh, ff, lo3, hi3, s0, s1, s2, pd_tol, tol, max_iter, want_lam, elo, ehi
+        )
         if ok:
-            lo0 = lb[b, 0]
-            lo1 = lb[b, 1]
-            lo2 = lb[b, 2]
-            hi0 = ub[b, 0]
-            hi1 = ub[b, 1]
-            hi2 = ub[b, 2]
+            lo0, lo1, lo2 = lo3
+            hi0, hi1, hi2 = hi3
             u[b, 0] = x0
             u[b, 1] = x1
             u[b, 2] = x2
