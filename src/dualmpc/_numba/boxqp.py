@@ -1074,6 +1074,8 @@ def boxqp_range(
             H, f, lb, ub, warm, use_warm, a0, a1, pd_tol, tol, max_iter, want_lam,
             u, objective, status, path, kkt, lam, iters, code, active, todo,
         )  # fmt: skip
+        if n == 0:  # every problem settled: no scratch needed
+            return 0
     else:
         todo = np.arange(a0, max(a0, a1))
         n = todo.shape[0]
