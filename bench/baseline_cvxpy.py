@@ -15,11 +15,11 @@ Study (paper, section "Numerical results"; design note section 3): double integr
 ``T = 100``, ``x_0 = [0.4, 0.1]``, ``|u| <= 10``, biased prior mean, ``Sigma_0 = I_6``,
 ``alpha = 1``, ``eps = 0.05``, ``E = 20`` episodes; ``theta = vec([A B])`` column-wise,
 ``Phi = z' kron I_n``. The applied methods "dual", "ce" and "oracle" each run in closed
-loop with their own belief (the oracle-applied run updates its belief too, decision 7).
+loop with their own belief (the oracle-applied run updates its belief too, D-ORACLE-BELIEF).
 At every step four QPs are solved at the method's own belief: CE (``u_ce``), dual
 (``u_dual``), dual at ``(1 + eps) Sigma`` (``u_dual_eps``) and CE with the true model
-(``u_oracle``). The dual stage cost includes the ``k = 0`` term (decision 2).
-Post-learning (decision 9): each episode's final posterior mean of each applied method is
+(``u_oracle``). The dual stage cost includes the ``k = 0`` term (D-STAGE-K0).
+Post-learning (D-POST-LEARNING): each episode's final posterior mean of each applied method is
 frozen and CE MPC (``alpha = 0``) with it runs ``T`` steps from ``x_0`` on the true
 system, without belief updates; the true model is the yardstick.
 
@@ -286,7 +286,7 @@ def run_baseline(
     out["J_reg"] = np.cumsum(out["stage_cost"], axis=-1)
     t_learn = time.perf_counter() - t_start
 
-    # ---- post-learning evaluation (decision 9): frozen final models, CE (alpha = 0), no updates
+    # ---- post-learning evaluation (D-POST-LEARNING): frozen final models, CE (alpha = 0), no updates
     post_stage = np.zeros((len(POST_MODELS), E, T))
     for e in range(E):
         rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(1, e)))
