@@ -122,7 +122,7 @@ def test_unknown_names_list_the_registered_ones(tmp_path, capsys):
 
 
 def _assert_agree(ref: xr.Dataset, fast: xr.Dataset) -> None:
-    """numpy vs numba: the same decisions, floats to 1e-9 of each variable's scale (as tests/test_kernels.py)."""
+    """numpy vs numba: the same decisions, floats to 1e-9 of each variable's scale (as tests/_numba/test_kernels.py)."""
     assert set(ref.data_vars) == set(fast.data_vars)
     for name in ref.data_vars:
         a, b = ref[name].values, fast[name].values
