@@ -468,3 +468,13 @@ def test_specialised_kernels_are_chosen_for_large_studies_only(monkeypatch):
     assert set(used) == {"learn_kernel_fixed", "post_kernel_fixed"}
     with pytest.raises(dm.InvalidTypeError, match=r"^specialize: expected a bool or None, found str"):
         run_study(cfg, backend="numba", specialize="yes")  # type: ignore[arg-type]
+
+
+def test_the_kernels_write_every_per_step_scalar_of_the_schema():
+    # the compiled path's slot map names exactly the closed loop's per-step outputs, in the same order
+    from dualmpc import _codes as C
+    from dualmpc.results.schema import STEP_SCALARS
+    from dualmpc.study.kernels import _SCALAR_NAMES
+
+    assert tuple(name for name, _ in _SCALAR_NAMES) == STEP_SCALARS
+    assert len({getattr(C, slot) for _, slot in _SCALAR_NAMES}) == len(STEP_SCALARS)

@@ -18,7 +18,7 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
-from dualmpc.results.schema import SCHEMA_VERSION, STATS, SUMMARY_VARIABLES, VARIABLES
+from dualmpc.results.schema import SCHEMA_VERSION, STATS, STEP_SCALARS, SUMMARY_VARIABLES, VARIABLES
 
 __all__ = ["build_dataset", "build_summary_dataset"]
 
@@ -66,18 +66,7 @@ def build_dataset(
         put(name, learn[name])
     for name in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
         put(name, _pad(learn[name], 2, np.nan))
-    for name in (
-        "S",
-        "G",
-        "M_orc",
-        "stage_cost",
-        "info_gain",
-        "info_gain_approx",
-        "lambda_min_L",
-        "lambda_min_H",
-        "lambda_min_H_eps",
-        "kkt_max",
-    ):
+    for name in (v for v in STEP_SCALARS if v != "E_par"):  # E_par: with its value at t = T, below
         put(name, _pad(learn[name], 2, np.nan))
     put("E_par", np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=2))
     put("J_reg", _pad(np.cumsum(learn["stage_cost"], axis=2), 2, np.nan))

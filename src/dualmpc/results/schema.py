@@ -36,6 +36,7 @@ __all__ = [
     "SCHEMA",
     "SCHEMA_VERSION",
     "SENSITIVITY_VARIABLES",
+    "STEP_SCALARS",
     "STATS",
     "SUMMARY_VARIABLES",
     "VARIABLES",
@@ -43,6 +44,22 @@ __all__ = [
     "markdown_table",
     "variables",
 ]
+
+STEP_SCALARS = (
+    "S",
+    "G",
+    "E_par",
+    "M_orc",
+    "stage_cost",
+    "info_gain",
+    "info_gain_approx",
+    "lambda_min_L",
+    "lambda_min_H",
+    "lambda_min_H_eps",
+    "kkt_max",
+)
+"""The per-step float outputs of the learning closed loop, shape (methods, episodes, T) each (``E_par`` also has a
+value at ``t = T``, after the last update, kept apart as ``E_par_final``)."""
 
 SCHEMA_VERSION = 1
 """Version of the results contract, stored in every results file (``schema_version``)."""

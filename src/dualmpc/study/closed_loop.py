@@ -60,6 +60,7 @@ from dualmpc.model.metrics import (
     stage_cost,
 )
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
+from dualmpc.results.schema import STEP_SCALARS
 from dualmpc.study.kernels import (
     resolve_specialize,
     simulate_learning_compiled,
@@ -222,19 +223,7 @@ def _simulate_learning_numpy(
 
     for key in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
         out[key] = np.empty((M, E, T, m))
-    for key in (
-        "S",
-        "G",
-        "E_par",
-        "M_orc",
-        "stage_cost",
-        "info_gain",
-        "info_gain_approx",
-        "lambda_min_L",
-        "lambda_min_H",
-        "lambda_min_H_eps",
-        "kkt_max",
-    ):
+    for key in STEP_SCALARS:
         out[key] = np.empty((M, E, T))
     out["qp_path_dual"] = np.empty((M, E, T), dtype=np.int8)
     out["qp_path_dual_eps"] = np.empty((M, E, T), dtype=np.int8)

@@ -30,6 +30,7 @@ from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
 from dualmpc.results.io import check_attrs_writable
 from dualmpc.results.running import RunningSummary
+from dualmpc.results.schema import STEP_SCALARS
 from dualmpc.study.closed_loop import simulate_learning
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.kernels import resolve_specialize
@@ -42,8 +43,7 @@ __all__ = ["run_study", "full_form_bytes", "SUMMARY_THRESHOLD"]
 SUMMARY_THRESHOLD = 2000
 """``dualmpc paper`` switches to the summary form above this many episodes (unless told otherwise)."""
 
-_SUMMARISED = ("S", "G", "M_orc", "stage_cost", "info_gain", "info_gain_approx", "lambda_min_L", "lambda_min_H",
-               "lambda_min_H_eps", "kkt_max")  # fmt: skip
+_SUMMARISED = tuple(name for name in STEP_SCALARS if name != "E_par")  # E_par is summarised with t = T
 
 
 def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
