@@ -430,8 +430,8 @@ def test_warm_start_from_solution_active_set_converges_at_once(solver):
 def test_warm_starts_from_any_active_set(k, solver):
     H, f, lb, ub = _convex(_rng(4, k), 400, k)
     cold = _solve(solver, H, f, lb, ub)
-    # from random active sets (any sign is taken as -1 / 0 / +1): the same (unique) minimiser
-    ws = _rng(5, k).integers(-3, 4, (400, k))
+    # from random active sets: the same (unique) minimiser
+    ws = _rng(5, k).integers(-1, 2, (400, k))
     sol = _solve(solver, H, f, lb, ub, warm_start=ws, compute_lambda_min=False)
     np.testing.assert_allclose(sol.u, cold.u, rtol=0, atol=1e-8)
     assert np.all(sol.status == dm.STATUS_OPTIMAL)
@@ -441,6 +441,11 @@ def test_warm_starts_from_any_active_set(k, solver):
     if solver != "workspace":
         with pytest.raises(dm.ShapeError, match=rf"warm_start: expected shape \(\.\.\., {k}\)"):
             dm.solve_box_qp(H, f, lb, ub, warm_start=np.zeros(k + 1), backend=solver)
+    # an entry that is no active-set state is refused, by every solver
+    bad = np.zeros(k)
+    bad[-1] = 2
+    with pytest.raises(dm.OutOfRangeError, match=r"warm_start: expected entries -1 .* found 2 at index"):
+        _solve(solver, H, f, lb, ub, warm_start=np.broadcast_to(bad, (400, k)))
 
 
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
@@ -750,12 +755,14 @@ def test_workspace_warm_start_from_its_own_active_set(numba_required):
         # the same minimiser as the cold start; one face solve instead of several: equal to rounding
         np.testing.assert_allclose(u, cold.u[i], rtol=0, atol=1e-13)
     assert np.mean(cold.iterations) > 2
-    # another array (any integer or float signs) is copied in, and the same start gives the same result
-    for start in (cold.active[7].copy(), cold.active[7].astype(float) * 3.0, list(cold.active[7])):
+    # another array (integer or float entries -1, 0, +1) is copied in, and the same start gives the same result
+    for start in (cold.active[7].copy(), cold.active[7].astype(float), list(cold.active[7])):
         ws.solve(H[3], f[3], lb[3], ub[3])  # another active set in ws.active before each
         ws.solve(H[7], f[7], lb[7], ub[7], out=u, warm_start=start)
         np.testing.assert_array_equal(u, sol.u[7])
         assert ws.iterations == sol.iterations[7]
+    with pytest.raises(dm.OutOfRangeError, match=r"warm_start: expected entries -1"):
+        ws.solve(H[7], f[7], lb[7], ub[7], out=u, warm_start=cold.active[7].astype(float) * 3.0)
     # a warm start does not carry over: the next call without one is cold again
     ws.solve(H[3], f[3], lb[3], ub[3], out=u)
     assert ws.iterations == cold.iterations[3]

@@ -153,6 +153,40 @@ def _flat(a: F64, shape: tuple[int, ...], ntail: int) -> F64:
     return full.reshape(-1, *shape[len(shape) - ntail :])
 
 
+def _batch_shape(shapes: dict[str, tuple[int, ...]]) -> tuple[int, ...]:
+    """The broadcast batch shape of the arguments' leading dims, or a ShapeError naming every argument."""
+    try:
+        return np.broadcast_shapes(*shapes.values())
+    except ValueError:
+        found = ", ".join(f"{name} {shape}" for name, shape in shapes.items())
+        raise ShapeError(
+            f"{', '.join(shapes)}: expected batch shapes (the dims before the last) that broadcast together, "
+            f"found {found}"
+        ) from None
+
+
+def _check_states(ws: F64) -> None:
+    """Refuse an active set with entries other than -1 (at the lower bound), 0 (free) and +1 (at the upper)."""
+    bad = ~np.isin(ws, (-1.0, 0.0, 1.0))
+    if np.any(bad):
+        i = tuple(int(j) for j in np.argwhere(bad)[0])
+        raise OutOfRangeError(
+            f"warm_start: expected entries -1 (lower bound), 0 (free) or +1 (upper bound), found {ws[i]:g} at index {i}"
+        )
+
+
+def _warm_states(warm_start: ArrayLike, batch: tuple[int, ...], k: int, *, check_values: bool) -> NDArray[np.int8]:
+    """``warm_start`` as int8 states (-1, 0, +1) of the flat batch (nb, k), a C-contiguous copy."""
+    ws = v.array("warm_start", warm_start, (None,))
+    if ws.shape[-1:] != (k,):
+        raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
+    if check_values:
+        _check_states(ws)
+    _batch_shape({"warm_start": ws.shape[:-1], "H, f, lb, ub": batch})
+    flat = np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(-1, k)  # sign: unchecked input too
+    return np.array(flat, order="C")
+
+
 def _objective(H: F64, f: F64, u: F64) -> F64:
     return 0.5 * np.einsum("...i,...ij,...j->...", u, H, u) + np.einsum("...i,...i->...", f, u)
 
@@ -382,6 +416,10 @@ def solve_box_qp(
         raise OutOfRangeError(f"method: expected 'auto' or 'enumerate', found {method!r}")
     if on_failure not in ("raise", "flag"):
         raise OutOfRangeError(f"on_failure: expected 'raise' or 'flag', found {on_failure!r}")
+    if threads is not None:
+        threads = v.integer("threads", threads, low=1)
+    if max_iter is not None:
+        max_iter = v.integer("max_iter", max_iter, low=1)
     if validate:
         tol = v.scalar("tol", tol, low=0.0, low_open=True)
         pd_tol = v.scalar("pd_tol", pd_tol, low=0.0)
@@ -390,10 +428,13 @@ def solve_box_qp(
         k = Ha.shape[-1]
         if Ha.shape[-2] != k:
             raise ShapeError(f"H: expected square matrices (..., k, k), found shape {Ha.shape}")
+        if k == 0:
+            raise ShapeError(f"H: expected at least one decision variable (k >= 1), found shape {Ha.shape}")
         Ha = v.symmetric("H", Ha)
         fa = v.array("f", f, (k,))
         lba = v.array("lb", lb, (k,), finite=False)
         uba = v.array("ub", ub, (k,), finite=False)
+        _batch_shape({"H": Ha.shape[:-2], "f": fa.shape[:-1], "lb": lba.shape[:-1], "ub": uba.shape[:-1]})
         for name, arr in (("lb", lba), ("ub", uba)):
             if np.any(np.isnan(arr)):
                 raise OutOfRangeError(f"{name}: expected numbers or +-inf, found NaN")
@@ -412,7 +453,8 @@ def solve_box_qp(
         k = Ha.shape[-1]
     if max_iter is None:
         max_iter = max(10, 2 * k)
-    batch = np.broadcast_shapes(Ha.shape[:-2], fa.shape[:-1], lba.shape[:-1], uba.shape[:-1])
+    batch = _batch_shape({"H": Ha.shape[:-2], "f": fa.shape[:-1], "lb": lba.shape[:-1], "ub": uba.shape[:-1]})
+    warm = None if warm_start is None else _warm_states(warm_start, batch, k, check_values=validate)
     Hf = _flat(Ha, (*batch, k, k), 2)
     ff = _flat(fa, (*batch, k), 1)
     lbf = _flat(lba, (*batch, k), 1)
@@ -427,10 +469,9 @@ def solve_box_qp(
         and k
         and np.all(np.isfinite(lbf))
         and np.all(np.isfinite(ubf))
-        and (max_iter is None or max_iter >= 1)
     ):
         return _solve_numba(
-            Hf, ff, lbf, ubf, batch, k, warm_start=warm_start, tol=tol, pd_tol=pd_tol, max_iter=max_iter,
+            Hf, ff, lbf, ubf, batch, k, warm=warm, tol=tol, pd_tol=pd_tol, max_iter=max_iter,
             max_enum_size=max_enum_size, nonconvex=nonconvex, method=method, on_failure=on_failure,
             compute_lambda_min=compute_lambda_min, threads=threads,
         )  # fmt: skip
@@ -469,11 +510,8 @@ def solve_box_qp(
 
     cidx = np.flatnonzero(~use_enum)
     if cidx.size:
-        if warm_start is not None:
-            ws = v.array("warm_start", warm_start, (None,))
-            if ws.shape[-1:] != (k,):
-                raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
-            state0 = np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(-1, k)[cidx]
+        if warm is not None:
+            state0 = warm[cidx]
         else:
             state0 = np.zeros((cidx.size, k), dtype=np.int8)
         Hc, fc, lc, uc = Hf[cidx], ff[cidx], lbf[cidx], ubf[cidx]
@@ -525,7 +563,7 @@ def _solve_numba(
     batch: tuple[int, ...],
     k: int,
     *,
-    warm_start: ArrayLike | None,
+    warm: NDArray[np.int8] | None,
     tol: float,
     pd_tol: float,
     max_iter: int | None,
@@ -546,12 +584,8 @@ def _solve_numba(
     from dualmpc._runtime import default_threads, run_split
 
     nb = ff.shape[0]
-    if warm_start is not None:
-        ws = v.array("warm_start", warm_start, (None,))
-        if ws.shape[-1:] != (k,):
-            raise ShapeError(f"warm_start: expected shape (..., {k}), found {ws.shape}")
-        warm = np.array(np.broadcast_to(np.sign(ws).astype(np.int8), (*batch, k)).reshape(nb, k), order="C")
-    else:
+    use_warm = warm is not None
+    if warm is None:
         warm = np.zeros((1, k), dtype=np.int8)  # not read
     if method == "enumerate" and k > max_enum_size:  # as the numpy path: never enumerate beyond the limit
         raise ProblemTooLargeError(
@@ -572,7 +606,6 @@ def _solve_numba(
     mi = max(10, 2 * k) if max_iter is None else int(max_iter)
     force_enum = method == "enumerate"
     want_lam = bool(compute_lambda_min) or force_enum
-    use_warm = warm_start is not None
     flags: list[int] = []
     kernel = FK.boxqp_range
 
@@ -831,7 +864,7 @@ class BoxQPWorkspace:
             Where to write the minimiser (no allocation); by default a new array. Its contents are undefined
             after an exception.
         warm_start : array_like of int, shape (k,), optional
-            Active set to start from (-1 lower, 0 free, +1 upper; signs are taken), e.g. :attr:`active` of the
+            Active set to start from (-1 lower, 0 free, +1 upper; other entries are refused), e.g. :attr:`active` of the
             previous solve: ``warm_start=ws.active`` costs nothing (the workspace's own array), another array is
             copied. Default: a cold start (every variable free), as :func:`solve_box_qp`.
 
@@ -939,7 +972,8 @@ class BoxQPWorkspace:
         ws = v.array("warm_start", warm_start, (None,), batch=False)
         if ws.shape != (self._k,):
             raise ShapeError(f"warm_start: expected shape ({self._k},), found {ws.shape}")
-        self._active[:] = np.sign(ws)
+        _check_states(ws)
+        self._active[:] = ws
 
     def _validated(
         self, H: ArrayLike, f: ArrayLike, lb: ArrayLike, ub: ArrayLike, *, symmetric: bool = True
