@@ -132,8 +132,15 @@ def test_the_checks_see_a_planted_cycle_and_private_import(tmp_path, monkeypatch
         test_no_private_names_across_subpackages()
 
 
-@pytest.mark.skipif(shutil.which("lint-imports") is None, reason="import-linter is in the test extra")
+# the environment's own script (beside this interpreter) first: an unactivated venv has it off PATH
+LINT_IMPORTS = next(
+    (str(p) for p in (Path(sys.executable).parent / "lint-imports",) if p.exists()), shutil.which("lint-imports")
+)
+
+
+@pytest.mark.skipif(LINT_IMPORTS is None, reason="import-linter is in the test extra")
 def test_import_linter_contracts_are_kept():
-    done = subprocess.run(["lint-imports"], capture_output=True, text=True, cwd=SRC.parent, timeout=120)
+    assert LINT_IMPORTS is not None
+    done = subprocess.run([LINT_IMPORTS], capture_output=True, text=True, cwd=SRC.parent, timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "2 kept, 0 broken" in done.stdout
