@@ -36,6 +36,16 @@ MAX_ENUM_SIZE = 12
 """Default largest number of variables of the exact non-convex enumeration (3^k faces)."""
 MAX_ENUM_SIZE_LIMIT = 16
 """Largest ``max_enum_size`` a caller may ask for."""
+DIVERGENCE_BOUND = 1e6
+"""Default bound on ``max_i |x_t[i]|``: an episode whose state exceeds it (or is not finite) is stopped as diverged.
+
+Decision D-DIVERGENCE. An absolute bound in the state's own units (``study.divergence_bound``): a million times
+the paper's states (within 1; noise standard deviation 0.022), where a stage cost is 1e12 and one episode would
+swamp any mean over episodes, and far below where the arithmetic breaks (without a bound, an unstable test system
+fails once its state passes about 1e152, when the stage costs and QP data overflow).
+"""
+DIVERGED_NOT_RUN = -2
+"""``post_diverged_step`` of a post-learning episode that was not run: its learning episode diverged."""
 
 # ----------------------------------------------------------------------------------------------------------------------
 # per-problem error codes of the compiled solvers and kernels

@@ -98,16 +98,20 @@ def scalar(
     high: float | None = None,
     low_open: bool = False,
     high_open: bool = False,
+    finite: bool = True,
 ) -> float:
-    """Validate a real scalar within ``[low, high]`` (ends open if asked) and return it as float."""
+    """Validate a real scalar within ``[low, high]`` (ends open if asked) and return it as float.
+
+    With ``finite=False`` +-inf pass (to the range check); NaN never does.
+    """
     if isinstance(value, bool) or not isinstance(value, (numbers.Real, np.floating, np.integer)):
         if isinstance(value, np.ndarray) and value.ndim == 0 and value.dtype.kind in "fiu":
             value = float(value)
         else:
             raise InvalidTypeError(f"{name}: expected a real number, found {type(value).__name__} {value!r}")
     v = float(value)
-    if not np.isfinite(v):
-        raise NonFiniteError(f"{name}: expected a finite number, found {v}")
+    if np.isnan(v) or (finite and not np.isfinite(v)):
+        raise NonFiniteError(f"{name}: expected a {'finite ' if finite else ''}number, found {v}")
     if low is not None and (v < low or (low_open and v == low)):
         op = ">" if low_open else ">="
         raise OutOfRangeError(f"{name}: expected a value {op} {low:g}, found {v:g}")

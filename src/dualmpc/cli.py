@@ -357,6 +357,23 @@ def _print_tables(ds: Any) -> None:
     if rows:
         print()
         print(render_comparisons(rows))
+    _print_divergence(ds)
+
+
+def _print_divergence(ds: Any) -> None:
+    """A line on stderr when episodes were stopped as diverged (D-DIVERGENCE): the numbers above leave them out."""
+    from dualmpc.analysis.report import divergence_counts
+
+    counts = divergence_counts(ds)
+    learn = sum(counts.get("diverged", {}).values())
+    post = sum(counts.get("post_diverged", {}).values())
+    if learn or post:
+        per = ", ".join(f"{m} {k}" for m, k in counts.get("diverged", {}).items() if k)
+        print(
+            f"dualmpc: {learn} learning episode(s) ({per or 'none'}) and {post} post-learning episode(s) stopped as "
+            "diverged (study.divergence_bound); they are left out of every statistic above (report.md lists them)",
+            file=sys.stderr,
+        )
 
 
 def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | None = None) -> None:

@@ -29,6 +29,9 @@ from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 from tests.helpers import indefinite_box_qps, random_spd, three_state_two_input_config
 
+DIVERGENCE_FLAGS = ("diverged_step", "post_diverged_step")
+"""Left out of the digests, which were recorded before they existed; no episode of these studies diverges."""
+
 QP_FIELDS = ("u", "objective", "status", "path", "kkt", "lambda_min", "iterations", "active")
 
 GOLDEN = {
@@ -36,6 +39,8 @@ GOLDEN = {
     "workspace": "a4e40c010f131ad0047aa87a",
     "study_paper": "def5a2d7636d7ab475a60c0e",
     "study_3x2": "342abe41ca877efbbd2edabd",
+    "study_paper_diverged": "none",
+    "study_3x2_diverged": "none",
 }
 
 
@@ -86,7 +91,10 @@ def digests() -> dict[str, str]:
         ("study_3x2", three_state_two_input_config(steps=30, episodes=4)),
     ):
         ds = run_study(cfg, backend="numba")
-        out[name] = _digest([ds[v].values for v in sorted(ds.data_vars)] + [ds[c].values for c in sorted(ds.coords)])
+        names = sorted(set(ds.data_vars) - set(DIVERGENCE_FLAGS))
+        out[name] = _digest([ds[v].values for v in names] + [ds[c].values for c in sorted(ds.coords)])
+        flags = np.concatenate([ds[v].values.ravel() for v in DIVERGENCE_FLAGS])
+        out[f"{name}_diverged"] = "none" if np.all(flags == -1) else f"{int(np.sum(flags != -1))} flagged"
     return out
 
 

@@ -13,7 +13,7 @@ import xarray as xr
 import dualmpc as dm
 from dualmpc.exceptions import ResultsError
 from dualmpc.results.io import read_results, write_results
-from dualmpc.results.schema import SCHEMA, VARIABLES, markdown_table
+from dualmpc.results.schema import SCHEMA, SCHEMA_VERSION, VARIABLES, markdown_table
 from dualmpc.study.config import load_config, paper_config
 from dualmpc.study.run import run_study
 
@@ -62,7 +62,7 @@ def test_schema_references_resolve():
 
 def test_attributes_say_how_the_file_was_made(ds, tmp_path):
     assert ds.attrs["seed"] == 0 and ds.attrs["seed_entropy"] == str(np.random.SeedSequence(0).entropy)
-    assert ds.attrs["dualmpc_version"] == dm.__version__ and ds.attrs["schema_version"] == 1
+    assert ds.attrs["dualmpc_version"] == dm.__version__ and ds.attrs["schema_version"] == SCHEMA_VERSION == 2
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(ds.attrs["config_toml"])
     assert load_config(cfg_path) == paper_config().replace(steps=12, episodes=2)

@@ -179,3 +179,26 @@ def test_a_policy_inside_the_box_is_unchanged_by_out_of_box(cfg):
     clipped = evaluate_policy(lambda x, b: np.clip(-x[..., :1], -10, 10), config=cfg, out_of_box="clip")
     np.testing.assert_array_equal(inside["u"].values, clipped["u"].values)  # exact: nothing was clipped
     assert clipped.attrs["u_clipped_count"] == 0 and "u_clipped" not in inside
+
+
+def test_a_policy_that_drives_the_state_away_is_stopped_and_flagged():
+    """D-DIVERGENCE: the episodes of a destabilising policy stop at the bound; the others run as without one."""
+    cfg = paper_config().replace(steps=40, episodes=4, methods=["ce"], post_learning=False)
+    push = lambda x, b: np.full((*np.shape(x)[:-1], 1), 10.0) * np.sign(x[..., :1] + 1e-3)  # noqa: E731
+    free = evaluate_policy(push, config=cfg.replace(divergence_bound=float("inf")))
+    bound = 0.5 * float(np.abs(free["x"]).max())
+    ds = evaluate_policy(push, config=cfg.replace(divergence_bound=bound))
+    div = ds["diverged_step"].values
+    xmax = np.abs(free["x"].values).max(axis=-1)
+    want = np.array([np.flatnonzero(row > bound)[0] if (row > bound).any() else -1 for row in xmax])
+    np.testing.assert_array_equal(div, want)
+    assert (div >= 0).any() and (free["diverged_step"].values == -1).all()
+    for e, t in enumerate(div):
+        if t < 0:
+            for name in ("x", "u", "S", "J_reg", "E_par"):
+                np.testing.assert_array_equal(ds[name].values[e], free[name].values[e])
+            continue
+        np.testing.assert_array_equal(ds["x"].values[e, : t + 1], free["x"].values[e, : t + 1])
+        np.testing.assert_array_equal(ds["J_reg"].values[e, :t], free["J_reg"].values[e, :t])
+        assert np.isnan(ds["x"].values[e, t + 1 :]).all() and np.isnan(ds["u"].values[e, t:]).all()
+        assert np.isnan(ds["J_reg"].values[e, t:]).all() and np.isnan(ds["stage_cost"].values[e, t:]).all()

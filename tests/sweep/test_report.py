@@ -7,6 +7,7 @@ import pytest
 from matplotlib.figure import Figure
 
 from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
+from dualmpc.study.config import paper_config
 from dualmpc.sweep import compare_points, render_sweep_report, where_dual_beats_ce
 
 
@@ -51,3 +52,28 @@ def test_alpha_figure(alpha_ds, ref, tmp_path):
     )
     with pytest.raises(TypeError, match=r"expected a sweep Dataset over study\.alpha alone"):
         fig_alpha_sweep(ref[1])
+
+
+def test_diverged_episodes_are_carried_per_point_and_reported(tmp_path):
+    """D-DIVERGENCE in a sweep: every point keeps its episodes' diverged_step; the report names the points."""
+    from dualmpc.study.run import run_study
+    from dualmpc.sweep import SweepConfig, run_sweep
+
+    base = paper_config().replace(steps=20, episodes=4)
+    sweep = SweepConfig.create(base, grid={"study.divergence_bound": [0.45, 1e6]}, chunk_episodes=2)
+    ds = run_sweep(sweep, out=tmp_path / "s", scheduler="serial")
+    for i, bound in enumerate((0.45, 1e6)):
+        ref = run_study(base.replace(divergence_bound=bound), backend="numba")
+        np.testing.assert_array_equal(ds["diverged_step"].isel(divergence_bound=i).values, ref["diverged_step"].values)
+        np.testing.assert_array_equal(
+            ds["post_diverged_step"].isel(divergence_bound=i).values, ref["post_diverged_step"].values
+        )
+        np.testing.assert_array_equal(ds["ep_J_final"].isel(divergence_bound=i).values, ref["ep_J_final"].values)
+    first = ds["diverged_step"].isel(divergence_bound=0).values
+    assert (first >= 0).any() and (ds["diverged_step"].isel(divergence_bound=1).values == -1).all()
+    text = render_sweep_report(ds)
+    per = ", ".join(f"{m} {int(c)}" for m, c in zip(ds["method"].values, (first >= 0).sum(axis=-1), strict=True) if c)
+    assert (
+        f"**Diverged episodes** (state beyond study.divergence_bound, D-DIVERGENCE; stopped and left out of every statistic below): divergence_bound = 0.45 ({per})."
+        in text
+    )

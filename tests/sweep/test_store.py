@@ -18,7 +18,7 @@ from dualmpc.cli import main
 from dualmpc.exceptions import SweepConfigChangedError, SweepError
 from dualmpc.study.config import paper_config
 from dualmpc.sweep import SweepConfig, load_sweep_config, read_sweep, run_sweep
-from dualmpc.sweep.store import read_unit, write_unit
+from dualmpc.sweep.store import SWEEP_SCHEMA_VERSION, read_unit, write_unit
 from dualmpc.sweep.units import Unit
 from tests.sweep.helpers import EPISODES, GRID, STEPS, assert_same_sweep, copy_folder, small_sweep
 
@@ -94,7 +94,7 @@ def test_kill_minus_9_then_rerun_gives_the_same_dataset(tmp_path):
 def test_the_folder_holds_the_manifest_and_the_canonical_config(ref):
     out, _ = ref
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["format"] == "dualmpc-sweep" and manifest["schema_version"] == 1
+    assert manifest["format"] == "dualmpc-sweep" and manifest["schema_version"] == SWEEP_SCHEMA_VERSION == 2
     assert (
         manifest["config_hash"]
         == small_sweep().config_hash()

@@ -51,7 +51,17 @@ from dualmpc._codes import (
 from dualmpc._numba.boxqp import qp3, scratch, solve_list
 from dualmpc._numba.condense import apply_f, condense_full, condense_hf, prediction
 from dualmpc._numba.linalg import chol, chol_solve, eig_min_max
-from dualmpc._numba.specialize import renamed
+from dualmpc._numba.specialize import into_fixed_size, renamed
+
+
+@njit(nogil=True, cache=True, inline=into_fixed_size)
+def beyond(x, n, xbound):  # pragma: no cover - compiled
+    """Whether the state ``x`` (n,) has an entry beyond ``xbound`` in magnitude or not finite (D-DIVERGENCE)."""
+    for i in range(n):
+        a = abs(x[i])
+        if not a <= xbound or a == math.inf:
+            return True
+    return False
 
 
 @njit(nogil=True, cache=True)
@@ -78,6 +88,7 @@ def learn_kernel(
     theta0,
     Sigma0,
     x0,
+    xbound,
     joseph,
     nonconvex_code,
     clip_fraction,
@@ -98,6 +109,7 @@ def learn_kernel(
     final_epar,
     final_theta,
     err,
+    div,
 ):  # pragma: no cover - compiled
     """Algorithm 1 for the (method, episode) pairs ``lo .. hi-1`` of a flat batch, one after another.
 
@@ -114,7 +126,10 @@ def learn_kernel(
     constants. Pass those to :data:`learn_kernel_fixed` (this function under another name, with
     the small helpers inlined): numba compiles it once per size, and its small loops unroll
     (1.6-1.7x faster, the same numbers bit for bit; see dualmpc.study.closed_loop.SPECIALIZE_WORK).
-    Writes every output array in place; ``err[pair]`` holds an ERR_* code.
+    Writes every output array in place; ``err[pair]`` holds an ERR_* code. A pair whose state at
+    some ``t`` has an entry beyond ``xbound`` in magnitude, or not finite, stops there
+    (decision D-DIVERGENCE): ``div[pair] = t`` (else -1), the state and belief at ``t`` are written,
+    nothing later is (the caller blanks it), and ``final_epar`` / ``final_theta`` are NaN.
     """
     T = noise.shape[1]
     # sizes: compile-time constants when the tags are non-empty tuples (their lengths), else read here
@@ -214,6 +229,7 @@ def learn_kernel(
         F_or = np.empty((k, n))
         condense_hf(Om_o, Ga_o, Mst, P, n, m, N, Hq[3], F_or, T1, np.empty((n, k)), np.empty((n, n)))
         err[pr] = ERR_NONE
+        div[pr] = -1
         for t in range(T):
             for i in range(n):
                 xs[pr, t, i] = x[i]
@@ -226,6 +242,9 @@ def learn_kernel(
             for i in range(p):
                 tr += Sig[i, i]
             trS[pr, t] = tr
+            if beyond(x, n, xbound):
+                div[pr] = t
+                break
             # model estimate mat(theta)
             for j in range(d):
                 for i in range(n):
@@ -505,6 +524,11 @@ def learn_kernel(
             for a in range(p):
                 for b in range(p):
                     Sig[a, b] = 0.5 * (Tmp[a, b] + Tmp[b, a])
+        if div[pr] >= 0:
+            final_epar[pr] = np.nan
+            for i in range(p):
+                final_theta[pr, i] = np.nan
+            continue
         for i in range(n):
             xs[pr, T, i] = x[i]
         tr = 0.0
@@ -516,6 +540,12 @@ def learn_kernel(
                 ths[pr, T, i] = th[i]
                 for j in range(p):
                     Sigs[pr, T, i, j] = Sig[i, j]
+        if beyond(x, n, xbound):
+            div[pr] = T
+            final_epar[pr] = np.nan
+            for i in range(p):
+                final_theta[pr, i] = np.nan
+            continue
         ep = 0.0
         for i in range(p):
             ep += (th[i] - theta_star[i]) ** 2
@@ -546,14 +576,17 @@ def post_kernel(
     tag_N,
     umin,
     umax,
+    xbound,
     xs,
     us,
     stage,
     err,
+    div,
 ):  # pragma: no cover - compiled
     """Post-learning closed loop: CE MPC with frozen models, (model, episode) pairs ``lo .. hi-1``.
 
-    ``tag_n, tag_m, tag_N`` as in :func:`learn_kernel` (:data:`post_kernel_fixed` for fixed sizes).
+    ``tag_n, tag_m, tag_N`` as in :func:`learn_kernel` (:data:`post_kernel_fixed` for fixed sizes);
+    ``xbound`` and ``div`` as there (a stopped pair's later entries are not written).
     """
     T = noise.shape[1]
     n = len(tag_n) if len(tag_n) > 0 else A_true.shape[0]
@@ -600,9 +633,13 @@ def post_kernel(
         for i in range(n):
             x[i] = xs[pr, 0, i]
         err[pr] = ERR_NONE
+        div[pr] = -1
         for t in range(T):
             for i in range(n):
                 xs[pr, t, i] = x[i]
+            if beyond(x, n, xbound):
+                div[pr] = t
+                break
             apply_f(F, x, k, n, f)
             # warm-started from the previous step: k = 3 on the straight-line path first, else the general solver
             ok = False
@@ -642,8 +679,12 @@ def post_kernel(
                 xn[i] = s
             for i in range(n):
                 x[i] = xn[i]
+        if div[pr] >= 0:
+            continue
         for i in range(n):
             xs[pr, T, i] = x[i]
+        if beyond(x, n, xbound):
+            div[pr] = T
 
 
 post_kernel_fixed = njit(nogil=True, cache=True)(renamed(post_kernel.py_func, "post_kernel_fixed"))

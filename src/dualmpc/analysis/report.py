@@ -27,6 +27,8 @@ import numpy as np
 import scipy.special
 import xarray as xr
 
+from dualmpc._codes import DIVERGED_NOT_RUN
+
 __all__ = [
     "BASELINES",
     "Claim",
@@ -425,7 +427,61 @@ def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
     if "lambda_min_L" in ds:
         lam = ds["lambda_min_L"].sel(stat="min") if summary else ds["lambda_min_L"]
         out["lambda_min_L_t0"] = float(lam.isel(time=0).values.min())
+    out.update(divergence_counts(ds))
     return out
+
+
+def divergence_counts(ds: xr.Dataset) -> dict[str, Any]:
+    """Episodes stopped as diverged (D-DIVERGENCE), per applied method and per post-learning model.
+
+    Returns
+    -------
+    dict
+        ``diverged`` {method: count}, ``first_diverged`` {method: earliest step or None},
+        ``post_diverged`` {model: count} and ``post_not_run`` {model: count} (models whose
+        learning episode diverged), for the variables present.
+    """
+    out: dict[str, Any] = {}
+    if "diverged_step" in ds:
+        d = ds["diverged_step"]
+        out["diverged"], out["first_diverged"] = {}, {}
+        for mth in (str(x) for x in ds["method"].values):
+            steps = np.asarray(d.sel({"method": mth}).values, dtype=float)
+            hit = steps[steps >= 0]
+            out["diverged"][mth] = int(hit.size)
+            out["first_diverged"][mth] = int(hit.min()) if hit.size else None
+    if "post_diverged_step" in ds:
+        pdv = ds["post_diverged_step"]
+        models = [str(x) for x in ds["model"].values]
+        out["post_diverged"] = {mdl: int((pdv.sel(model=mdl) >= 0).sum()) for mdl in models}
+        out["post_not_run"] = {mdl: int((pdv.sel(model=mdl) == DIVERGED_NOT_RUN).sum()) for mdl in models}
+    return out
+
+
+def _divergence_lines(ds: xr.Dataset, diag: dict[str, Any]) -> list[str]:
+    if "diverged" not in diag:
+        return []
+    bound = ds.attrs.get("divergence_bound")
+    rule = f"max |x_t[i]| > {float(bound):g} or not finite" if bound is not None else "state beyond the bound"
+    E = ds.sizes["episode"]
+    if not any(diag["diverged"].values()) and not any(diag.get("post_diverged", {}).values()):
+        return [f"- episodes stopped as diverged ({rule}; D-DIVERGENCE): none"]
+    per = ", ".join(
+        f"{mth}: {k} of {E}" + (f" (earliest t = {diag['first_diverged'][mth]})" if k else "")
+        for mth, k in diag["diverged"].items()
+    )
+    lines = [
+        f"- **episodes stopped as diverged** ({rule}; D-DIVERGENCE): {per}. They are left out of every "
+        "statistic of this report (each claim's 'wins' column counts the episodes that remain)"
+    ]
+    if "post_diverged" in diag:
+        post = ", ".join(f"{mdl}: {k}" for mdl, k in diag["post_diverged"].items())
+        not_run = sum(diag["post_not_run"].values())
+        lines.append(
+            f"- post-learning episodes stopped as diverged: {post}; not run because the learning episode "
+            f"diverged: {not_run}"
+        )
+    return lines
 
 
 def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, command: str | None = None) -> str:
@@ -477,6 +533,9 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             lines.append(f"- dual run: first step with a convex dual QP: min {min(fc)}, max {max(fc)} over episodes")
     if "kkt_max" in diag:
         lines.append(f"- largest relative KKT residual of any QP solved: {diag['kkt_max']:.3g}")
+    div_lines = _divergence_lines(ds, diag)
+    if div_lines:
+        lines += ["", "## Diverged episodes", "", *div_lines]
     lines += [
         "",
         "## Mean final values per method",

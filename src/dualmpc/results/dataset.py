@@ -94,6 +94,7 @@ def build_dataset(
         if post_E_par is not None:
             put("post_E_par", post_E_par)
         put("ep_post_J_final", np.cumsum(post["stage_cost"], axis=2)[:, :, T - 1])
+        put("post_diverged_step", post["diverged_step"].astype(np.int32))
     for name, arr in (episode_stats or {}).items():
         put(name, arr)
     assert data["theta_hat"].shape[-1] == p
@@ -109,6 +110,7 @@ def build_summary_dataset(
     episode_stats: dict[str, NDArray[np.float64]],
     post_E_par: NDArray[np.float64] | None,
     post_J_final: NDArray[np.float64] | None,
+    post_diverged_step: NDArray[np.int32] | None = None,
     methods: list[str],
     models: list[str],
     n: int,
@@ -131,7 +133,11 @@ def build_summary_dataset(
     for name, arr in episode_stats.items():
         var = VARIABLES[name]
         data[name] = xr.Variable(var.dims, arr, attrs=var.attrs())
-    for name, value in (("post_E_par", post_E_par), ("ep_post_J_final", post_J_final)):
+    for name, value in (
+        ("post_E_par", post_E_par),
+        ("ep_post_J_final", post_J_final),
+        ("post_diverged_step", post_diverged_step),
+    ):
         if value is not None:
             data[name] = xr.Variable(VARIABLES[name].dims, value, attrs=VARIABLES[name].attrs())
     coords: dict[str, Any] = {

@@ -91,7 +91,9 @@ def episode_statistics(learn: dict[str, Any], t_seconds: F64) -> dict[str, F64]:
     ----------
     learn : dict
         Learning traces with ``S, G, M_orc, stage_cost`` (M, E, T), ``tr_Sigma`` (M, E, T+1) and
-        ``E_par_final`` (M, E).
+        ``E_par_final`` (M, E); ``diverged_step`` (M, E), when present, is passed on as int32. An
+        episode that diverged (D-DIVERGENCE) holds NaN after its step of divergence, so its sums,
+        means and correlations are NaN: the report's paired statistics leave it out.
     t_seconds : ndarray, shape (T + 1,)
     """
     S, G = learn["S"], learn["G"]
@@ -124,4 +126,7 @@ def episode_statistics(learn: dict[str, Any], t_seconds: F64) -> dict[str, F64]:
             out["ep_sqp_residual_max"] = np.where(
                 has, np.max(np.nan_to_num(learn["sqp_residual"], nan=-1.0), axis=-1), np.nan
             )
-    return {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+    stats = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
+    if "diverged_step" in learn:
+        stats["diverged_step"] = np.asarray(learn["diverged_step"], dtype=np.int32)
+    return stats

@@ -61,7 +61,7 @@ STEP_SCALARS = (
 """The per-step float outputs of the learning closed loop, shape (methods, episodes, T) each (``E_par`` also has a
 value at ``t = T``, after the last update, kept apart as ``E_par_final``)."""
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 """Version of the results contract, stored in every results file (``schema_version``)."""
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -194,6 +194,12 @@ _FULL = [
     _v("full", "post_J_reg", _POST, "post-learning cumulative regulation cost", "D-POST-LEARNING"),
     _v("full", "post_E_par", ("model", "episode"), "model error of the frozen model", "eq:Ecr"),
     _v("full", "ep_post_J_final", ("model", "episode"), "post-learning J_reg at the final step t = T-1", "D-POST-LEARNING"),
+    _v(
+        "full", "post_diverged_step", ("model", "episode"),
+        "first time t of the post-learning episode whose state is beyond study.divergence_bound or not finite (its "
+        "later entries NaN); -1 if none; -2 if not run (the model's learning episode diverged)",
+        "D-DIVERGENCE",
+    ),
 ]  # fmt: skip
 
 _EPISODE = [
@@ -228,6 +234,12 @@ _EPISODE = [
             "ep_sqp_residual_max",
             "dual_horizon: largest first-order residual of the step's SQP answer (NaN for the others)",
             "D-HORIZON-SQP",
+        ),
+        (
+            "diverged_step",
+            "first time t whose state is beyond study.divergence_bound or not finite: the episode stopped there "
+            "(its later entries NaN, its ep_* statistics NaN), -1 if none",
+            "D-DIVERGENCE",
         ),
     )
 ]

@@ -43,12 +43,13 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from dualmpc._runtime import Backend, resolve_backend
-from dualmpc.exceptions import OutOfRangeError, ShapeError
+from dualmpc.exceptions import OutOfRangeError, ShapeError, UncertifiedSolutionError
 from dualmpc.model.belief import blr_update_unchecked, mat
 from dualmpc.model.metrics import (
     covariance_sensitivity,
@@ -61,6 +62,7 @@ from dualmpc.model.metrics import (
 )
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
 from dualmpc.results.schema import STEP_SCALARS
+from dualmpc.study.divergence import beyond_bound, blank_learning, breakdown_hint
 from dualmpc.study.kernels import (
     resolve_specialize,
     simulate_learning_compiled,
@@ -106,7 +108,11 @@ def simulate_learning(
         ``lambda_min_H_eps``, ``kkt_max`` (M, E, T); ``qp_path_dual``, ``qp_path_dual_eps`` (M, E, T) int8;
         ``E_par_final`` (M, E), ``theta_final`` (M, E, p) and ``tr_Sigma`` (M, E, T+1);
         ``sqp_iterations`` (int32), ``sqp_status`` (int8) and ``sqp_residual`` (M, E, T), the
-        SQP diagnostics of ``dual_horizon`` (-1, -1 and NaN for the other methods).
+        SQP diagnostics of ``dual_horizon`` (-1, -1 and NaN for the other methods);
+        ``diverged_step`` (M, E) int32: the first ``t`` whose state is beyond
+        ``spec.divergence_bound`` or not finite, -1 if none. Such an episode is stopped there
+        (D-DIVERGENCE): its outputs of the steps ``t .. T-1``, its states and beliefs after ``t``
+        and its ``E_par_final`` and ``theta_final`` are NaN (integer codes -1).
         With ``store_belief=False`` ``theta_hat`` and ``Sigma`` are omitted (memory: ``Sigma`` is
         ``p^2`` numbers per pair and step).
 
@@ -127,6 +133,14 @@ def simulate_learning(
     unknown = [mth for mth in spec.methods if mth not in ALL_METHODS]
     if unknown or len(set(spec.methods)) != len(spec.methods) or not spec.methods:
         raise OutOfRangeError(f"methods: expected distinct names among {list(ALL_METHODS)}, found {list(spec.methods)}")
+    bound = float(spec.divergence_bound)
+    if not bound > 0.0:
+        raise OutOfRangeError(f"divergence_bound: expected a value > 0 (inf allowed), found {bound:g}")
+    if not np.max(np.abs(spec.x0)) <= bound:
+        raise OutOfRangeError(
+            f"x0: expected a state within divergence_bound = {bound:g} (max |x0[i]|), found "
+            f"max |x0[i]| = {np.max(np.abs(spec.x0)):g}"
+        )
     needed = {"ce_excite": "excite", "thompson": "thompson"}
     draws = {} if draws is None else draws
     for mth, key in needed.items():
@@ -221,6 +235,22 @@ def _simulate_learning_numpy(
     theta = np.broadcast_to(spec.theta0, (M, E, p)).copy()
     Sigma = np.broadcast_to(spec.Sigma0, (M, E, p, p)).copy()
 
+    def stop_diverged(t: int) -> bool:
+        """Flag the episodes whose state at ``t`` is beyond the bound; give every stopped one placeholders.
+
+        The batch keeps stepping together: a stopped episode goes on from ``x0`` and the prior, and
+        :func:`blank_learning` blanks what it computes. True when every episode has stopped.
+        """
+        nonlocal x, theta, Sigma
+        new = beyond_bound(x, spec.divergence_bound) & (div < 0)
+        div[new] = t
+        stopped = div >= 0
+        if np.any(stopped):
+            x = np.where(stopped[..., None], spec.x0, x)
+            theta = np.where(stopped[..., None], spec.theta0, theta)
+            Sigma = np.where(stopped[..., None, None], spec.Sigma0, Sigma)
+        return bool(np.all(stopped))
+
     for key in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
         out[key] = np.empty((M, E, T, m))
     for key in STEP_SCALARS:
@@ -229,68 +259,78 @@ def _simulate_learning_numpy(
     out["qp_path_dual_eps"] = np.empty((M, E, T), dtype=np.int8)
     _with_sqp_defaults(out)
 
+    div: NDArray[Any] = np.full((M, E), -1, dtype=np.int32)
     ws_ce = ws_du = ws_de = ws_or = ws_ts = None
-    for t in range(T):
-        out["x"][:, :, t] = x
-        record_belief(t)
-        Theta = mat(theta, n)
-        A_hat, B_hat = Theta[..., :n], Theta[..., n:]
-        r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce)
-        r_du = dual.solve_model(x, A_hat, B_hat, Sigma, warm_start=ws_du)
-        r_de = dual.solve_model(x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, warm_start=ws_de)
-        r_or = oracle(x, warm_start=ws_or)
-        assert r_ce.qp is not None and r_du.qp is not None and r_de.qp is not None and r_or.qp is not None
-        ws_ce, ws_du, ws_de, ws_or = r_ce.qp.active, r_du.qp.active, r_de.qp.active, r_or.qp.active
-        shadows = {"dual": r_du.u, "ce": r_ce.u, "oracle": r_or.u}
-        u = np.empty((M, E, m))
-        kkt = np.maximum.reduce([r_ce.qp.kkt, r_du.qp.kkt, r_de.qp.kkt, r_or.qp.kkt])
-        for i, mth in enumerate(spec.methods):
-            if mth in shadows:
-                u[i] = shadows[mth][i]
-            elif mth == "ce_excite":
-                u[i] = excite.excite(r_ce.u[i], draws["excite"][:, t], t)
-            elif mth == "thompson":
-                r_ts = thompson.solve_sample(x[i], theta[i], Sigma[i], draws["thompson"][:, t], warm_start=ws_ts)
-                assert r_ts.qp is not None
-                ws_ts = r_ts.qp.active
-                u[i] = r_ts.u
-                kkt[i] = np.maximum(kkt[i], r_ts.qp.kkt)
-            else:  # dual_horizon, from the step's fixed-covariance dual plan
-                assert r_du.U is not None
-                r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])
-                u[i] = r_hz.u
-                out["sqp_iterations"][i, :, t] = r_hz.iterations
-                out["sqp_status"][i, :, t] = r_hz.status
-                out["sqp_residual"][i, :, t] = r_hz.residual
-        w = noise[:, t][None, :, :]
-        x_next = x @ sysm.A.T + u @ sysm.B.T + w
+    try:
+        for t in range(T):
+            out["x"][:, :, t] = x
+            record_belief(t)
+            if stop_diverged(t):
+                break
+            Theta = mat(theta, n)
+            A_hat, B_hat = Theta[..., :n], Theta[..., n:]
+            r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce)
+            r_du = dual.solve_model(x, A_hat, B_hat, Sigma, warm_start=ws_du)
+            r_de = dual.solve_model(x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, warm_start=ws_de)
+            r_or = oracle(x, warm_start=ws_or)
+            assert r_ce.qp is not None and r_du.qp is not None and r_de.qp is not None and r_or.qp is not None
+            ws_ce, ws_du, ws_de, ws_or = r_ce.qp.active, r_du.qp.active, r_de.qp.active, r_or.qp.active
+            shadows = {"dual": r_du.u, "ce": r_ce.u, "oracle": r_or.u}
+            u = np.empty((M, E, m))
+            kkt = np.maximum.reduce([r_ce.qp.kkt, r_du.qp.kkt, r_de.qp.kkt, r_or.qp.kkt])
+            for i, mth in enumerate(spec.methods):
+                if mth in shadows:
+                    u[i] = shadows[mth][i]
+                elif mth == "ce_excite":
+                    u[i] = excite.excite(r_ce.u[i], draws["excite"][:, t], t)
+                elif mth == "thompson":
+                    r_ts = thompson.solve_sample(x[i], theta[i], Sigma[i], draws["thompson"][:, t], warm_start=ws_ts)
+                    assert r_ts.qp is not None
+                    ws_ts = r_ts.qp.active
+                    u[i] = r_ts.u
+                    kkt[i] = np.maximum(kkt[i], r_ts.qp.kkt)
+                else:  # dual_horizon, from the step's fixed-covariance dual plan
+                    assert r_du.U is not None
+                    r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])
+                    u[i] = r_hz.u
+                    out["sqp_iterations"][i, :, t] = r_hz.iterations
+                    out["sqp_status"][i, :, t] = r_hz.status
+                    out["sqp_residual"][i, :, t] = r_hz.residual
+            w = noise[:, t][None, :, :]
+            x_next = x @ sysm.A.T + u @ sysm.B.T + w
 
-        z = np.concatenate([x, u], axis=-1)
-        out["u"][:, :, t] = u
-        out["u_ce"][:, :, t] = r_ce.u
-        out["u_dual"][:, :, t] = r_du.u
-        out["u_dual_eps"][:, :, t] = r_de.u
-        out["u_oracle"][:, :, t] = r_or.u
-        out["S"][:, :, t] = separation_gap(r_du.u, r_ce.u)
-        out["G"][:, :, t] = covariance_sensitivity(r_de.u, r_du.u, Sigma, eps=spec.eps)
-        out["E_par"][:, :, t] = model_error_unchecked(theta, theta_star)
-        out["M_orc"][:, :, t] = oracle_mismatch(u, r_or.u)
-        out["stage_cost"][:, :, t] = stage_cost(x, u, Q=cost.Q, R=cost.R)
-        out["info_gain"][:, :, t] = information_gain_unchecked(Sigma, z, s2, n)
-        out["info_gain_approx"][:, :, t] = information_gain_approx_unchecked(Sigma, z, s2, n)
-        out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
-        out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
-        out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
-        out["kkt_max"][:, :, t] = kkt
-        out["qp_path_dual"][:, :, t] = r_du.qp.path
-        out["qp_path_dual_eps"][:, :, t] = r_de.qp.path
+            z = np.concatenate([x, u], axis=-1)
+            out["u"][:, :, t] = u
+            out["u_ce"][:, :, t] = r_ce.u
+            out["u_dual"][:, :, t] = r_du.u
+            out["u_dual_eps"][:, :, t] = r_de.u
+            out["u_oracle"][:, :, t] = r_or.u
+            out["S"][:, :, t] = separation_gap(r_du.u, r_ce.u)
+            out["G"][:, :, t] = covariance_sensitivity(r_de.u, r_du.u, Sigma, eps=spec.eps)
+            out["E_par"][:, :, t] = model_error_unchecked(theta, theta_star)
+            out["M_orc"][:, :, t] = oracle_mismatch(u, r_or.u)
+            out["stage_cost"][:, :, t] = stage_cost(x, u, Q=cost.Q, R=cost.R)
+            out["info_gain"][:, :, t] = information_gain_unchecked(Sigma, z, s2, n)
+            out["info_gain_approx"][:, :, t] = information_gain_approx_unchecked(Sigma, z, s2, n)
+            out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
+            out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
+            out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
+            out["kkt_max"][:, :, t] = kkt
+            out["qp_path_dual"][:, :, t] = r_du.qp.path
+            out["qp_path_dual_eps"][:, :, t] = r_de.qp.path
 
-        theta, Sigma = blr_update_unchecked(theta, Sigma, z, x_next, s2, spec.belief_form)
-        x = x_next
-        if progress is not None:
-            progress(t + 1, T)
-    out["x"][:, :, T] = x
-    record_belief(T)
+            theta, Sigma = blr_update_unchecked(theta, Sigma, z, x_next, s2, spec.belief_form)
+            x = x_next
+            if progress is not None:
+                progress(t + 1, T)
+        else:
+            out["x"][:, :, T] = x
+            record_belief(T)
+            stop_diverged(T)
+    except UncertifiedSolutionError as exc:
+        raise UncertifiedSolutionError(f"{exc}{breakdown_hint(x)}") from exc
     out["E_par_final"] = model_error_unchecked(theta, theta_star)
     out["theta_final"] = theta
+    out["diverged_step"] = div
+    blank_learning(out, div)
     return out

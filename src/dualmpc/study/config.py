@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from dualmpc import _validate as v
+from dualmpc._codes import DIVERGENCE_BOUND
 from dualmpc._files import read_toml
 from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
 from dualmpc.model.belief import vec
@@ -177,7 +178,9 @@ class RunConfig:
     ``excitation_var`` and ``excitation_decay`` set the excitation of ``ce_excite``
     (variance ``excitation_var * (t + 1)^(-excitation_decay)``); ``horizon_max_iter`` and
     ``horizon_tol`` the SQP of ``dual_horizon`` (:mod:`dualmpc.policies.horizon`). They are unused
-    unless those methods are in ``methods``.
+    unless those methods are in ``methods``. ``divergence_bound`` (decision D-DIVERGENCE): an episode
+    whose state has ``max_i |x_t[i]|`` above it, or a non-finite entry, is stopped at that ``t`` and
+    flagged (``diverged_step``); ``inf`` stops only non-finite states. ``x0`` must lie within it.
     """
 
     x0: list[float] = field(default_factory=lambda: [0.4, 0.1])
@@ -194,6 +197,7 @@ class RunConfig:
     excitation_decay: float = 0.0
     horizon_max_iter: int = 50
     horizon_tol: float = 1e-8
+    divergence_bound: float = DIVERGENCE_BOUND
 
 
 SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
@@ -284,7 +288,13 @@ class StudyConfig:
             )
         _theta0, Sigma0 = self.prior.build(system)
         s = self.study
-        v.array("study.x0", s.x0, (system.n,), batch=False)
+        x0 = v.array("study.x0", s.x0, (system.n,), batch=False)
+        bound = v.scalar("study.divergence_bound", s.divergence_bound, low=0.0, low_open=True, finite=False)
+        if not np.max(np.abs(x0)) <= bound:
+            raise OutOfRangeError(
+                f"study.x0: expected a state within study.divergence_bound = {bound:g} (max |x0[i]|; episodes "
+                f"beyond it are stopped as diverged), found max |x0[i]| = {np.max(np.abs(x0)):g}"
+            )
         v.integer("study.steps", s.steps, low=1)
         v.integer("study.episodes", s.episodes, low=1)
         v.integer("study.seed", s.seed, low=0, high=SEED_MAX)  # TOML and the results file hold 64-bit integers
@@ -347,7 +357,8 @@ _SECTION_DOC = {
     "cost": "MPC weights Q, R, terminal P (omit for P = Q), horizon N, input box u_min <= u <= u_max",
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
     "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps, "
-    "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings",
+    "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings; "
+    "episodes whose state passes divergence_bound (max |x_t[i]|; inf: non-finite only) are stopped and flagged",
 }
 
 
@@ -365,8 +376,8 @@ def toml_value(val: Any) -> str:
     raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
 
 
-_INFINITE_OK = ("cost.u_min", "cost.u_max")
-"""The config keys whose values may be +-inf."""
+_INFINITE_OK = ("cost.u_min", "cost.u_max", "study.divergence_bound")
+"""The config keys whose values may be +-inf (the divergence bound's own check refuses -inf)."""
 
 
 def _coerce(key: str, value: Any, annotation: Any) -> Any:
@@ -381,7 +392,7 @@ def _coerce(key: str, value: Any, annotation: Any) -> Any:
     if ann.startswith("float"):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise InvalidTypeError(f"{key}: expected a number, found {type(value).__name__} {value!r}")
-        if not math.isfinite(float(value)):
+        if math.isnan(float(value)) or (math.isinf(float(value)) and key not in _INFINITE_OK):
             raise OutOfRangeError(f"{key}: expected a finite number, found {value!r}")
         return float(value)
     if ann.startswith("bool"):

@@ -40,6 +40,7 @@ from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import Policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
+from dualmpc.study.divergence import beyond_bound, blank_learning
 from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise
 
 __all__ = ["BOX_TOL", "evaluate_policy"]
@@ -141,7 +142,11 @@ def evaluate_policy(
     xarray.Dataset
         ``x`` (episode, time, state), ``u``, ``u_blind``, ``u_eps``, ``u_oracle`` (episode, time, input),
         ``S``, ``G``, ``M_orc``, ``E_par``, ``stage_cost``, ``J_reg``, ``tr_Sigma`` (episode, time), on the
-        time axis ``0..T`` with NaN at ``t = T`` for per-step quantities (as in the study results).
+        time axis ``0..T`` with NaN at ``t = T`` for per-step quantities (as in the study results), and
+        ``diverged_step`` (episode): the step at which an episode's state passed
+        ``config.study.divergence_bound`` or was not finite, -1 if none; such an episode is stopped there,
+        its later entries NaN, as in a study (D-DIVERGENCE; the policy is still called for it with
+        ``x0`` and the prior as placeholders while other episodes run).
 
     Raises
     ------
@@ -184,12 +189,19 @@ def evaluate_policy(
     theta_star = system.theta
     clipped = np.zeros((E, T + 1), dtype=bool)
     other_clipped = 0
+    x0, div = x[0].copy(), np.full(E, -1, dtype=np.int32)
     for t in range(T + 1):
         xs[:, t] = x
         E_par[:, t] = np.linalg.norm(theta - theta_star, axis=-1)
         trS[:, t] = np.trace(Sigma, axis1=-2, axis2=-1)
-        if t == T:
+        div[beyond_bound(x, s.divergence_bound) & (div < 0)] = t  # D-DIVERGENCE
+        stopped = div >= 0
+        if t == T or np.all(stopped):
             break
+        if np.any(stopped):  # placeholders, blanked below (the policy sees x0 and the prior there)
+            x = np.where(stopped[:, None], x0, x)
+            theta = np.where(stopped[:, None], theta0, theta)
+            Sigma = np.where(stopped[:, None, None], Sigma0, Sigma)
         belief = Belief(theta, Sigma, n, validate=False)
         u = _call(pol, x, belief, m, batched, "policy", t, rngs)
         u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs)
@@ -212,12 +224,16 @@ def evaluate_policy(
         x = x_next
     J = np.cumsum(np.nan_to_num(scal["stage_cost"]), axis=-1)
     J[:, T] = nan
+    blank_learning({"x": xs, "tr_Sigma": trS, "E_par": E_par, "J_reg": J, **per_input, **scal}, div)
+    if np.any(div >= 0):
+        clipped[np.arange(T + 1)[None, :] >= np.where(div >= 0, div, T + 1)[:, None]] = False
     dims = ("episode", "time")
     data: dict[str, Any] = {
         "x": ((*dims, "state"), xs),
         "E_par": (dims, E_par),
         "tr_Sigma": (dims, trS),
         "J_reg": (dims, J),
+        "diverged_step": ("episode", div),
     }
     data.update({k: ((*dims, "input"), val) for k, val in per_input.items()})
     data.update({k: (dims, val) for k, val in scal.items()})

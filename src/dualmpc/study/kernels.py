@@ -18,6 +18,7 @@ from dualmpc._runtime import default_threads, run_split
 from dualmpc.exceptions import InvalidTypeError
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import MPCCost
+from dualmpc.study.divergence import blank_learning, breakdown_hint
 from dualmpc.study.spec import LearningSpec
 
 __all__ = [
@@ -95,7 +96,7 @@ _SCALAR_NAMES = (
 )
 
 
-def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec) -> None:
+def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec, xs: F64) -> None:
     from dualmpc.exceptions import NonConvexError, ProblemTooLargeError, UncertifiedSolutionError
 
     codes = set(np.unique(err).tolist()) - {C.ERR_NONE}
@@ -113,10 +114,11 @@ def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec) -> None:
     if C.ERR_BELIEF in codes:
         raise UncertifiedSolutionError(
             "Sigma: expected positive definite covariances (the innovation's, and the posterior's for thompson's "
-            "samples), found a failed Cholesky factorisation"
+            "samples), found a failed Cholesky factorisation" + breakdown_hint(xs[err != C.ERR_NONE])
         )
     raise UncertifiedSolutionError(
         "solve_box_qp: expected certified QP solutions (KKT residual <= 1e-10), found a failure"
+        + breakdown_hint(xs[err != C.ERR_NONE])
     )
 
 
@@ -149,7 +151,7 @@ def simulate_learning_compiled(
     npairs = M * E
     method_code = np.repeat([C.METHOD_CODES[mth] for mth in spec.methods], E).astype(np.int64)
     episode_idx = np.tile(np.arange(E), M).astype(np.int64)
-    xs = np.empty((npairs, T + 1, n))
+    xs = np.full((npairs, T + 1, n), np.nan)  # NaN where a stopped or failed pair wrote nothing
     us = np.empty((npairs, T, m))
     uce, udu, ude, uor = (np.empty((npairs, T, m)) for _ in range(4))
     ths = np.empty((npairs, T + 1, p)) if store_belief else np.empty((npairs, 1, p))
@@ -159,6 +161,7 @@ def simulate_learning_compiled(
     fe = np.empty(npairs)
     ft = np.empty((npairs, p))
     err = np.zeros(npairs, dtype=np.int8)
+    div = np.full(npairs, -1, dtype=np.int32)
     noise_c = np.ascontiguousarray(noise, dtype=np.float64)  # a copy only if needed
     consts = (
         *_model_constants(sysm, cost, specialize),
@@ -168,6 +171,7 @@ def simulate_learning_compiled(
         _c(spec.theta0, dtype=np.float64),
         _c(spec.Sigma0, dtype=np.float64),
         _c(spec.x0, dtype=np.float64),
+        float(spec.divergence_bound),
         spec.belief_form == "joseph",
         C.NONCONVEX_CODES[spec.nonconvex],
         0.9,
@@ -182,11 +186,11 @@ def simulate_learning_compiled(
     def work(a: int, b: int) -> None:
         kernel(  # type: ignore[call-arg]
             a, b, method_code, episode_idx, noise_c, *consts,
-            xs, us, uce, udu, ude, uor, ths, Sigs, trS, scal, fe, ft, err,
+            xs, us, uce, udu, ude, uor, ths, Sigs, trS, scal, fe, ft, err, div,
         )  # fmt: skip
 
     run_split(work, npairs, default_threads() if threads is None else threads)
-    _raise_kernel_error(err, spec)
+    _raise_kernel_error(err, spec, xs)
     if progress is not None:
         progress(T, T)
 
@@ -209,8 +213,14 @@ def simulate_learning_compiled(
         out["Sigma"] = r(Sigs)
     for name, idx in _SCALAR_NAMES:
         out[name] = r(scal[getattr(K, idx)])  # views of scal: no copies
+    if np.any(div >= 0):  # the steps a stopped pair never reached hold no numbers yet: no casts of them
+        never = np.arange(T)[None, :] >= np.where(div >= 0, div, T)[:, None]
+        scal[C.I_PATH_DU][never] = -1
+        scal[C.I_PATH_DE][never] = -1
     out["qp_path_dual"] = r(scal[C.I_PATH_DU].astype(np.int8))
     out["qp_path_dual_eps"] = r(scal[C.I_PATH_DE].astype(np.int8))
+    out["diverged_step"] = r(div)
+    blank_learning(out, out["diverged_step"])
     return out
 
 
@@ -224,6 +234,7 @@ def simulate_post_learning_compiled(
     *,
     threads: int | None,
     specialize: bool,
+    divergence_bound: float,
 ) -> dict[str, F64]:
     """The post-learning evaluation on the compiled kernels (:func:`dualmpc.study.post_learning.simulate_post_learning`)."""
     from dualmpc._numba import closed_loop as K
@@ -236,24 +247,28 @@ def simulate_post_learning_compiled(
     Am = _c(A_models.reshape(npairs, n, n), dtype=np.float64)
     Bm = _c(B_models.reshape(npairs, n, m), dtype=np.float64)
     episode_idx = np.tile(np.arange(E), nK).astype(np.int64)
-    xs = np.empty((npairs, T + 1, n))
+    xs = np.full((npairs, T + 1, n), np.nan)  # NaN where a stopped or failed pair wrote nothing
     xs[:, 0] = x0
     us = np.empty((npairs, T, m))
     stage = np.empty((npairs, T))
     err = np.zeros(npairs, dtype=np.int8)
+    div = np.full(npairs, -1, dtype=np.int32)
     noise_c = np.ascontiguousarray(noise, dtype=np.float64)  # a copy only if needed
-    consts = (*_model_constants(system, cost, specialize),)
+    consts = (*_model_constants(system, cost, specialize), float(divergence_bound))
 
     kernel = K.post_kernel_fixed if specialize else K.post_kernel
 
     def work(a: int, b: int) -> None:
-        kernel(a, b, Am, Bm, episode_idx, noise_c, *consts, xs, us, stage, err)  # type: ignore[call-arg]
+        kernel(a, b, Am, Bm, episode_idx, noise_c, *consts, xs, us, stage, err, div)  # type: ignore[call-arg]
 
     run_split(work, npairs, default_threads() if threads is None else threads)
     if np.any(err != C.ERR_NONE):
-        raise UncertifiedSolutionError("post-learning: expected certified CE QP solutions, found a failure")
+        raise UncertifiedSolutionError(
+            "post-learning: expected certified CE QP solutions, found a failure" + breakdown_hint(xs[err != C.ERR_NONE])
+        )
     return {
         "x": xs.reshape(nK, E, T + 1, n),
         "u": us.reshape(nK, E, T, m),
         "stage_cost": stage.reshape(nK, E, T),
+        "diverged_step": div.reshape(nK, E),
     }

@@ -66,6 +66,7 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         excitation_decay=s.excitation_decay,
         horizon_max_iter=s.horizon_max_iter,
         horizon_tol=s.horizon_tol,
+        divergence_bound=s.divergence_bound,
     )
     return system, cost, spec
 
@@ -143,6 +144,7 @@ def _run_episodes(
             backend=backend,
             threads=threads,
             specialize=specialize,
+            divergence_bound=spec.divergence_bound,
         )
         post_E = np.linalg.norm(thetas - system.theta, axis=-1)
     return learn, noise, post, post_E
@@ -157,6 +159,7 @@ def _summarise_chunk(
     ep_stats: dict[str, list[NDArray[np.float64]]],
     post_E_all: list[NDArray[np.float64]],
     post_J_all: list[NDArray[np.float64]],
+    post_div_all: list[NDArray[np.int32]],
     t_seconds: NDArray[np.float64],
     *,
     backend: Backend,
@@ -176,7 +179,8 @@ def _summarise_chunk(
         "E_par": E_par,
         "tr_Sigma": learn["tr_Sigma"],
         "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
-        "nonconvex_dual": (learn["qp_path_dual"] == 2).astype(np.float64),
+        # NaN for the steps of stopped episodes (path -1), which are no QP at all
+        "nonconvex_dual": np.where(learn["qp_path_dual"] < 0, np.nan, learn["qp_path_dual"] == 2),
     }
     for name in _SUMMARISED:
         per_step[name] = learn[name]
@@ -187,6 +191,7 @@ def _summarise_chunk(
         post_J = np.cumsum(post["stage_cost"], axis=-1)
         per_step["post_J_reg"] = post_J
         post_J_all.append(post_J[..., T - 1])
+        post_div_all.append(post["diverged_step"])
         assert post_E is not None
         post_E_all.append(post_E)
     for name, arr in per_step.items():
@@ -280,6 +285,7 @@ def run_study(
         "system_name": system.name,
         "theta_star": system.theta.tolist(),
         "backend": used,
+        "divergence_bound": float(s.divergence_bound),
     }
 
     check_attrs_writable({**attrs, "form": "summary", "chunk_episodes": chunk}, names={"seed": "study.seed"})
@@ -326,6 +332,7 @@ def run_study(
     ep_stats: dict[str, list[NDArray[np.float64]]] = {}
     post_E_all: list[NDArray[np.float64]] = []
     post_J_all: list[NDArray[np.float64]] = []
+    post_div_all: list[NDArray[np.int32]] = []
     done = 0
     starts = list(range(ep_lo, ep_hi, chunk))
 
@@ -344,7 +351,7 @@ def run_study(
             if ci + 1 < len(starts):
                 pending = prefetch.submit(_episode_inputs, cfg, spec, chunk_idx(starts[ci + 1]))
             done = _summarise_chunk(
-                cfg, spec, idx, inputs, acc, ep_stats, post_E_all, post_J_all, t_seconds,
+                cfg, spec, idx, inputs, acc, ep_stats, post_E_all, post_J_all, post_div_all, t_seconds,
                 backend=used, threads=threads, specialize=spz, done=done,
             )  # fmt: skip
             if progress is not None:
@@ -358,6 +365,7 @@ def run_study(
         episode_stats={k: np.concatenate(vals, axis=-1) for k, vals in ep_stats.items()},
         post_E_par=np.concatenate(post_E_all, axis=-1) if post_E_all else None,
         post_J_final=np.concatenate(post_J_all, axis=-1) if post_J_all else None,
+        post_diverged_step=np.concatenate(post_div_all, axis=-1) if post_div_all else None,
         methods=methods,
         models=models,
         n=n,

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from dualmpc._codes import DIVERGENCE_BOUND
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import MPCCost
 
@@ -33,3 +34,5 @@ class LearningSpec:
     excitation_decay: float = 0.0
     horizon_max_iter: int = 50
     horizon_tol: float = 1e-8
+    divergence_bound: float = DIVERGENCE_BOUND
+    """Episodes whose state leaves ``max_i |x_t[i]| <= divergence_bound`` are stopped (D-DIVERGENCE)."""

@@ -131,6 +131,26 @@ def _ranges(ds: xr.Dataset, labels: list[Any]) -> str:
     return "; ".join(parts) + f" ({len(idx)} of {len(values)} grid values)"
 
 
+def _divergence_line(ds: xr.Dataset, pdims: list[str], methods: list[str]) -> str:
+    """Which points have episodes stopped as diverged (D-DIVERGENCE), with the count per method."""
+    if "diverged_step" not in ds:
+        return "Diverged episodes: not recorded in this file."
+    d = ds["diverged_step"].transpose(*pdims, "method", "episode").values
+    hits = []
+    for idx in np.ndindex(*d.shape[: len(pdims)]):
+        counts = (d[idx] >= 0).sum(axis=-1)
+        if counts.any():
+            where = ", ".join(f"{dim} = {_label(ds[dim].values[i].item())}" for dim, i in zip(pdims, idx, strict=True))
+            per = ", ".join(f"{mth} {int(c)}" for mth, c in zip(methods, counts, strict=True) if c)
+            hits.append(f"{where} ({per})")
+    if not hits:
+        return "Diverged episodes (state beyond study.divergence_bound, D-DIVERGENCE): none."
+    return (
+        "**Diverged episodes** (state beyond study.divergence_bound, D-DIVERGENCE; stopped and left out of every "
+        f"statistic below): {'; '.join(hits)}."
+    )
+
+
 def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
     """The text of ``sweep_report.md``: status, a table over points, and where dual beats CE.
 
@@ -159,6 +179,7 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
         f"Swept: {', '.join(json.loads(ds.attrs['swept_fields']))} ({' x '.join(str(ds.sizes[d]) for d in pdims)} points).",
         "",
     ]
+    lines += [_divergence_line(ds, pdims, methods), ""]
     if not ("dual" in methods and "ce" in methods):
         lines.append("The comparison of dual and CE needs both methods in study.methods; not evaluated.")
         return "\n".join(lines) + "\n"

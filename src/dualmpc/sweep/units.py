@@ -63,7 +63,7 @@ F64 = NDArray[np.float64]
 Moments = tuple[F64, F64, F64]
 """Count, mean and M2 (sum of squared deviations) of a tree node, one entry per cell."""
 
-EP_MODEL_VARIABLES = ("post_E_par", "ep_post_J_final")
+EP_MODEL_VARIABLES = ("post_E_par", "ep_post_J_final", "post_diverged_step")
 """Per-episode variables over ``model`` (the post-learning evaluation), kept when ``study.post_learning``."""
 
 
