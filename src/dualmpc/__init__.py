@@ -96,8 +96,8 @@ _LAZY: dict[str, str] = {
     "evaluate_claims": "dualmpc.analysis.report",
     "render_markdown": "dualmpc.analysis.report",
     "compare_methods": "dualmpc.analysis.report",
-    "add_exact_sensitivity": "dualmpc.analysis.sensitivity",
-    "dual_sensitivity": "dualmpc.analysis.sensitivity",
+    "add_exact_sensitivity": "dualmpc.study.sensitivity",
+    "dual_sensitivity": "dualmpc.study.sensitivity",
     "information_totals": "dualmpc.analysis.information",
     # figures
     "save_figures": "dualmpc.plots.paper",

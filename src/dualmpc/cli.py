@@ -103,6 +103,11 @@ def _parser() -> argparse.ArgumentParser:
     form.add_argument("--full", action="store_true", help="keep every trace, however many episodes")
     pp.add_argument("--backend", choices=("auto", "numba", "numpy"), default="auto", help="compute backend")
     pp.add_argument("--threads", type=_positive_int("--threads"), help="threads of the compiled kernels")
+    pp.add_argument(
+        "--sensitivity",
+        action="store_true",
+        help="add the exact covariance sensitivity G_exact and its flags to the results (study.sensitivity; full form)",
+    )
     pl = sub.add_parser("plot", help="redo the figures from a results file")
     pl.add_argument("file", type=Path)
     pl.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
@@ -158,6 +163,8 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         from dualmpc.study.config import ALL_METHODS
 
         changes["methods"] = list(ALL_METHODS) if args.methods == ["all"] else args.methods
+    if args.sensitivity:
+        changes["sensitivity"] = True
     if changes:
         cfg = cfg.replace(**changes)
     out: Path = args.out
@@ -168,7 +175,8 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from dualmpc.results.io import write_results
     from dualmpc.study.run import SUMMARY_THRESHOLD, run_study
 
-    summary = args.summary or (not args.full and cfg.study.episodes > SUMMARY_THRESHOLD)
+    # G_exact needs every logged belief: the full form, unless --summary asks otherwise (run_study refuses that)
+    summary = args.summary or (not args.full and not cfg.study.sensitivity and cfg.study.episodes > SUMMARY_THRESHOLD)
     if summary and not args.summary:
         print(
             f"{cfg.study.episodes} episodes > {SUMMARY_THRESHOLD}: keeping per-time statistics over episodes "

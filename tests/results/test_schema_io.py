@@ -36,7 +36,7 @@ def test_every_contract_variable_is_present_with_its_schema_attributes(ds):
     assert set(ds.data_vars) <= set(VARIABLES)  # nothing outside the contract
 
 
-@pytest.mark.parametrize("form", ["full", "summary", "episode"])
+@pytest.mark.parametrize("form", ["full", "summary", "episode", "sensitivity"])
 def test_the_docs_tables_are_the_schema(form):
     """docs/results.md shows each form's table exactly as :func:`markdown_table` makes it from the schema."""
     page = DOCS.read_text(encoding="utf-8")

@@ -14,7 +14,7 @@ Forms
 ``episode``
     one number per (method, episode) for each claim of the report (in both forms);
 ``sensitivity``
-    what :func:`dualmpc.analysis.sensitivity.add_exact_sensitivity` adds to a full Dataset.
+    what :func:`dualmpc.study.sensitivity.add_exact_sensitivity` adds to a full Dataset.
 
 References
 ----------

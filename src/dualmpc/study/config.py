@@ -9,7 +9,8 @@ A configuration has four tables::
     [prior]    A_offset, B_offset (prior mean = true matrices + offsets), Sigma0_scale
                (Sigma_0 = scale * I), or an explicit theta0 / Sigma0
     [study]    x0, steps, episodes, seed, alpha, eps, methods, belief_form, nonconvex,
-               post_learning, excitation_var, excitation_decay, horizon_max_iter, horizon_tol
+               post_learning, excitation_var, excitation_decay, horizon_max_iter, horizon_tol,
+               divergence_bound, sensitivity
 
 Unknown keys, wrong types and out-of-range values raise :class:`~dualmpc.exceptions.ConfigError`
 (or its siblings) naming the key, what was expected and what was found.
@@ -181,6 +182,8 @@ class RunConfig:
     unless those methods are in ``methods``. ``divergence_bound`` (decision D-DIVERGENCE): an episode
     whose state has ``max_i |x_t[i]|`` above it, or a non-finite entry, is stopped at that ``t`` and
     flagged (``diverged_step``); ``inf`` stops only non-finite states. ``x0`` must lie within it.
+    ``sensitivity`` adds the exact covariance sensitivity ``G_exact`` and Proposition 5.2's flags
+    (decision D-G-EXACT) to the full-form results, computed at every logged belief.
     """
 
     x0: list[float] = field(default_factory=lambda: [0.4, 0.1])
@@ -198,6 +201,7 @@ class RunConfig:
     horizon_max_iter: int = 50
     horizon_tol: float = 1e-8
     divergence_bound: float = DIVERGENCE_BOUND
+    sensitivity: bool = False
 
 
 SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
@@ -358,7 +362,8 @@ _SECTION_DOC = {
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
     "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps, "
     "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings; "
-    "episodes whose state passes divergence_bound (max |x_t[i]|; inf: non-finite only) are stopped and flagged",
+    "episodes whose state passes divergence_bound (max |x_t[i]|; inf: non-finite only) are stopped and flagged; "
+    "sensitivity = true adds the exact covariance sensitivity G_exact (full form)",
 }
 
 

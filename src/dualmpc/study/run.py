@@ -289,6 +289,12 @@ def run_study(
     }
 
     check_attrs_writable({**attrs, "form": "summary", "chunk_episodes": chunk}, names={"seed": "study.seed"})
+    if summary and s.sensitivity:
+        raise OutOfRangeError(
+            "study.sensitivity: expected the full form (G_exact is computed at every logged belief, which the "
+            "summary form does not keep), found summary=True; run the full form (dualmpc paper --full) or "
+            "set study.sensitivity = false"
+        )
     if not summary:
         _check_fits_in_memory(cfg, ep_hi - ep_lo)
         episodes = np.arange(ep_lo, ep_hi)
@@ -298,7 +304,7 @@ def run_study(
         if progress is not None:
             progress(episodes.size, episodes.size)
         attrs["form"] = "full"
-        return build_dataset(
+        ds = build_dataset(
             learn=learn,
             post=post,
             noise=noise,
@@ -311,6 +317,11 @@ def run_study(
             post_E_par=post_E,
             episode_stats=episode_statistics(learn, t_seconds),
         )
+        if s.sensitivity:
+            from dualmpc.study.sensitivity import add_exact_sensitivity
+
+            ds = add_exact_sensitivity(ds, cfg, backend=used)
+        return ds
 
     M, T = len(methods), s.steps
     acc: dict[str, RunningSummary] = {

@@ -384,6 +384,15 @@ def add_exact_sensitivity(
         raise ShapeError(
             f"config: expected n = {x.shape[-1]}, p = {theta.shape[-1]} as in ds, found n = {n}, p = {system.p}"
         )
+    # stopped episodes (D-DIVERGENCE) hold NaN beliefs after their stop: solved at placeholders, blanked below
+    ok = np.isfinite(x).all(axis=-1) & np.isfinite(theta).all(axis=-1) & np.isfinite(Sigma).all(axis=(-2, -1))
+    if "diverged_step" in ds:  # no step is taken from the state of divergence on (its belief there is kept)
+        div = np.asarray(ds["diverged_step"].transpose("method", "episode").values, dtype=np.int64)
+        ok &= np.arange(x.shape[2]) < np.where(div >= 0, div, x.shape[2])[..., None]
+    if not ok.all():
+        x = np.where(ok[..., None], x, 0.0)
+        theta = np.where(ok[..., None], theta, system.theta)
+        Sigma = np.where(ok[..., None, None], Sigma, np.eye(system.p))
     Theta = mat(theta, n)
     res = _dual_sensitivity(
         x,
@@ -404,10 +413,11 @@ def add_exact_sensitivity(
     G_logged = np.asarray(ds["G"].transpose(*dims).values, dtype=float)[:, :, :-1]
 
     def pad_f(a: F64) -> F64:
-        return np.concatenate([a, np.full((*a.shape[:2], 1), np.nan)], axis=2)
+        return np.concatenate([np.where(ok, a, np.nan), np.full((*a.shape[:2], 1), np.nan)], axis=2)
 
     def pad_i(a: B8) -> NDArray[np.int8]:
-        return np.concatenate([a.astype(np.int8), np.full((*a.shape[:2], 1), -1, dtype=np.int8)], axis=2)
+        a8 = np.where(ok, a.astype(np.int8), np.int8(-1)).astype(np.int8)
+        return np.concatenate([a8, np.full((*a.shape[:2], 1), -1, dtype=np.int8)], axis=2)
 
     values: dict[str, Any] = {
         "G_exact": pad_f(res.G_exact),
@@ -425,12 +435,12 @@ def add_exact_sensitivity(
     out.attrs = dict(ds.attrs)
     out.attrs["sensitivity_eps"] = float(s.eps)
     out.attrs["sensitivity_weak_tol"] = float(weak_tol)
-    out.attrs["sensitivity_check_u_dual"] = float(np.max(np.abs(res.u - u_logged), initial=0.0))
+    out.attrs["sensitivity_check_u_dual"] = float(np.max(np.abs(res.u - u_logged)[ok], initial=0.0))
     out.attrs["sensitivity_check_G"] = float(
-        np.max(np.abs(res.G_fd - G_logged) / np.maximum(1.0, np.abs(G_logged)), initial=0.0)
+        np.max((np.abs(res.G_fd - G_logged) / np.maximum(1.0, np.abs(G_logged)))[ok], initial=0.0)
     )
     out.attrs["sensitivity_note"] = (
-        "G_exact and its flags were computed post hoc by dualmpc.analysis.sensitivity.add_exact_sensitivity "
-        "from the logged beliefs"
+        "G_exact and its flags were computed by dualmpc.study.sensitivity.add_exact_sensitivity from the "
+        "logged beliefs (by run_study itself with study.sensitivity = true)"
     )
     return out

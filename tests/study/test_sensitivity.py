@@ -1,4 +1,4 @@
-"""Tests of :mod:`dualmpc.analysis.sensitivity`: the exact covariance sensitivity (eq:Gt as eps -> 0) and its flags.
+"""Tests of :mod:`dualmpc.study.sensitivity`: the exact covariance sensitivity (eq:Gt as eps -> 0) and its flags.
 
 The reference is an independent central finite difference of the dual policy,
 ``||u(1 + h) - u(1 - h)|| / (2 h ||Sigma||_F)`` with ``h = 1e-6``, computed by
@@ -14,11 +14,11 @@ import pytest
 import xarray as xr
 
 import dualmpc as dm
-from dualmpc.analysis.sensitivity import _face_derivative, add_exact_sensitivity, dual_sensitivity
 from dualmpc.model.belief import mat
 from dualmpc.results.schema import SENSITIVITY_VARIABLES
 from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
+from dualmpc.study.sensitivity import _face_derivative, add_exact_sensitivity, dual_sensitivity
 
 S2 = 5e-4
 H_FD = 1e-6
@@ -295,3 +295,38 @@ def test_add_exact_sensitivity_rejects_other_input(study):
         add_exact_sensitivity(summary, cfg)
     with pytest.raises(ResultsError, match=r"\['theta_hat', 'Sigma'\] missing"):
         add_exact_sensitivity(ds.drop_vars(["theta_hat", "Sigma"]), cfg)
+
+
+def test_the_study_adds_the_exact_sensitivity_itself(tmp_path, capsys):
+    """``study.sensitivity`` (and ``dualmpc paper --sensitivity``): the post-hoc variables, in the results file."""
+    from dualmpc.cli import main
+    from dualmpc.exceptions import OutOfRangeError
+    from dualmpc.results.io import read_results
+
+    cfg = paper_config().replace(steps=12, episodes=3)
+    post_hoc = add_exact_sensitivity(run_study(cfg), cfg)
+    direct = run_study(cfg.replace(sensitivity=True))
+    for name in SENSITIVITY_VARIABLES:
+        np.testing.assert_array_equal(direct[name].values, post_hoc[name].values, err_msg=name)
+    with pytest.raises(OutOfRangeError, match=r"^study\.sensitivity: expected the full form"):
+        run_study(cfg.replace(sensitivity=True), summary=True)
+    out = tmp_path / "o"
+    assert main(["paper", "--steps", "12", "--episodes", "3", "--sensitivity", "--out", str(out), "--no-figures"]) == 0
+    ds = read_results(out / "results.nc")
+    assert set(SENSITIVITY_VARIABLES) <= set(ds.data_vars) and "study.sensitivity" not in capsys.readouterr().err
+    np.testing.assert_array_equal(ds["G_exact"].values, post_hoc["G_exact"].values)
+    assert main(["paper", "--steps", "12", "--episodes", "3", "--sensitivity", "--summary", "--out", str(out)]) == 2
+    assert "study.sensitivity: expected the full form" in capsys.readouterr().err
+
+
+def test_stopped_episodes_get_no_sensitivity():
+    """D-DIVERGENCE: the steps after an episode stopped hold NaN (flags -1); the others are computed as always."""
+    cfg = paper_config().replace(steps=30, episodes=4, divergence_bound=0.5, sensitivity=True)
+    ds = run_study(cfg)
+    free = run_study(cfg.replace(divergence_bound=float("inf")))
+    div = ds["diverged_step"].values
+    assert (div >= 0).any() and (div < 0).any()
+    for i, e in np.ndindex(div.shape):
+        t = div[i, e] if div[i, e] >= 0 else 30
+        np.testing.assert_array_equal(ds["G_exact"].values[i, e, :t], free["G_exact"].values[i, e, :t])
+        assert np.isnan(ds["G_exact"].values[i, e, t:]).all() and (ds["nonconvex"].values[i, e, t:] == -1).all()
