@@ -30,10 +30,21 @@ def test_every_contract_variable_is_present_with_its_schema_attributes(ds):
     paper = {"x", "u", "u_ce", "u_dual", "u_dual_eps", "u_oracle", "theta_hat", "Sigma", "S", "G", "E_par",
              "M_orc", "stage_cost", "J_reg", "tr_Sigma", "lambda_min_L", "lambda_min_H", "qp_path_dual"}  # fmt: skip
     assert paper <= set(ds.data_vars)
+    optional = {"theta_true"}  # only in studies with study.true_model = "prior" (checked below)
     for name, var in VARIABLES.items():
+        if name in optional:
+            assert name not in ds
+            continue
         assert ds[name].dims == var.dims, name
         assert ds[name].attrs == var.attrs(), name
     assert set(ds.data_vars) <= set(VARIABLES)  # nothing outside the contract
+
+
+def test_a_prior_drawn_study_stores_its_truths_under_the_contract():
+    prior = run_study(paper_config().replace(steps=5, episodes=2, true_model="prior"))
+    var = VARIABLES["theta_true"]
+    assert prior["theta_true"].dims == var.dims and prior["theta_true"].attrs == var.attrs()
+    assert set(prior.data_vars) <= set(VARIABLES)
 
 
 @pytest.mark.parametrize("form", ["full", "summary", "episode", "sensitivity"])

@@ -75,6 +75,8 @@ def build_dataset(
     put("sqp_iterations", _pad(learn["sqp_iterations"].astype(np.int32), 2, -1))
     put("sqp_residual", _pad(learn["sqp_residual"], 2, np.nan))
     put("w", _pad(noise, 1, np.nan))
+    if "theta_true" in learn:
+        put("theta_true", learn["theta_true"])
     coords: dict[str, Any] = {
         "method": methods,
         "episode": np.arange(E),

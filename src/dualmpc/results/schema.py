@@ -152,6 +152,10 @@ _FULL = [
     _v("full", "x", (*MET, "state"), "true state x_t of the closed loop", "eq:true_sys"),
     _v("full", "u", (*MET, "input"), "applied input u_t (the method's own first MPC input)", "Alg. 1"),
     _v("full", "w", ("episode", "time", "state"), "process noise w_t, shared by every method of an episode", "eq:true_sys"),
+    _v(
+        "full", "theta_true", ("episode", "param"),
+        "the episode's true vec([A B]), drawn from the prior (only with study.true_model = 'prior')", "D-TRUE-MODEL",
+    ),
     _v("full", "u_ce", (*MET, "input"), "CE shadow input pi_CE(x_t, theta_hat_t)", "eq:ce_mpc", "eq:shadow_controls"),
     _v("full", "u_dual", (*MET, "input"), "dual shadow input pi_dual(x_t, theta_hat_t, Sigma_t)", "eq:dual_mpc", "eq:shadow_controls"),
     _v("full", "u_dual_eps", (*MET, "input"), "dual input at the perturbed covariance (1 + eps) Sigma_t", "eq:Gt"),

@@ -143,6 +143,15 @@ def simulate_learning(
         )
     needed = {"ce_excite": "excite", "thompson": "thompson"}
     draws = {} if draws is None else draws
+    if spec.true_model not in ("fixed", "prior"):
+        raise OutOfRangeError(f"true_model: expected 'fixed' or 'prior', found {spec.true_model!r}")
+    if spec.true_model == "prior":
+        want_t = (noise.shape[0], spec.system.p)
+        got_t = None if "true_theta" not in draws else np.shape(draws["true_theta"])
+        if got_t != want_t:
+            raise ShapeError(f"draws['true_theta']: expected shape {want_t} for true_model 'prior', found {got_t}")
+        # per-episode true models: the numpy path (D-TRUE-MODEL)
+        return _simulate_learning_numpy(spec, noise, draws, progress=progress, store_belief=store_belief)
     for mth, key in needed.items():
         if mth in spec.methods:
             want = (noise.shape[0], noise.shape[1], spec.system.m if key == "excite" else spec.system.p)
@@ -215,7 +224,12 @@ def _simulate_learning_numpy(
         tol=spec.horizon_tol,
         nonconvex="raise" if spec.nonconvex == "raise" else "global",
     )
-    theta_star = sysm.theta
+    if spec.true_model == "prior":  # each episode's own true model (D-TRUE-MODEL), shapes (E, ...)
+        theta_star = np.asarray(draws["true_theta"], dtype=float)
+        Th_true = mat(theta_star, n)
+        A_true, B_true = Th_true[..., :n], Th_true[..., n:]
+    else:
+        theta_star = sysm.theta
 
     out: dict[str, F64] = {
         "x": np.empty((M, E, T + 1, n)),
@@ -272,7 +286,10 @@ def _simulate_learning_numpy(
             r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce)
             r_du = dual.solve_model(x, A_hat, B_hat, Sigma, warm_start=ws_du)
             r_de = dual.solve_model(x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, warm_start=ws_de)
-            r_or = oracle(x, warm_start=ws_or)
+            if spec.true_model == "prior":
+                r_or = ce.solve_model(x, A_true, B_true, warm_start=ws_or)  # the oracle: CE with the true model
+            else:
+                r_or = oracle(x, warm_start=ws_or)
             assert r_ce.qp is not None and r_du.qp is not None and r_de.qp is not None and r_or.qp is not None
             ws_ce, ws_du, ws_de, ws_or = r_ce.qp.active, r_du.qp.active, r_de.qp.active, r_or.qp.active
             shadows = {"dual": r_du.u, "ce": r_ce.u, "oracle": r_or.u}
@@ -297,7 +314,10 @@ def _simulate_learning_numpy(
                     out["sqp_status"][i, :, t] = r_hz.status
                     out["sqp_residual"][i, :, t] = r_hz.residual
             w = noise[:, t][None, :, :]
-            x_next = x @ sysm.A.T + u @ sysm.B.T + w
+            if spec.true_model == "prior":
+                x_next = np.einsum("eij,mej->mei", A_true, x) + np.einsum("eij,mej->mei", B_true, u) + w
+            else:
+                x_next = x @ sysm.A.T + u @ sysm.B.T + w
 
             z = np.concatenate([x, u], axis=-1)
             out["u"][:, :, t] = u

@@ -10,7 +10,7 @@ A configuration has four tables::
                (Sigma_0 = scale * I), or an explicit theta0 / Sigma0
     [study]    x0, steps, episodes, seed, alpha, eps, methods, belief_form, nonconvex,
                post_learning, excitation_var, excitation_decay, horizon_max_iter, horizon_tol,
-               divergence_bound, sensitivity
+               divergence_bound, sensitivity, true_model
 
 Unknown keys, wrong types and out-of-range values raise :class:`~dualmpc.exceptions.ConfigError`
 (or its siblings) naming the key, what was expected and what was found.
@@ -183,7 +183,10 @@ class RunConfig:
     whose state has ``max_i |x_t[i]|`` above it, or a non-finite entry, is stopped at that ``t`` and
     flagged (``diverged_step``); ``inf`` stops only non-finite states. ``x0`` must lie within it.
     ``sensitivity`` adds the exact covariance sensitivity ``G_exact`` and Proposition 5.2's flags
-    (decision D-G-EXACT) to the full-form results, computed at every logged belief.
+    (decision D-G-EXACT) to the full-form results, computed at every logged belief. ``true_model``:
+    ``"fixed"`` (the system's ``[A B]`` in every episode, the paper's setting) or ``"prior"`` (each
+    episode's true ``[A B]`` drawn from the prior, decision D-TRUE-MODEL: Bayesian studies, where a
+    method's mean cost is its Bayes risk).
     """
 
     x0: list[float] = field(default_factory=lambda: [0.4, 0.1])
@@ -202,6 +205,7 @@ class RunConfig:
     horizon_tol: float = 1e-8
     divergence_bound: float = DIVERGENCE_BOUND
     sensitivity: bool = False
+    true_model: str = "fixed"
 
 
 SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
@@ -312,6 +316,8 @@ class StudyConfig:
             raise OutOfRangeError(
                 f"study.belief_form: expected 'covariance', 'joseph' or 'information', found {s.belief_form!r}"
             )
+        if s.true_model not in ("fixed", "prior"):
+            raise OutOfRangeError(f"study.true_model: expected 'fixed' or 'prior', found {s.true_model!r}")
         if s.nonconvex not in ("global", "raise", "clip"):
             raise OutOfRangeError(f"study.nonconvex: expected 'global', 'raise' or 'clip', found {s.nonconvex!r}")
         if "dual_horizon" in s.methods and s.nonconvex == "clip":

@@ -35,13 +35,13 @@ from numpy.typing import NDArray
 
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
-from dualmpc.model.belief import Belief, blr_update_unchecked
+from dualmpc.model.belief import Belief, blr_update_unchecked, mat
 from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import Policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.divergence import beyond_bound, blank_learning
-from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise
+from dualmpc.study.noise import LEARN_PHASE, POLICY_STREAM, episode_noise, true_model_draws
 
 __all__ = ["BOX_TOL", "evaluate_policy"]
 
@@ -186,7 +186,13 @@ def evaluate_policy(
     scal = {k: np.full((E, T + 1), nan) for k in ("S", "G", "M_orc", "stage_cost")}
     E_par = np.empty((E, T + 1))
     trS = np.empty((E, T + 1))
-    theta_star = system.theta
+    if s.true_model == "prior":  # each episode's own true model (D-TRUE-MODEL)
+        theta_star = true_model_draws(s.seed, np.arange(E), theta0, Sigma0)
+        Th_true = mat(theta_star, n)
+        A_true, B_true = Th_true[..., :n], Th_true[..., n:]
+        ce_true = CEPolicy(cost)
+    else:
+        theta_star = system.theta
     clipped = np.zeros((E, T + 1), dtype=bool)
     other_clipped = 0
     x0, div = x[0].copy(), np.full(E, -1, dtype=np.int32)
@@ -206,7 +212,7 @@ def evaluate_policy(
         u = _call(pol, x, belief, m, batched, "policy", t, rngs)
         u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs)
         u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy", t, rngs)
-        u_o = oracle(x).u
+        u_o = ce_true.solve_model(x, A_true, B_true).u if s.true_model == "prior" else oracle(x).u
         u, clipped[:, t] = _in_box(u, cost, out_of_box, "policy output u", t)
         u_b, out_b = _in_box(u_b, cost, out_of_box, "blind output u", t)
         u_e, out_e = _in_box(u_e, cost, out_of_box, "policy output u at (1 + eps) Sigma", t)
@@ -217,7 +223,10 @@ def evaluate_policy(
         scal["G"][:, t] = np.linalg.norm(u_e - u, axis=-1) / (s.eps * np.linalg.norm(Sigma, axis=(-2, -1)))  # eq. (25)
         scal["M_orc"][:, t] = np.linalg.norm(u - u_o, axis=-1)  # eq. (27)
         scal["stage_cost"][:, t] = np.einsum("ei,ij,ej->e", x, cost.Q, x) + np.einsum("ei,ij,ej->e", u, cost.R, u)
-        x_next = x @ system.A.T + u @ system.B.T + noise[:, t]
+        if s.true_model == "prior":
+            x_next = np.einsum("eij,ej->ei", A_true, x) + np.einsum("eij,ej->ei", B_true, u) + noise[:, t]
+        else:
+            x_next = x @ system.A.T + u @ system.B.T + noise[:, t]
         theta, Sigma = blr_update_unchecked(
             theta, Sigma, np.concatenate([x, u], axis=-1), x_next, system.sigma_w2, s.belief_form
         )
@@ -248,6 +257,9 @@ def evaluate_policy(
         },
     )
     ds.attrs.update({"config_toml": cfg.to_toml(), "seed": int(s.seed), "blind": "CE MPC" if blind is None else "user"})
+    ds.attrs["true_model"] = s.true_model
+    if s.true_model == "prior":
+        ds["theta_true"] = (("episode", "param"), theta_star)
     ds.attrs["out_of_box"] = out_of_box
     if out_of_box == "clip":
         ds["u_clipped"] = (dims, clipped.astype(np.int8))

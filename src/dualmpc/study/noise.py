@@ -5,7 +5,9 @@ Episode ``e`` of phase ``k`` (0 learning, 1 post-learning) draws from
 ``sqrt(sigma_w2) * standard_normal((T, n))``, so episode ``e`` has the same noise whatever the number
 of episodes, the batch or the chunk it is computed in. The excitation of ``ce_excite`` and the
 posterior samples of ``thompson`` come from streams of their own (``spawn_key = (2, e)`` and
-``(3, e)``), so adding a method changes no other method's numbers.
+``(3, e)``), so adding a method changes no other method's numbers. With ``study.true_model = "prior"``
+episode ``e``'s true parameters are drawn from the prior by a stream of their own, ``(5, e)``
+(:func:`true_model_draws`).
 """
 
 from __future__ import annotations
@@ -21,8 +23,10 @@ __all__ = [
     "LEARN_PHASE",
     "POLICY_STREAM",
     "THOMPSON_STREAM",
+    "TRUE_MODEL_STREAM",
     "episode_noise",
     "method_draws",
+    "true_model_draws",
 ]
 
 F64 = NDArray[np.float64]
@@ -40,6 +44,10 @@ Episode ``e`` has ``SeedSequence(seed, spawn_key=(4, e))``; its step ``t`` draws
 child, ``SeedSequence(seed, spawn_key=(4, e, t))``, so the policy, its covariance-blind counterpart
 and the policy at ``(1 + eps) Sigma`` see the same draws at a step (common random numbers).
 """
+
+
+TRUE_MODEL_STREAM = 5
+"""``spawn_key`` prefix of the true parameters of an episode drawn from the prior (``study.true_model = "prior"``)."""
 
 
 def episode_noise(
@@ -73,4 +81,18 @@ def method_draws(
                 rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(stream, int(e))))
                 arr[i] = rng.standard_normal((steps, width))
             out[name] = arr
+    return out
+
+
+def true_model_draws(seed: int, episodes: Sequence[int] | NDArray[np.integer], theta0: F64, Sigma0: F64) -> F64:
+    """Each episode's true ``theta = vec([A B])`` drawn from the prior ``N(theta0, Sigma0)``, shape (E, p).
+
+    Episode ``e`` draws ``theta0 + C xi`` with ``Sigma0 = C C'`` (Cholesky) and ``xi`` the
+    ``standard_normal(p)`` of ``SeedSequence(seed, spawn_key=(TRUE_MODEL_STREAM, e))``.
+    """
+    C = np.linalg.cholesky(np.asarray(Sigma0, dtype=float))
+    out = np.empty((len(episodes), theta0.shape[-1]))
+    for i, e in enumerate(episodes):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(TRUE_MODEL_STREAM, int(e))))
+        out[i] = theta0 + C @ rng.standard_normal(theta0.shape[-1])
     return out

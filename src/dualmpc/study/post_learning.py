@@ -41,6 +41,7 @@ def simulate_post_learning(
     threads: int | None = None,
     specialize: bool | None = None,
     divergence_bound: float = DIVERGENCE_BOUND,
+    true_models: tuple[F64, F64] | None = None,
 ) -> dict[str, F64]:
     """Post-learning evaluation (D-POST-LEARNING): CE MPC (alpha = 0) with frozen models, no belief update.
 
@@ -67,13 +68,18 @@ def simulate_post_learning(
         As in :func:`simulate_learning` (the work is K x E x T).
     divergence_bound : float
         The bound on ``max_i |x_t[i]|`` beyond which an episode is stopped (``inf``: only non-finite states).
+    true_models : (ndarray, ndarray), optional
+        Each episode's true ``A`` (E, n, n) and ``B`` (E, n, m) (``study.true_model = "prior"``,
+        D-TRUE-MODEL; the numpy path); default: the system's in every episode.
     """
     # a model that is not finite (its learning episode diverged) is not run: the true model stands in, then blanked
     not_run = np.asarray(~(np.isfinite(A_models).all(axis=(-2, -1)) & np.isfinite(B_models).all(axis=(-2, -1))))
     if np.any(not_run):
         A_models = np.where(not_run[..., None, None], system.A, A_models)
         B_models = np.where(not_run[..., None, None], system.B, B_models)
-    if resolve_backend(backend) == "numba":
+    if true_models is not None:
+        out = _simulate_post_learning_numpy(system, cost, A_models, B_models, x0, noise, divergence_bound, true_models)
+    elif resolve_backend(backend) == "numba":
         spz = resolve_specialize(specialize, A_models.shape[0] * A_models.shape[1] * noise.shape[1])
         out = simulate_post_learning_compiled(
             system, cost, A_models, B_models, x0, noise, threads=threads, specialize=spz,
@@ -88,7 +94,14 @@ def simulate_post_learning(
 
 
 def _simulate_post_learning_numpy(
-    system: LinearSystem, cost: MPCCost, A_models: F64, B_models: F64, x0: F64, noise: F64, divergence_bound: float
+    system: LinearSystem,
+    cost: MPCCost,
+    A_models: F64,
+    B_models: F64,
+    x0: F64,
+    noise: F64,
+    divergence_bound: float,
+    true_models: tuple[F64, F64] | None = None,
 ) -> dict[str, F64]:
     """The numpy reference path of :func:`simulate_post_learning` (stopped episodes not yet blanked)."""
     K, E = A_models.shape[:2]
@@ -121,7 +134,11 @@ def _simulate_post_learning_numpy(
         u = r.u
         us[:, :, t] = u
         stage[:, :, t] = stage_cost(x, u, Q=cost.Q, R=cost.R)
-        x = x @ system.A.T + u @ system.B.T + noise[:, t][None]
+        if true_models is None:
+            x = x @ system.A.T + u @ system.B.T + noise[:, t][None]
+        else:
+            A_t, B_t = true_models
+            x = np.einsum("eij,kej->kei", A_t, x) + np.einsum("eij,kej->kei", B_t, u) + noise[:, t][None]
     xs[:, :, T] = x
     stop_diverged(T)
     return {"x": xs, "u": us, "stage_cost": stage, "diverged_step": div}

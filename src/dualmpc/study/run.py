@@ -34,7 +34,7 @@ from dualmpc.results.schema import STEP_SCALARS
 from dualmpc.study.closed_loop import simulate_learning
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.kernels import resolve_specialize
-from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_draws
+from dualmpc.study.noise import EVAL_PHASE, LEARN_PHASE, episode_noise, method_draws, true_model_draws
 from dualmpc.study.post_learning import simulate_post_learning
 from dualmpc.study.spec import LearningSpec
 
@@ -67,6 +67,7 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         horizon_max_iter=s.horizon_max_iter,
         horizon_tol=s.horizon_tol,
         divergence_bound=s.divergence_bound,
+        true_model=s.true_model,
     )
     return system, cost, spec
 
@@ -109,6 +110,8 @@ def _episode_inputs(cfg: StudyConfig, spec: LearningSpec, episodes: NDArray[np.i
     system, s = spec.system, cfg.study
     noise = episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=LEARN_PHASE)
     draws = method_draws(s.seed, episodes, s.steps, system.m, system.p, spec.methods)
+    if s.true_model == "prior":
+        draws["true_theta"] = true_model_draws(s.seed, episodes, spec.theta0, spec.Sigma0)
     eval_noise = (
         episode_noise(s.seed, episodes, s.steps, system.n, system.sigma_w2, phase=EVAL_PHASE)
         if s.post_learning
@@ -128,12 +131,16 @@ def _run_episodes(
     learn = simulate_learning(
         spec, noise, draws=draws, backend=backend, threads=threads, store_belief=store_belief, specialize=specialize
     )
+    if s.true_model == "prior":
+        learn["theta_true"] = draws["true_theta"]
     post = post_E = None
     if s.post_learning:
         assert eval_noise is not None
         E = episodes.size
-        thetas = np.concatenate([learn["theta_final"], np.broadcast_to(system.theta, (1, E, system.p))], axis=0)
+        truth = draws["true_theta"] if s.true_model == "prior" else np.broadcast_to(system.theta, (E, system.p))
+        thetas = np.concatenate([learn["theta_final"], truth[None]], axis=0)
         Theta = mat(thetas, n)
+        true_models = (Theta[-1, :, :, :n], Theta[-1, :, :, n:]) if s.true_model == "prior" else None
         post = simulate_post_learning(
             system,
             cost,
@@ -145,8 +152,9 @@ def _run_episodes(
             threads=threads,
             specialize=specialize,
             divergence_bound=spec.divergence_bound,
+            true_models=true_models,
         )
-        post_E = np.linalg.norm(thetas - system.theta, axis=-1)
+        post_E = np.linalg.norm(thetas - truth, axis=-1)
     return learn, noise, post, post_E
 
 
@@ -286,6 +294,7 @@ def run_study(
         "theta_star": system.theta.tolist(),
         "backend": used,
         "divergence_bound": float(s.divergence_bound),
+        "true_model": s.true_model,
     }
 
     check_attrs_writable({**attrs, "form": "summary", "chunk_episodes": chunk}, names={"seed": "study.seed"})

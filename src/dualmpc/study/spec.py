@@ -36,3 +36,5 @@ class LearningSpec:
     horizon_tol: float = 1e-8
     divergence_bound: float = DIVERGENCE_BOUND
     """Episodes whose state leaves ``max_i |x_t[i]| <= divergence_bound`` are stopped (D-DIVERGENCE)."""
+    true_model: str = "fixed"
+    """``"fixed"``: the system's model in every episode; ``"prior"``: drawn per episode (``draws["true_theta"]``)."""
