@@ -2,14 +2,17 @@
 
 Every claim is tested on paired episode statistics ``d_e`` (the same noise drives every
 method in an episode, so differences are paired). The report gives the mean of ``d_e`` with
-a 95% Student-t interval and the number of episodes in which the claimed direction holds
-("wins"). Verdicts:
+a 95% Student-t interval, the median with a 95% bootstrap interval, the one-sided p-values of
+the sign and the Wilcoxon signed-rank tests and the number of episodes in which the claimed
+direction holds ("wins"); the verdict is the rule of :func:`dualmpc.analysis.stats.paired_verdict`:
 
-* **reproduced**: the 95% interval lies entirely on the claimed side;
-* **not reproduced (opposite)**: the interval lies entirely on the other side;
-* **inconclusive**: the interval contains the threshold (or fewer than 2 episodes);
-* **mixed**: the interval lies on one side but the majority of episodes on the other (a
-  heavy tail drives the mean; the median is shown beside it).
+* **reproduced**: the sign and Wilcoxon tests reject at 0.05 (one-sided) on the claimed side,
+  the bootstrap interval of the median lies on it, and the mean's t-interval does not lie on
+  the other side;
+* **not reproduced (opposite)**: the same on the other side;
+* **mixed**: the mean's t-interval lies on one side, the location (the tests above, or without
+  them the majority of episodes) on the other (a heavy tail drives the mean);
+* **inconclusive**: everything else (or fewer than 2 episodes).
 
 "wins" counts the episodes (with a finite statistic) on the claimed side.
 
@@ -24,16 +27,20 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.special
 import xarray as xr
 
 from dualmpc._codes import DIVERGED_NOT_RUN
+from dualmpc.analysis import stats
+from dualmpc.analysis.stats import PairedTest, paired_verdict
+from dualmpc.analysis.stats import t_interval as t_interval  # re-exported: it was defined here
+from dualmpc.exceptions import OutOfRangeError
 
 __all__ = [
     "BASELINES",
     "Claim",
     "Comparison",
     "compare_methods",
+    "difference_verdict",
     "evaluate_claims",
     "render_comparisons",
     "render_markdown",
@@ -64,6 +71,17 @@ class Claim:
     verdict: str
     unit: str = ""
     median: float = float("nan")
+    # the location tests and bootstrap intervals of D-CLAIM-STATS (one-sided p-values; see PairedTest)
+    ties: int = 0
+    p_sign: float = float("nan")
+    p_sign_opposite: float = float("nan")
+    p_wilcoxon: float = float("nan")
+    p_wilcoxon_opposite: float = float("nan")
+    wilcoxon_exact: bool = False
+    boot_mean_low: float = float("nan")
+    boot_mean_high: float = float("nan")
+    boot_median_low: float = float("nan")
+    boot_median_high: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         """Plain mapping (for JSON or tables)."""
@@ -91,11 +109,75 @@ class Comparison:
     median: float
     lower: int  # episodes in which ``method`` has the lower value
     episodes: int
-    verdict: str  # "lower", "higher" (95% interval below / above 0), "no clear difference", or mixed
+    verdict: str  # "lower", "higher", "no clear difference", or mixed: difference_verdict of the paired test
+    # one-sided p-values for "lower" (p_sign, p_wilcoxon) and for "higher" (*_higher); bootstrap intervals
+    p_sign: float = float("nan")
+    p_sign_higher: float = float("nan")
+    p_wilcoxon: float = float("nan")
+    p_wilcoxon_higher: float = float("nan")
+    boot_mean_low: float = float("nan")
+    boot_mean_high: float = float("nan")
+    boot_median_low: float = float("nan")
+    boot_median_high: float = float("nan")
 
     def as_dict(self) -> dict[str, Any]:
         """Plain mapping (for JSON or tables)."""
         return dict(self.__dict__)
+
+
+_CLAIM_VERDICT = {
+    stats.CLAIMED: REPRODUCED,
+    stats.OPPOSITE: OPPOSITE,
+    stats.MIXED: MIXED,
+    stats.INCONCLUSIVE: INCONCLUSIVE,
+}
+
+
+def difference_verdict(test: PairedTest) -> str:
+    """The verdict of a paired difference ``d = a - b`` tested with ``direction="<"``, in words.
+
+    Parameters
+    ----------
+    test : PairedTest
+        From :func:`~dualmpc.analysis.stats.paired_verdict` with ``direction="<"``.
+
+    Returns
+    -------
+    str
+        :data:`LOWER` (``a`` lower), :data:`HIGHER`, :data:`MIXED` or :data:`NO_DIFFERENCE`.
+    """
+    if test.direction != "<":
+        raise OutOfRangeError(f"test.direction: expected '<' (d = a - b tested for lower), found {test.direction!r}")
+    return {
+        stats.CLAIMED: LOWER,
+        stats.OPPOSITE: HIGHER,
+        stats.MIXED: MIXED,
+        stats.INCONCLUSIVE: NO_DIFFERENCE,
+    }[test.verdict]
+
+
+def _comparison(method: str, against: str, statistic: str, d: np.ndarray) -> Comparison:
+    t = paired_verdict(d, "<", 0.0, name=f"compare:{method}-{against}:{statistic}")
+    return Comparison(
+        method,
+        against,
+        statistic,
+        t.mean,
+        t.ci_low,
+        t.ci_high,
+        t.median,
+        t.wins,
+        t.n,
+        difference_verdict(t),
+        t.p_sign,
+        t.p_sign_opposite,
+        t.p_wilcoxon,
+        t.p_wilcoxon_opposite,
+        t.boot_mean_low,
+        t.boot_mean_high,
+        t.boot_median_low,
+        t.boot_median_high,
+    )
 
 
 _COMPARED = (
@@ -114,6 +196,18 @@ def compare_methods(ds: xr.Dataset) -> list[Comparison]:
     cost, ``tr Sigma`` and ``E_par`` at ``t = T``, the time-mean oracle mismatch and, where
     the post-learning evaluation was run, the post-learning cost of the learned models.
     Works on both result forms (it reads the ``ep_*`` statistics).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A results Dataset.
+
+    Returns
+    -------
+    list of Comparison
+        ``d = method - against`` tested by :func:`~dualmpc.analysis.stats.paired_verdict`
+        (``direction="<"``, the name ``"compare:{method}-{against}:{statistic}"`` seeds its
+        bootstrap); the verdict in words by :func:`difference_verdict`.
     """
     methods = [str(x) for x in ds["method"].values]
     models = [str(x) for x in ds["model"].values] if "model" in ds.coords else []
@@ -133,17 +227,7 @@ def compare_methods(ds: xr.Dataset) -> list[Comparison]:
                     )
                 )
             for desc, d in rows:
-                mean, lo, hi = t_interval(d)
-                finite = d[np.isfinite(d)]
-                lower = int(np.sum(finite < 0))
-                if not np.isfinite(lo) or lo <= 0.0 <= hi:
-                    verdict = NO_DIFFERENCE
-                elif hi < 0.0:
-                    verdict = LOWER if 2 * lower > finite.size else MIXED
-                else:
-                    verdict = HIGHER if 2 * lower < finite.size else MIXED
-                median = float(np.median(finite)) if finite.size else float("nan")
-                out.append(Comparison(mth, ref, desc, mean, lo, hi, median, lower, int(finite.size), verdict))
+                out.append(_comparison(mth, ref, desc, d))
     return out
 
 
@@ -166,14 +250,28 @@ def _sqp_lines(ds: xr.Dataset) -> list[str]:
 
 def render_comparisons(rows: list[Comparison]) -> str:
     """The comparisons as a plain-text table for the terminal."""
-    table = [("method - against", "statistic", "mean [95% CI]", "lower", "verdict")]
+    table = [
+        (
+            "method - against",
+            "statistic",
+            "mean [95% CI]",
+            "median [boot CI]",
+            "lower",
+            "p sign <|>",
+            "p W <|>",
+            "verdict",
+        )
+    ]
     for c in rows:
         table.append(
             (
                 f"{c.method} - {c.against}",
                 c.statistic,
                 f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}]",
+                f"{_fmt(c.median)} [{_fmt(c.boot_median_low)}, {_fmt(c.boot_median_high)}]",
                 f"{c.lower}/{c.episodes}",
+                f"{_p(c.p_sign)}|{_p(c.p_sign_higher)}",
+                f"{_p(c.p_wilcoxon)}|{_p(c.p_wilcoxon_higher)}",
                 c.verdict,
             )
         )
@@ -191,34 +289,34 @@ def _text_table(rows: Sequence[Sequence[str]]) -> str:
     return "\n".join(out)
 
 
-def t_interval(d: np.ndarray) -> tuple[float, float, float]:
-    d = d[np.isfinite(d)]
-    mean = float(np.mean(d)) if d.size else float("nan")
-    if d.size < 2:
-        return mean, float("nan"), float("nan")
-    # the Student-t quantile (what scipy.stats.t.ppf computes; scipy.special alone imports in a third of the time)
-    half = float(scipy.special.stdtrit(d.size - 1, 0.975) * np.std(d, ddof=1) / np.sqrt(d.size))
-    return mean, mean - half, mean + half
-
-
 def _claim(
     key: str, quote: str, statistic: str, d: np.ndarray, direction: str, threshold: float = 0.0, unit: str = ""
 ) -> Claim:
-    d = np.asarray(d, dtype=float)
-    mean, lo, hi = t_interval(d)
-    finite = d[np.isfinite(d)]
-    wins = int(np.sum(finite < threshold)) if direction == "<" else int(np.sum(finite > threshold))
-    median = float(np.median(finite)) if finite.size else float("nan")
-    if not np.isfinite(lo):
-        verdict = INCONCLUSIVE
-    elif (direction == "<" and hi < threshold) or (direction == ">" and lo > threshold):
-        verdict = REPRODUCED if 2 * wins > finite.size else MIXED
-    elif (direction == "<" and lo > threshold) or (direction == ">" and hi < threshold):
-        verdict = OPPOSITE if 2 * wins < finite.size else MIXED
-    else:
-        verdict = INCONCLUSIVE
+    t = paired_verdict(np.asarray(d, dtype=float).ravel(), direction, threshold, name=f"claim:{key}")
     return Claim(
-        key, quote, statistic, direction, threshold, mean, lo, hi, wins, int(finite.size), verdict, unit, median
+        key,
+        quote,
+        statistic,
+        direction,
+        threshold,
+        t.mean,
+        t.ci_low,
+        t.ci_high,
+        t.wins,
+        t.n,
+        _CLAIM_VERDICT[t.verdict],
+        unit,
+        t.median,
+        t.ties,
+        t.p_sign,
+        t.p_sign_opposite,
+        t.p_wilcoxon,
+        t.p_wilcoxon_opposite,
+        t.wilcoxon_exact,
+        t.boot_mean_low,
+        t.boot_mean_high,
+        t.boot_median_low,
+        t.boot_median_high,
     )
 
 
@@ -404,6 +502,13 @@ def _fmt(x: float) -> str:
     return f"{x:.4g}"
 
 
+def _p(p: float) -> str:
+    """A p-value in two significant digits."""
+    if not np.isfinite(p):
+        return "n/a"
+    return f"{p:.2g}"
+
+
 def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
     """Convexity and certificate facts of the run for the report (either result form)."""
     out: dict[str, Any] = {}
@@ -501,19 +606,29 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
     if command:
         lines += [f"Made by: `{command}`", ""]
     lines += [
-        "Each statistic is paired over episodes (common noise). Interval: 95% Student-t. "
-        "Verdict 'reproduced' needs the whole interval on the claimed side of the threshold.",
+        "Each statistic is paired over episodes (common noise). Mean with a 95% Student-t interval; median with "
+        f"a 95% percentile bootstrap interval ({stats.BOOTSTRAP_RESAMPLES} resamples, seeded by the claim's name); "
+        "one-sided p-values of the exact sign test and of the Wilcoxon signed-rank test (exact up to "
+        f"{stats.WILCOXON_EXACT_MAX} episodes without ties, else normal), for the claimed side / the other side. "
+        f"Verdict (D-CLAIM-STATS): 'reproduced' when both tests give p < {stats.ALPHA:g} on the claimed side and the "
+        "median's interval lies there too, unless the mean's interval lies on the other side ('mixed'); "
+        "'opposite' likewise on the other side; 'mixed' also when the mean's interval and most episodes lie on "
+        "different sides; else 'inconclusive'. Per claim, not corrected for the number of claims.",
         "",
-        "| claim | statistic | claimed | mean | 95% CI | median | wins | verdict |",
-        "|---|---|---|---|---|---|---|---|",
+        "| claim | statistic | claimed | mean | 95% CI | median | median boot CI | wins | p sign | p Wilcoxon "
+        "| verdict |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in claims:
         if c.verdict == SKIPPED:
-            lines.append(f"| {c.quote} | {c.statistic} | | | | | | {c.verdict} |")
+            lines.append(f"| {c.quote} | {c.statistic} | | | | | | | | | {c.verdict} |")
             continue
         lines.append(
             f"| {c.quote} | {c.statistic} | {c.direction} {c.threshold:g} | {_fmt(c.mean)} | "
-            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.median)} | {c.wins}/{c.episodes} | **{c.verdict}** |"
+            f"[{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | {_fmt(c.median)} | "
+            f"[{_fmt(c.boot_median_low)}, {_fmt(c.boot_median_high)}] | {c.wins}/{c.episodes} | "
+            f"{_p(c.p_sign)} / {_p(c.p_sign_opposite)} | {_p(c.p_wilcoxon)} / {_p(c.p_wilcoxon_opposite)} | "
+            f"**{c.verdict}** |"
         )
     diag = diagnostics(ds)
     lines += ["", "## Convexity and certificates", ""]
@@ -557,16 +672,21 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             "",
             "CE with excitation noise (`ce_excite`), Thompson-sampling MPC (`thompson`) and the dual MPC with the "
             "covariance propagated over the horizon (`dual_horizon`), each against the paper's dual and CE MPC. "
-            "Paired over episodes (d = method minus the other); 'lower' and 'higher' need the whole 95% interval "
-            "on one side of 0; 'lower' in the last column counts the episodes in which the method's value is lower.",
+            "Paired over episodes (d = method minus the other), by the same rule as the claims with the claimed "
+            "side 'lower' (d < 0): 'lower' / 'higher' when both location tests and the median's bootstrap interval "
+            "agree on that side and the mean's interval does not lie on the other; p-values for lower / higher; "
+            "'lower' in its column counts the episodes in which the method's value is lower.",
             "",
-            "| method | against | statistic | mean | 95% CI | median | lower | verdict |",
-            "|---|---|---|---|---|---|---|---|",
+            "| method | against | statistic | mean | 95% CI | median | median boot CI | lower | p sign | p Wilcoxon "
+            "| verdict |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for cmp in comparisons:
             lines.append(
                 f"| {cmp.method} | {cmp.against} | {cmp.statistic} | {_fmt(cmp.mean)} | [{_fmt(cmp.ci_low)}, {_fmt(cmp.ci_high)}] "
-                f"| {_fmt(cmp.median)} | {cmp.lower}/{cmp.episodes} | **{cmp.verdict}** |"
+                f"| {_fmt(cmp.median)} | [{_fmt(cmp.boot_median_low)}, {_fmt(cmp.boot_median_high)}] "
+                f"| {cmp.lower}/{cmp.episodes} | {_p(cmp.p_sign)} / {_p(cmp.p_sign_higher)} "
+                f"| {_p(cmp.p_wilcoxon)} / {_p(cmp.p_wilcoxon_higher)} | **{cmp.verdict}** |"
             )
         sqp = _sqp_lines(ds)
         if sqp:
@@ -589,17 +709,33 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
 
 
 def render_table(claims: list[Claim]) -> str:
-    """A compact plain-text table for the terminal."""
-    rows = [("claim", "mean [95% CI]", "wins", "verdict")]
+    """A compact plain-text table for the terminal.
+
+    Parameters
+    ----------
+    claims : list of Claim
+        From :func:`evaluate_claims`.
+
+    Returns
+    -------
+    str
+        One row per claim: mean with its t-interval and the claimed side, median with its
+        bootstrap interval, wins, the one-sided p-values (claimed side) of the sign and Wilcoxon
+        ("W") tests, and the verdict.
+    """
+    rows = [("claim", "mean [95% CI]", "median [boot CI]", "wins", "p sign", "p W", "verdict")]
     for c in claims:
         if c.verdict == SKIPPED:
-            rows.append((c.key, "", "", c.verdict))
+            rows.append((c.key, "", "", "", "", "", c.verdict))
         else:
             rows.append(
                 (
                     c.key,
                     f"{_fmt(c.mean)} [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] ({c.direction}{c.threshold:g})",
+                    f"{_fmt(c.median)} [{_fmt(c.boot_median_low)}, {_fmt(c.boot_median_high)}]",
                     f"{c.wins}/{c.episodes}",
+                    _p(c.p_sign),
+                    _p(c.p_wilcoxon),
                     c.verdict,
                 )
             )
