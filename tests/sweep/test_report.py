@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
+import scipy.stats
+import xarray as xr
 from matplotlib.figure import Figure
 
 from dualmpc.plots.sweep import fig_alpha_sweep, is_alpha_sweep, save_alpha_figure
@@ -18,13 +22,60 @@ def test_report_and_comparisons(alpha_ds):
     assert (cmp["ci_low"].values <= cmp["mean"].values).all() and (cmp["mean"].values <= cmp["ci_high"].values).all()
     np.testing.assert_array_equal(cmp["wins"].values, (d < 0).sum(axis=-1))
     where = where_dual_beats_ce(alpha_ds)
-    assert where["significant"] == [
+    assert where["t_interval"] == [
         float(a) for a, hi in zip(alpha_ds["alpha"].values, cmp["ci_high"].values, strict=True) if hi < 0
     ]
+    # 4 episodes: no one-sided p of the sign or Wilcoxon test can be below 1/16, so no point is "lower"
+    assert (cmp["p_sign"].values >= 1 / 16).all() and where["significant"] == []
     text = render_sweep_report(alpha_ds, command="dualmpc sweep ...")
     assert "## Where dual beats CE" in text and "Status: complete; 3 of 3 units" in text
     assert "Cumulative cost (J_reg at T-1)" in text and "Post-learning cost" in text
     assert text.count("\n| ") == 4  # header and three points
+    assert "| p sign / W | verdict |" in text and "verdict 'lower' (D-CLAIM-STATS)" in text
+
+
+def _synthetic_sweep() -> xr.Dataset:
+    """Three alpha points, 20 episodes: dual lower in 20/20 with a heavy tail, symmetric noise, dual higher."""
+    rng = np.random.default_rng(11)
+    ce = rng.uniform(10.0, 20.0, (3, 20))
+    lower = -np.abs(rng.normal(1.0, 0.2, 20))
+    lower[5] = -900.0  # one tail: the t-interval of the mean straddles 0
+    noise = rng.normal(0.0, 1.0, 10)
+    diffs = np.stack([lower, np.concatenate([noise, -noise]), np.abs(rng.normal(1.0, 0.2, 20))])
+    dual = ce + diffs
+    data = np.stack([dual, ce], axis=1)  # (alpha, method, episode)
+    ds = xr.Dataset(
+        {"ep_J_final": (("alpha", "method", "episode"), data)},
+        coords={"alpha": [0.1, 1.0, 10.0], "method": ["dual", "ce"], "episode": np.arange(20)},
+    )
+    ds.attrs["point_dims"] = json.dumps(["alpha"])
+    return ds
+
+
+def test_compare_points_uses_the_verdict_rule():
+    ds = _synthetic_sweep()
+    cmp = compare_points(ds)
+    d = (ds["ep_J_final"].sel({"method": "dual"}) - ds["ep_J_final"].sel({"method": "ce"})).values
+    assert list(cmp["verdict"].values) == ["lower", "no clear difference", "higher"]
+    assert cmp["ci_low"].values[0] < 0 < cmp["ci_high"].values[0]  # the t-interval alone would not say lower
+    for i in range(3):
+        for alt, sign, wil in (("less", "p_sign", "p_wilcoxon"), ("greater", "p_sign_higher", "p_wilcoxon_higher")):
+            k = int(np.sum(d[i] < 0)) if alt == "less" else int(np.sum(d[i] > 0))
+            # exact binomial and exact signed-rank sums: equal to rounding
+            np.testing.assert_allclose(
+                cmp[sign].values[i], scipy.stats.binomtest(k, 20, 0.5, alternative="greater").pvalue, rtol=1e-12
+            )
+            # the symmetric point's |d| come in tied pairs: the normal approximation with the tie correction
+            kw = (
+                {"method": "exact"} if np.unique(np.abs(d[i])).size == 20 else {"method": "approx", "correction": False}
+            )
+            ref = scipy.stats.wilcoxon(d[i], alternative=alt, **kw).pvalue
+            np.testing.assert_allclose(cmp[wil].values[i], ref, rtol=1e-10)
+    assert cmp["boot_median_high"].values[0] < 0 < cmp["boot_median_low"].values[2]
+    np.testing.assert_allclose(cmp["median"].values, np.median(d, axis=-1), rtol=1e-15)
+    assert compare_points(ds).identical(cmp)  # the bootstrap is seeded: reproducible
+    where = where_dual_beats_ce(ds)
+    assert where == {"significant": [0.1], "t_interval": [], "mean": [0.1]}
 
 
 def test_compare_points_pairs_any_two_methods_or_models(alpha_ds):
