@@ -19,6 +19,7 @@ from dualmpc.analysis.stats import (
     bootstrap_seed,
     paired_verdict,
     sign_test,
+    t_interval,
     wilcoxon_test,
 )
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
@@ -209,3 +210,26 @@ def test_stats_keeps_scipy_stats_out_of_the_import_path():
     code = "import sys, dualmpc.analysis.report, dualmpc.sweep.report; print('scipy.stats' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_large_samples_use_the_order_statistic_interval_of_the_median():
+    """Above BOOTSTRAP_MAX_N values: the t-interval and the exact distribution-free interval of the median."""
+    from dualmpc.analysis.stats import BOOTSTRAP_MAX_N
+
+    x = np.random.default_rng(3).standard_t(2, BOOTSTRAP_MAX_N + 1001)
+    ml, mh, dl, dh = bootstrap_intervals(x, name="big")
+    _m, tl, th = t_interval(x)
+    assert (ml, mh) == (tl, th)
+    xs, n = np.sort(x), x.size
+    # brute force: the largest l with P(Bin(n, 1/2) < l) <= 0.025, interval [x_(l), x_(n+1-l)] (1-based)
+    cdf = scipy.stats.binom.cdf(np.arange(n), n, 0.5)
+    ell = int(np.flatnonzero(cdf <= 0.025)[-1]) + 1  # P(Bin <= l - 1) <= 0.025
+    assert (dl, dh) == (xs[ell - 1], xs[n - ell])
+    # coverage of the median of the law (0 for Student-t) by such intervals: at least about 95%
+    hits = sum(
+        bootstrap_intervals(np.random.default_rng(s).standard_t(2, BOOTSTRAP_MAX_N + 1), name="c")[2]
+        <= 0.0
+        <= bootstrap_intervals(np.random.default_rng(s).standard_t(2, BOOTSTRAP_MAX_N + 1), name="c")[3]
+        for s in range(200)
+    )
+    assert hits >= 180

@@ -44,6 +44,7 @@ from dualmpc.results.episodes import rankdata
 
 __all__ = [
     "ALPHA",
+    "BOOTSTRAP_MAX_N",
     "BOOTSTRAP_RESAMPLES",
     "BOOTSTRAP_SEED",
     "CLAIMED",
@@ -68,6 +69,10 @@ BOOTSTRAP_RESAMPLES = 2000
 
 BOOTSTRAP_SEED = 20261218
 """Root entropy of every bootstrap draw; the statistic's name adds the rest (:func:`bootstrap_seed`)."""
+
+BOOTSTRAP_MAX_N = 5000
+"""Above this many values, no resampling: the t-interval stands for the mean's and the distribution-free
+order-statistic interval (exact binomial coverage) for the median's (:func:`bootstrap_intervals`)."""
 
 WILCOXON_EXACT_MAX = 50
 """Up to this many non-zero differences without ties, the Wilcoxon p-value is exact."""
@@ -262,6 +267,13 @@ def wilcoxon_test(d: Any, direction: str, threshold: float = 0.0) -> tuple[float
     return (p_low, p_high, exact) if direction == "<" else (p_high, p_low, exact)
 
 
+def _t_at(x: np.ndarray, confidence: float) -> tuple[float, float, float]:
+    """Mean and Student-t interval of ``x`` (finite, n >= 2) at another ``confidence``."""
+    mean = float(np.mean(x))
+    half = float(scipy.special.stdtrit(x.size - 1, 0.5 + confidence / 2.0) * np.std(x, ddof=1) / np.sqrt(x.size))
+    return mean, mean - half, mean + half
+
+
 def bootstrap_seed(name: str) -> np.random.SeedSequence:
     """The seed sequence of a statistic's bootstrap: ``SeedSequence([BOOTSTRAP_SEED, *words])``.
 
@@ -312,6 +324,15 @@ def bootstrap_intervals(
     -------
     mean_low, mean_high, median_low, median_high : float
         ``nan`` below 2 finite values.
+
+    Notes
+    -----
+    Resampling costs ``resamples * n`` draws, seconds per statistic at ``n = 10^5``. Above
+    :data:`BOOTSTRAP_MAX_N` values nothing is resampled: the mean's interval is the Student-t one
+    (:func:`t_interval`; the central limit theorem makes the bootstrap's the same there) and the
+    median's is the distribution-free order-statistic interval ``[x_(l), x_(n+1-l)]`` with the largest
+    ``l`` such that ``P(Binomial(n, 1/2) < l) <= (1 - confidence) / 2`` (coverage at least
+    ``confidence`` for any continuous distribution).
     """
     if isinstance(resamples, bool) or not isinstance(resamples, (int, np.integer)) or resamples < 100:
         raise OutOfRangeError(f"resamples: expected an integer >= 100, found {resamples!r}")
@@ -324,6 +345,14 @@ def bootstrap_intervals(
         nan = float("nan")
         return nan, nan, nan, nan
     xs = np.sort(x)
+    if n > BOOTSTRAP_MAX_N:
+        _mean, t_lo, t_hi = t_interval(x) if confidence == CONFIDENCE else _t_at(x, confidence)
+        tail = (1.0 - confidence) / 2.0
+        # P(Binomial(n, 1/2) <= l - 1) for l = 1 .. n // 2; the largest l whose value is <= tail
+        cdf = scipy.special.bdtr(np.arange(n // 2), n, 0.5)
+        ok = np.flatnonzero(cdf <= tail)
+        lo_i = int(ok[-1]) if ok.size else 0  # 0-based index of x_(l)
+        return float(t_lo), float(t_hi), float(xs[lo_i]), float(xs[n - 1 - lo_i])
     k = n // 2
     means = np.empty(int(resamples))
     medians = np.empty(int(resamples))
