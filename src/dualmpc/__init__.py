@@ -27,6 +27,15 @@ from dualmpc.exceptions import (
     UncertifiedSolutionError,
     UnknownKeywordError,
 )
+from dualmpc.model.bayes import (
+    BayesDPSolution,
+    DPGrid,
+    ScalarGainProblem,
+    refinement_study,
+    riccati_cost,
+    simulate_bayes_policy,
+    solve_bayes_dp,
+)
 from dualmpc.model.belief import (
     Belief,
     blr_update,
@@ -58,6 +67,7 @@ from dualmpc.model.systems import (
 )
 from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
+from dualmpc.policies.bayes import BayesOptimalPolicy
 from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
@@ -212,6 +222,15 @@ __all__ = [
     "HorizonResult",
     "horizon_objective",
     "predict_covariances",
+    # the Bayes-optimal dual controller of the scalar unknown-gain problem (dynamic programming)
+    "ScalarGainProblem",
+    "DPGrid",
+    "BayesDPSolution",
+    "solve_bayes_dp",
+    "riccati_cost",
+    "simulate_bayes_policy",
+    "refinement_study",
+    "BayesOptimalPolicy",
     # metrics
     "separation_gap",
     "covariance_sensitivity",

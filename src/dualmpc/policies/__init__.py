@@ -8,17 +8,20 @@ One concept per module:
 * :mod:`dualmpc.policies.exploration`: CE with excitation and Thompson sampling (``D-BASELINES``);
 * :mod:`dualmpc.policies.horizon`: the dual MPC with the covariance propagated over the horizon
   (``D-HORIZON-SQP``);
+* :mod:`dualmpc.policies.bayes`: the Bayes-optimal dual controller of the scalar unknown-gain problem (DP);
 * :mod:`dualmpc.policies.check`: :func:`check_policy`, the protocol's checks.
 """
 
 from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
+from dualmpc.policies.bayes import BayesOptimalPolicy
 from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
 
 __all__ = [
+    "BayesOptimalPolicy",
     "CEPolicy",
     "DualPolicy",
     "ExcitedCEPolicy",
