@@ -15,7 +15,7 @@ from typing import Any
 
 from dualmpc._files import check_writable_folder, remove_stale_temps, signal_handler, write_text_atomic
 from dualmpc._runtime import default_threads
-from dualmpc.exceptions import DualMPCError, Terminated
+from dualmpc.exceptions import ConfigError, DualMPCError, Terminated
 
 __all__ = ["main"]
 
@@ -33,6 +33,19 @@ def _positive_int(name: str) -> Any:
         return value
 
     return parse
+
+
+def _sizes(text: str) -> list[tuple[int, int]]:
+    """``"2x1,3x2"`` -> ``[(2, 1), (3, 2)]`` (the --sizes of the many_systems preset)."""
+    out = []
+    for part in text.split(","):
+        n, sep, m = part.strip().partition("x")
+        if not sep or not n.isdigit() or not m.isdigit() or int(n) < 1 or int(m) < 1:
+            raise argparse.ArgumentTypeError(
+                f"--sizes: expected NxM[,NxM...] with positive integers (e.g. 2x1,3x2), found {text!r}"
+            )
+        out.append((int(n), int(m)))
+    return out
 
 
 def _nonneg_int(name: str) -> Any:
@@ -118,7 +131,25 @@ def _parser() -> argparse.ArgumentParser:
     )
     what = sw.add_mutually_exclusive_group(required=True)
     what.add_argument("--config", type=Path, help="sweep TOML: study tables plus a [sweep] table")
-    what.add_argument("--preset", choices=("alpha",), help="built-in sweep: alpha = 1e-6 .. 1 (13 log-spaced values)")
+    what.add_argument(
+        "--preset",
+        choices=("alpha", "many_systems"),
+        help="built-in sweep: alpha = 1e-6 .. 1 (13 log-spaced values), or many_systems (K random systems, each "
+        "at 0.1, 0.5, 0.9 of its largest convex alpha and at alpha = 1)",
+    )
+    sw.add_argument(
+        "--systems", type=_positive_int("--systems"), help="many_systems: the number K of random systems (default 100)"
+    )
+    sw.add_argument(
+        "--sizes",
+        type=_sizes,
+        help="many_systems: the (n, m) mix, cycled over the systems, as NxM[,NxM...] (default 2x1,3x2)",
+    )
+    sw.add_argument(
+        "--system-seed",
+        type=_nonneg_int("--system-seed"),
+        help="many_systems: root seed of the systems and of the studies' noise (default 0)",
+    )
     sw.add_argument("--episodes", type=_positive_int("--episodes"), help="episodes E of every point's study")
     sw.add_argument("--steps", type=_positive_int("--steps"), help="time steps T of every point's study")
     sw.add_argument("--chunk-episodes", type=_positive_int("--chunk-episodes"), help="episodes per work unit")
@@ -219,13 +250,29 @@ def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
         check_scheduler,
         collect_sweep,
         load_sweep_config,
+        many_systems_preset,
         render_sweep_report,
         run_sweep,
     )
 
     t_start = time.perf_counter()
-    sweep = load_sweep_config(args.config) if args.config is not None else alpha_preset()
+    given = [opt for opt, key in (("--systems", "systems"), ("--sizes", "sizes"), ("--system-seed", "system_seed"))
+             if getattr(args, key) is not None]  # fmt: skip
+    if given and args.preset != "many_systems":
+        raise ConfigError(f"{given[0]}: expected only with --preset many_systems, found it with "
+                          f"{'--preset ' + args.preset if args.preset else '--config'}")  # fmt: skip
+    if args.config is not None:
+        sweep = load_sweep_config(args.config)
+    elif args.preset == "many_systems":
+        opts = {k: getattr(args, a) for k, a in (("systems", "systems"), ("sizes", "sizes"), ("seed", "system_seed"))
+                if getattr(args, a) is not None}  # fmt: skip
+        # --episodes and --steps go in here, so that the base config is built once
+        sweep = many_systems_preset(episodes=args.episodes, steps=args.steps, **opts)
+    else:
+        sweep = alpha_preset()
     changes = {k: getattr(args, k) for k in ("episodes", "steps") if getattr(args, k) is not None}
+    if args.preset == "many_systems":
+        changes = {}  # already in the preset
     if changes or args.chunk_episodes is not None:
         sweep = sweep.replace(chunk_episodes=args.chunk_episodes, **changes)
     check_scheduler(args.scheduler)  # a bad --scheduler fails before the output folder is made

@@ -17,6 +17,12 @@ the dual stage matrix ``L(Sigma_0) = blkdiag(Q, R) - alpha W(Sigma_0)`` (eq:L) p
 rounded down. As ``Sigma_t`` only shrinks (``Sigma_{t+1} <= Sigma_t``), ``W(Sigma_t) <= W(Sigma_0)``
 and every dual QP of such a study is strictly convex: the regime the paper's Assumption 5.1 (iii)
 asks for, unlike the paper's own ``alpha = 1`` (D-NONCONVEX, D-PRESET-ALPHA).
+
+:func:`random_system` draws system ``index`` of a documented distribution of random systems
+(:class:`SystemDistribution`: spectral radius in [0.8, 1.1], Gaussian ``B`` checked for
+controllability, prior offsets relative to ``‖A‖_F`` and ``‖B‖_F``, an input box checked to
+stabilise) from its own ``SeedSequence`` stream (D-RANDOM-SYSTEMS); the ``many_systems`` sweep
+preset (:func:`dualmpc.sweep.config.many_systems_preset`) studies K of them.
 """
 
 from __future__ import annotations
@@ -28,14 +34,19 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc.exceptions import ShapeError
+from dualmpc.exceptions import ConfigError, InvalidTypeError, ShapeError
 
 __all__ = [
+    "RANDOM_SYSTEM_STREAM",
     "SYSTEMS",
     "Benchmark",
     "LinearSystem",
+    "RandomSystem",
+    "SystemDistribution",
+    "controllability_ratio",
     "double_integrator",
     "mass_spring_damper",
+    "random_system",
     "scalar_unstable",
     "two_input",
 ]
@@ -365,3 +376,322 @@ SYSTEMS: dict[str, Benchmark] = {
     ),
 }
 """The benchmark registry: name -> :class:`Benchmark` (system, default prior, cost, ``x0``, ``alpha``)."""
+
+
+# ---- random systems ------------------------------------------------------------------------
+
+RANDOM_SYSTEM_STREAM = 5
+"""First spawn-key entry of the random-system streams: ``SeedSequence(seed, spawn_key=(5, index, attempt))``.
+
+The study's noise and policy streams use first entries 0-4 (D-NOISE-STREAMS), so a system drawn
+with seed ``s`` never shares a stream with the noise of a study seeded ``s``.
+"""
+
+
+@dataclass(frozen=True)
+class SystemDistribution:
+    """A documented distribution of random linear systems and the study around each (D-RANDOM-SYSTEMS).
+
+    One draw (:func:`random_system`) of an ``n``-state, ``m``-input system, in this order from its
+    generator:
+
+    1. the spectral radius ``rho ~ U[rho_low, rho_high]``;
+    2. the eigenvalues: real 1x1 and 2x2 rotation-scaling blocks ``r [[cos phi, -sin phi], [sin phi, cos phi]]``
+       filled in from the first state; while two or more states remain a 2x2 block is taken with
+       probability ``p_complex`` (``phi ~ U(0, pi)``), else a real eigenvalue ``+-r`` (sign ``+-1``
+       with probability 1/2 each); the first block has modulus ``r = rho``, every other
+       ``r ~ U[0, rho]``, so the spectral radius is exactly ``rho``;
+    3. ``A = U D U'`` with ``D`` that real block-diagonal matrix and ``U`` a Haar-random orthogonal
+       matrix (QR of a standard Gaussian matrix, the columns' signs fixed by ``diag(R) > 0``), so
+       ``A`` is normal and ``‖A‖_2 = rho``;
+    4. ``B`` with i.i.d. ``N(0, b_std^2)`` entries;
+    5. the prior mean offsets ``A_offset = offset_scale ‖A‖_F G_A / ‖G_A‖_F`` and
+       ``B_offset = offset_scale ‖B‖_F G_B / ‖G_B‖_F`` (``G`` standard Gaussian): Frobenius norms
+       exactly ``offset_scale`` times those of ``A`` and ``B``, in a uniformly random direction;
+    6. ``x0 = x0_norm g / ‖g‖`` (``g`` standard Gaussian): uniform on the sphere of radius ``x0_norm``.
+
+    A draw is accepted when
+
+    * ``[B, AB, ..., A^{n-1} B]`` has ``sigma_min / sigma_max >= ctrb_tol`` (controllable, and not
+      nearly uncontrollable), and
+    * the input box ``|u_i| <= u_bound`` is wide enough to stabilise: the noise-free closed loop
+      of the true system from ``x0`` with the input clipped to the box reaches
+      ``‖x_t‖ <= check_tol ‖x0‖`` within ``check_steps`` steps, both for the infinite-horizon LQR
+      gain of ``(Q, R)`` and for the unconstrained ``N``-step receding-horizon gain with ``P = Q``
+      (the MPC of the study without its box);
+
+    otherwise it is drawn again from the next attempt's stream, up to ``max_attempts`` times.
+
+    The study around every system: ``Q = I_n``, ``R = r I_m``, ``P = Q``, horizon ``N``, the box
+    ``[-u_bound, u_bound]^m``, noise variance ``sigma_w2`` (fixed), prior covariance
+    ``Sigma_0 = Sigma0_scale I_p``.
+
+    Attributes
+    ----------
+    rho_low, rho_high : float
+        Range of the spectral radius of ``A`` (default 0.8 .. 1.1: stable and unstable systems).
+    p_complex : float
+        Probability of a complex-conjugate pair at each block while two or more states remain.
+    b_std : float
+        Standard deviation of the entries of ``B``.
+    offset_scale : float
+        Prior mean offsets, relative to ``‖A‖_F`` and ``‖B‖_F``.
+    Sigma0_scale : float
+        ``Sigma_0 = Sigma0_scale * I``.
+    sigma_w2 : float
+        Noise variance of every system.
+    r : float
+        ``R = r I_m``.
+    N : int
+        MPC horizon.
+    u_bound : float
+        Input box half-width.
+    x0_norm : float
+        ``‖x0‖``.
+    ctrb_tol, check_steps, check_tol, max_attempts
+        The acceptance rule above.
+    """
+
+    rho_low: float = 0.8
+    rho_high: float = 1.1
+    p_complex: float = 0.5
+    b_std: float = 0.3
+    offset_scale: float = 0.3
+    Sigma0_scale: float = 0.1
+    sigma_w2: float = 5e-4
+    r: float = 0.1
+    N: int = 3
+    u_bound: float = 5.0
+    x0_norm: float = 1.0
+    ctrb_tol: float = 1e-2
+    check_steps: int = 200
+    check_tol: float = 1e-3
+    max_attempts: int = 100
+
+    def __post_init__(self) -> None:
+        lo = v.scalar("rho_low", self.rho_low, low=0.0)
+        v.scalar("rho_high", self.rho_high, low=lo)
+        v.scalar("p_complex", self.p_complex, low=0.0, high=1.0)
+        for name in ("b_std", "Sigma0_scale", "sigma_w2", "r", "u_bound", "x0_norm", "ctrb_tol", "check_tol"):
+            v.scalar(name, getattr(self, name), low=0.0, low_open=True)
+        v.scalar("offset_scale", self.offset_scale, low=0.0)
+        v.integer("N", self.N, low=1)
+        v.integer("check_steps", self.check_steps, low=1)
+        v.integer("max_attempts", self.max_attempts, low=1)
+
+
+@dataclass(frozen=True, eq=False)
+class RandomSystem:
+    """One draw of a :class:`SystemDistribution`: the true system and the study around it.
+
+    Attributes
+    ----------
+    seed, index, attempt : int
+        The draw came from ``SeedSequence(seed, spawn_key=(RANDOM_SYSTEM_STREAM, index, attempt))``;
+        ``attempt`` is the first accepted one.
+    system : LinearSystem
+        The true system (named ``"random_<n>x<m>_<seed>_<index>"``).
+    rho : float
+        The drawn spectral radius of ``A``.
+    eigenvalues : ndarray, shape (n,)
+        The drawn eigenvalues of ``A`` (complex).
+    A_offset, B_offset : ndarray
+        Prior mean ``[A + A_offset, B + B_offset]``.
+    Sigma0_scale : float
+        ``Sigma_0 = Sigma0_scale * I_p``.
+    Q, R : ndarray
+        ``I_n`` and ``r I_m``.
+    N : int
+        Horizon.
+    u_min, u_max : ndarray, shape (m,)
+        The input box.
+    x0 : ndarray, shape (n,)
+        Initial state.
+    """
+
+    seed: int
+    index: int
+    attempt: int
+    system: LinearSystem
+    rho: float
+    eigenvalues: NDArray[np.complex128]
+    A_offset: NDArray[np.float64]
+    B_offset: NDArray[np.float64]
+    Sigma0_scale: float
+    Q: NDArray[np.float64]
+    R: NDArray[np.float64]
+    N: int
+    u_min: NDArray[np.float64]
+    u_max: NDArray[np.float64]
+    x0: NDArray[np.float64]
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return self.system.n
+
+    @property
+    def m(self) -> int:
+        """Input dimension."""
+        return self.system.m
+
+
+def _haar_orthogonal(rng: np.random.Generator, n: int) -> NDArray[np.float64]:
+    Qm, Rm = np.linalg.qr(rng.standard_normal((n, n)))
+    return Qm * np.where(np.diag(Rm) < 0.0, -1.0, 1.0)
+
+
+def _draw_A(
+    rng: np.random.Generator, n: int, dist: SystemDistribution
+) -> tuple[float, NDArray[np.float64], NDArray[np.complex128]]:
+    rho = float(rng.uniform(dist.rho_low, dist.rho_high))
+    D = np.zeros((n, n))
+    eig: list[complex] = []
+    i = 0
+    while i < n:
+        r = rho if i == 0 else float(rng.uniform(0.0, rho))
+        if n - i >= 2 and rng.uniform() < dist.p_complex:
+            phi = float(rng.uniform(0.0, np.pi))
+            c, s = r * np.cos(phi), r * np.sin(phi)
+            D[i : i + 2, i : i + 2] = [[c, -s], [s, c]]
+            eig += [complex(c, s), complex(c, -s)]
+            i += 2
+        else:
+            lam = r if rng.uniform() < 0.5 else -r
+            D[i, i] = lam
+            eig.append(complex(lam, 0.0))
+            i += 1
+    U = _haar_orthogonal(rng, n)
+    return rho, U @ D @ U.T, np.array(eig)
+
+
+def _scaled_direction(rng: np.random.Generator, shape: tuple[int, ...], norm: float) -> NDArray[np.float64]:
+    g = rng.standard_normal(shape)
+    return norm * g / np.linalg.norm(g)
+
+
+def controllability_ratio(A: ArrayLike, B: ArrayLike) -> float:
+    """``sigma_min / sigma_max`` of the controllability matrix ``[B, AB, ..., A^{n-1} B]`` (0: uncontrollable).
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+    B : array_like, shape (n, m)
+
+    Returns
+    -------
+    float
+    """
+    Aa = v.array("A", A, (None, None), batch=False)
+    n = Aa.shape[0]
+    Ba = v.array("B", B, (n, None), batch=False)
+    blocks = [Ba]
+    for _ in range(n - 1):
+        blocks.append(Aa @ blocks[-1])
+    s = np.linalg.svd(np.concatenate(blocks, axis=1), compute_uv=False)
+    return float(s[-1] / s[0]) if s[0] > 0 else 0.0
+
+
+def _clipped_loop_converges(
+    A: NDArray[np.float64], B: NDArray[np.float64], K: NDArray[np.float64], x0: NDArray[np.float64],
+    u_bound: float, steps: int, tol: float,
+) -> bool:  # fmt: skip
+    x = x0.copy()
+    target = tol * float(np.linalg.norm(x0))
+    for _ in range(steps):
+        x = A @ x + B @ np.clip(-K @ x, -u_bound, u_bound)
+        if not np.all(np.isfinite(x)):
+            return False
+        if np.linalg.norm(x) <= target:
+            return True
+    return False
+
+
+def _gains(
+    A: NDArray[np.float64], B: NDArray[np.float64], Q: NDArray[np.float64], R: NDArray[np.float64], N: int
+) -> list[NDArray[np.float64]]:
+    """The infinite-horizon LQR gain and the first gain of the unconstrained N-step problem with P = Q."""
+    from scipy.linalg import solve_discrete_are
+
+    out = []
+    try:
+        Pi = solve_discrete_are(A, B, Q, R)
+        out.append(np.linalg.solve(R + B.T @ Pi @ B, B.T @ Pi @ A))
+    except (np.linalg.LinAlgError, ValueError):
+        out.append(np.full((B.shape[1], A.shape[0]), np.nan))
+    P = np.array(Q, dtype=np.float64)
+    K: NDArray[np.float64] = np.zeros((B.shape[1], A.shape[0]))
+    for _ in range(N):
+        K = np.asarray(np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A), dtype=np.float64)
+        P = Q + A.T @ P @ (A - B @ K)
+        P = 0.5 * (P + P.T)
+    out.append(K)
+    return out
+
+
+def random_system(
+    seed: int, index: int, *, n: int, m: int, distribution: SystemDistribution | None = None
+) -> RandomSystem:
+    """System ``index`` of the random-system distribution with root seed ``seed`` (D-RANDOM-SYSTEMS).
+
+    Attempt ``j`` draws from ``numpy.random.default_rng(SeedSequence(seed, spawn_key=(RANDOM_SYSTEM_STREAM,
+    index, j)))``, in the order of :class:`SystemDistribution`, until a draw is accepted; so system
+    ``index`` is the same however many systems are drawn, and in whatever order.
+
+    Parameters
+    ----------
+    seed : int
+        Root seed (>= 0).
+    index : int
+        Which system (>= 0).
+    n, m : int
+        State and input dimension (>= 1).
+    distribution : SystemDistribution, optional
+        Default: :class:`SystemDistribution` ``()``.
+
+    Returns
+    -------
+    RandomSystem
+
+    Raises
+    ------
+    InvalidTypeError, OutOfRangeError
+        For a bad argument, naming it.
+    ConfigError
+        When no draw of ``max_attempts`` is accepted.
+    """
+    s = v.integer("seed", seed, low=0)
+    i = v.integer("index", index, low=0)
+    nn = v.integer("n", n, low=1)
+    mm = v.integer("m", m, low=1)
+    dist = SystemDistribution() if distribution is None else distribution
+    if not isinstance(dist, SystemDistribution):
+        raise InvalidTypeError(f"distribution: expected a SystemDistribution, found {type(dist).__name__}")
+    Q = np.eye(nn)
+    R = dist.r * np.eye(mm)
+    for attempt in range(dist.max_attempts):
+        rng = np.random.default_rng(np.random.SeedSequence(s, spawn_key=(RANDOM_SYSTEM_STREAM, i, attempt)))
+        rho, A, eig = _draw_A(rng, nn, dist)
+        B = dist.b_std * rng.standard_normal((nn, mm))
+        dA = _scaled_direction(rng, (nn, nn), dist.offset_scale * float(np.linalg.norm(A)))
+        dB = _scaled_direction(rng, (nn, mm), dist.offset_scale * float(np.linalg.norm(B)))
+        x0 = _scaled_direction(rng, (nn,), dist.x0_norm)
+        if controllability_ratio(A, B) < dist.ctrb_tol:
+            continue
+        gains = _gains(A, B, Q, R, dist.N)
+        if not all(
+            np.all(np.isfinite(K))
+            and _clipped_loop_converges(A, B, K, x0, dist.u_bound, dist.check_steps, dist.check_tol)
+            for K in gains
+        ):
+            continue
+        system = LinearSystem(A=A, B=B, sigma_w2=dist.sigma_w2, name=f"random_{nn}x{mm}_{s}_{i}")
+        return RandomSystem(
+            seed=s, index=i, attempt=attempt, system=system, rho=rho, eigenvalues=eig, A_offset=dA, B_offset=dB,
+            Sigma0_scale=dist.Sigma0_scale, Q=Q, R=R, N=dist.N, u_min=-dist.u_bound * np.ones(mm),
+            u_max=dist.u_bound * np.ones(mm), x0=x0,
+        )  # fmt: skip
+    raise ConfigError(
+        f"random_system(seed={s}, index={i}, n={nn}, m={mm}): expected an accepted draw within "
+        f"max_attempts = {dist.max_attempts}, found none (controllability or the stabilising-box check failed)"
+    )

@@ -58,6 +58,8 @@ from dualmpc.exceptions import (
     OutOfRangeError,
     UnknownKeywordError,
 )
+from dualmpc.model.information import max_alpha_stage
+from dualmpc.model.systems import SystemDistribution, random_system
 from dualmpc.study.config import SECTIONS, StudyConfig, paper_config, toml_value
 from dualmpc.sweep.units import Unit
 
@@ -66,10 +68,13 @@ __all__ = [
     "RESERVED_DIMS",
     "SweepConfig",
     "SweepPoint",
+    "MANY_SYSTEMS_FRACTIONS",
+    "MANY_SYSTEMS_SIZES",
     "alpha_preset",
     "config_changes",
     "field_value",
     "load_sweep_config",
+    "many_systems_preset",
     "short_value",
 ]
 
@@ -611,6 +616,133 @@ def alpha_preset(
         grid={"study.alpha": {"log": [1e-6, 1.0, 13]}},
         chunk_episodes=DEFAULT_CHUNK_EPISODES if chunk_episodes is None else chunk_episodes,
         out=str(Path("results") / "sweep_alpha"),
+    )
+
+
+MANY_SYSTEMS_SIZES: tuple[tuple[int, int], ...] = ((2, 1), (3, 2))
+"""Default ``(n, m)`` mix of :func:`many_systems_preset`: system ``i`` has size ``sizes[i % len(sizes)]``."""
+
+MANY_SYSTEMS_FRACTIONS: tuple[float, ...] = (0.1, 0.5, 0.9)
+"""Default alphas of :func:`many_systems_preset`, as fractions of each system's largest convex alpha."""
+
+
+def many_systems_preset(
+    *,
+    systems: int = 100,
+    sizes: Sequence[tuple[int, int]] = MANY_SYSTEMS_SIZES,
+    seed: int = 0,
+    fractions: Sequence[float] = MANY_SYSTEMS_FRACTIONS,
+    paper_alpha: bool = True,
+    distribution: SystemDistribution | None = None,
+    episodes: int | None = None,
+    steps: int | None = None,
+    chunk_episodes: int | None = None,
+) -> SweepConfig:
+    """The built-in many-systems study: K random systems, each at several exploration weights (D-RANDOM-SYSTEMS).
+
+    System ``i`` (``i = 0 .. systems - 1``) is ``random_system(seed, i, n=n_i, m=m_i)`` with
+    ``(n_i, m_i) = sizes[i % len(sizes)]`` (:func:`dualmpc.model.systems.random_system`; the
+    same whatever ``systems`` is). Each system is studied at ``alpha = f * alpha_max`` for every
+    ``f`` in ``fractions``, with ``alpha_max = max_alpha_stage(Sigma_0, Q=Q, R=R, sigma_w2=sigma_w2)``
+    the largest alpha that keeps ``L(Sigma_0)`` (and so every dual QP of the study) convex, and, with
+    ``paper_alpha``, at the paper's ``alpha = 1`` (non-convex, D-NONCONVEX). Points are in list mode,
+    system-major: point ``k * len(levels) + j`` is system ``k`` at level ``j``. Every other setting
+    is the paper's: E = 20 episodes, T = 100 steps, ``study.seed = seed`` (the noise; the systems'
+    streams are distinct from it), methods dual, CE and oracle, post-learning evaluation.
+
+    Parameters
+    ----------
+    systems : int
+        ``K``, the number of systems (>= 1).
+    sizes : sequence of (int, int)
+        The ``(n, m)`` mix, cycled over the systems.
+    seed : int
+        Root seed of the systems and of the studies' noise (>= 0).
+    fractions : sequence of float
+        Alphas relative to each system's largest convex alpha, each in ``(0, 1)``, distinct.
+    paper_alpha : bool
+        Also run every system at ``alpha = 1``.
+    distribution : SystemDistribution, optional
+        The distribution of systems (default :class:`~dualmpc.model.systems.SystemDistribution` ``()``).
+    episodes, steps : int, optional
+        Override ``study.episodes`` (20) and ``study.steps`` (100).
+    chunk_episodes : int, optional
+        Episodes per unit (default :data:`DEFAULT_CHUNK_EPISODES`).
+
+    Returns
+    -------
+    SweepConfig
+        List mode over ``system.A``, ``system.B``, ``cost.Q``, ``cost.R``, ``cost.u_min``, ``cost.u_max``,
+        ``prior.A_offset``, ``prior.B_offset``, ``study.x0`` and ``study.alpha``, with
+        ``out = "results/sweep_many_systems"``.
+
+    Raises
+    ------
+    InvalidTypeError, OutOfRangeError, ConfigError
+        For a bad argument, naming it.
+    """
+    K = v.integer("systems", systems, low=1)
+    sd = v.integer("seed", seed, low=0)
+    if not isinstance(paper_alpha, bool):
+        raise InvalidTypeError(f"paper_alpha: expected true or false, found {paper_alpha!r}")
+    if isinstance(sizes, (str, bytes)) or not isinstance(sizes, Sequence) or not sizes:
+        raise InvalidTypeError(f"sizes: expected a non-empty sequence of (n, m) pairs, found {sizes!r}")
+    size_list = []
+    for j, nm in enumerate(sizes):
+        if isinstance(nm, (str, bytes)) or not isinstance(nm, Sequence) or len(nm) != 2:
+            raise InvalidTypeError(f"sizes[{j}]: expected a pair (n, m), found {nm!r}")
+        size_list.append((v.integer(f"sizes[{j}][0]", nm[0], low=1), v.integer(f"sizes[{j}][1]", nm[1], low=1)))
+    if isinstance(fractions, (str, bytes)) or not isinstance(fractions, Sequence):
+        raise InvalidTypeError(f"fractions: expected a sequence of numbers, found {fractions!r}")
+    fracs = [v.scalar(f"fractions[{j}]", f, low=0.0, high=1.0, low_open=True, high_open=True)
+             for j, f in enumerate(fractions)]  # fmt: skip
+    if len(set(fracs)) != len(fracs):
+        raise ConfigError(f"fractions: expected distinct values, found {fracs}")
+    if not fracs and not paper_alpha:
+        raise ConfigError("fractions: expected at least one alpha level (or paper_alpha = True), found none")
+    dist = SystemDistribution() if distribution is None else distribution
+    if not isinstance(dist, SystemDistribution):
+        raise InvalidTypeError(f"distribution: expected a SystemDistribution, found {type(dist).__name__}")
+    points: list[dict[str, Any]] = []
+    first: dict[str, Any] = {}
+    for i in range(K):
+        n, m = size_list[i % len(size_list)]
+        rs = random_system(sd, i, n=n, m=m, distribution=dist)
+        p = n * (n + m)
+        amax = float(max_alpha_stage(rs.Sigma0_scale * np.eye(p), Q=rs.Q, R=rs.R, sigma_w2=rs.system.sigma_w2))
+        common = {
+            "system.A": rs.system.A.tolist(),
+            "system.B": rs.system.B.tolist(),
+            "cost.Q": rs.Q.tolist(),
+            "cost.R": rs.R.tolist(),
+            "cost.u_min": rs.u_min.tolist(),
+            "cost.u_max": rs.u_max.tolist(),
+            "prior.A_offset": rs.A_offset.tolist(),
+            "prior.B_offset": rs.B_offset.tolist(),
+            "study.x0": rs.x0.tolist(),
+        }
+        if i == 0:
+            first = common
+        alphas = [f * amax for f in fracs] + ([1.0] if paper_alpha else [])
+        points += [{**common, "study.alpha": a} for a in alphas]
+    base_dict = paper_config().to_dict()
+    base_dict["system"] = {"name": "custom", "Ts": base_dict["system"]["Ts"], "sigma_w2": dist.sigma_w2,
+                           "A": first["system.A"], "B": first["system.B"]}  # fmt: skip
+    base_dict["cost"] = {"Q": first["cost.Q"], "R": first["cost.R"], "N": dist.N,
+                         "u_min": first["cost.u_min"], "u_max": first["cost.u_max"]}  # fmt: skip
+    base_dict["prior"] = {"A_offset": first["prior.A_offset"], "B_offset": first["prior.B_offset"],
+                          "Sigma0_scale": dist.Sigma0_scale}  # fmt: skip
+    base_dict["study"] = {**base_dict["study"], "x0": first["study.x0"], "seed": sd}
+    if episodes is not None:
+        base_dict["study"]["episodes"] = episodes
+    if steps is not None:
+        base_dict["study"]["steps"] = steps
+    base = StudyConfig.from_dict(base_dict)
+    return SweepConfig.create(
+        base,
+        points=points,
+        chunk_episodes=DEFAULT_CHUNK_EPISODES if chunk_episodes is None else chunk_episodes,
+        out=str(Path("results") / "sweep_many_systems"),
     )
 
 

@@ -9,15 +9,30 @@ sweep Dataset only (:func:`~dualmpc.sweep.merge.read_sweep`), partial ones inclu
 from __future__ import annotations
 
 import json
+import tomllib
 from typing import Any
 
 import numpy as np
 import xarray as xr
 
+from dualmpc import _validate as v
 from dualmpc.analysis.report import t_interval
+from dualmpc.exceptions import OutOfRangeError, ResultsError
+from dualmpc.model.information import max_alpha_stage
+from dualmpc.study.config import StudyConfig
 from dualmpc.sweep.config import short_value
 
-__all__ = ["compare_points", "render_sweep_report", "where_dual_beats_ce"]
+__all__ = [
+    "WILSON_Z",
+    "compare_points",
+    "is_systems_sweep",
+    "render_sweep_report",
+    "render_systems_summary",
+    "systems_points",
+    "systems_summary",
+    "where_dual_beats_ce",
+    "wilson_interval",
+]
 
 
 def _label(value: Any) -> str:
@@ -231,4 +246,223 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
             f"- Post-learning cost, 95% interval of dual - CE below 0: {_ranges(ds, wp['significant'])}.",
             f"  Mean of dual - CE below 0 (significant or not): {_ranges(ds, wp['mean'])}.",
         ]
+    if is_systems_sweep(ds):
+        lines += ["", *render_systems_summary(systems_summary(ds))]
     return "\n".join(lines) + "\n"
+
+
+# ---- many-systems summary ------------------------------------------------------------------
+
+WILSON_Z = 1.959963984540054
+"""The standard normal 0.975 quantile: the Wilson intervals of :func:`wilson_interval` are 95%."""
+
+_PAPER_LEVEL = "alpha = 1 (paper)"
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = WILSON_Z) -> tuple[float, float]:
+    """The Wilson score interval of a binomial share ``successes / trials`` (95% by default).
+
+    ``(c - h, c + h)`` with ``c = (x + z^2 / 2) / (K + z^2)`` and
+    ``h = z sqrt(x (K - x) / K + z^2 / 4) / (K + z^2)``; within [0, 1], and ``(nan, nan)`` for ``K = 0``.
+
+    Parameters
+    ----------
+    successes : int
+        ``x``, with ``0 <= x <= trials``.
+    trials : int
+        ``K >= 0``.
+    z : float
+        The normal quantile of the interval's level (> 0).
+
+    Returns
+    -------
+    (float, float)
+    """
+    K = v.integer("trials", trials, low=0)
+    x = v.integer("successes", successes, low=0)
+    if x > K:
+        raise OutOfRangeError(f"successes: expected a value <= trials = {K}, found {x}")
+    zz = v.scalar("z", z, low=0.0, low_open=True)
+    if K == 0:
+        return float("nan"), float("nan")
+    c = (x + zz**2 / 2) / (K + zz**2)
+    h = zz * np.sqrt(x * (K - x) / K + zz**2 / 4) / (K + zz**2)
+    return max(0.0, float(c - h)), min(1.0, float(c + h))
+
+
+def _point_config(ds: xr.Dataset, idx: tuple[int, ...]) -> Any:
+    return StudyConfig.from_dict(tomllib.loads(str(ds["point_config_toml"].values[idx])))
+
+
+def systems_points(ds: xr.Dataset) -> list[dict[str, Any]]:
+    """What each point of a sweep is, for a study over many systems: its system, size and alpha level.
+
+    Read from every point's ``point_config_toml``. Points with the same true system (``A``, ``B``,
+    ``sigma_w2``), prior, cost and ``x0`` are one system, numbered in order of first appearance. The
+    alpha level is ``alpha / alpha_max`` with ``alpha_max = max_alpha_stage(Sigma_0, Q=Q, R=R,
+    sigma_w2=sigma_w2)`` (:func:`dualmpc.model.information.max_alpha_stage`), labelled
+    ``"0.5 x max"`` (the ratio to 3 significant digits), or ``"alpha = 1 (paper)"`` where
+    ``alpha = 1``.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset.
+
+    Returns
+    -------
+    list of dict
+        One per point in ``np.ndindex`` order of the point dims, with ``index`` (the position tuple),
+        ``system`` (int), ``n``, ``m``, ``rho`` (spectral radius of ``A``), ``alpha``, ``alpha_max``,
+        ``ratio`` and ``level`` (str).
+    """
+    pdims = json.loads(ds.attrs["point_dims"])
+    shape = tuple(ds.sizes[d] for d in pdims)
+    keys: dict[str, int] = {}
+    out = []
+    for idx in np.ndindex(*shape):
+        cfg = _point_config(ds, idx)
+        system = cfg.system.build()
+        _theta0, Sigma0 = cfg.prior.build(system)
+        tables = cfg.to_dict()
+        key = json.dumps(
+            {"system": tables["system"], "prior": tables["prior"], "cost": tables["cost"], "x0": tables["study"]["x0"]},
+            sort_keys=True,
+        )
+        sid = keys.setdefault(key, len(keys))
+        amax = float(max_alpha_stage(Sigma0, Q=cfg.cost.Q, R=cfg.cost.R, sigma_w2=system.sigma_w2))
+        alpha = float(cfg.study.alpha)
+        ratio = alpha / amax if np.isfinite(amax) else 0.0
+        level = _PAPER_LEVEL if alpha == 1.0 else f"{float(f'{ratio:.3g}'):g} x max"
+        rho = float(np.max(np.abs(np.linalg.eigvals(system.A))))
+        out.append({"index": idx, "system": sid, "n": system.n, "m": system.m, "rho": rho, "alpha": alpha,
+                    "alpha_max": amax, "ratio": ratio, "level": level})  # fmt: skip
+    return out
+
+
+def is_systems_sweep(ds: xr.Dataset) -> bool:
+    """Whether a sweep Dataset covers more than one true system (``system.A``/``system.B`` or the whole table swept)."""
+    swept = json.loads(ds.attrs.get("swept_fields", "[]"))
+    if not any(f == "system" or f.startswith("system.") for f in swept) or "point_config_toml" not in ds:
+        return False
+    return len({p["system"] for p in systems_points(ds)}) > 1
+
+
+def _level_order(label: str) -> tuple[int, float]:
+    if label == _PAPER_LEVEL:
+        return (1, 0.0)
+    return (0, float(label.split(" ")[0]))
+
+
+def systems_summary(ds: xr.Dataset) -> xr.Dataset:
+    """On how many systems dual beats CE, per alpha level and per group of systems.
+
+    A system counts for dual at a level when the paired 95% interval of dual - CE of its point lies
+    below 0 (``ci_high < 0`` of :func:`compare_points`), for CE when it lies above 0
+    (``ci_low > 0``); a point without an interval (fewer than 2 finite episodes) counts for neither.
+    The share ``dual_beats / systems`` has a 95% Wilson interval (:func:`wilson_interval`).
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset over several systems (e.g. of
+        :func:`~dualmpc.sweep.config.many_systems_preset`) with the methods ``dual`` and ``ce``.
+
+    Returns
+    -------
+    xarray.Dataset
+        Over ``measure`` (``"cumulative"``: ``ep_J_final``, J_reg at T-1 of the learning phase;
+        ``"post_learning"``: ``ep_post_J_final``, when present), ``level`` (alpha levels, as
+        :func:`systems_points`, fractions ascending then alpha = 1) and ``group`` (``"all"``, one
+        ``"n=N, m=M"`` per size, ``"stable (rho < 1)"``, ``"unstable (rho >= 1)"``): integer
+        ``systems``, ``dual_beats``, ``ce_beats``, ``no_interval``, and ``share``, ``share_low``,
+        ``share_high``.
+
+    Raises
+    ------
+    ResultsError
+        Without the methods ``dual`` and ``ce`` or the per-point configs.
+    """
+    methods = [str(x) for x in ds["method"].values]
+    if not ("dual" in methods and "ce" in methods):
+        raise ResultsError(f"ds: expected the methods 'dual' and 'ce' in the sweep, found {methods}")
+    if "point_config_toml" not in ds:
+        raise ResultsError("ds: expected a sweep Dataset with point_config_toml, found none")
+    pts = systems_points(ds)
+    measures = [("cumulative", "ep_J_final")]
+    if "ep_post_J_final" in ds:
+        measures.append(("post_learning", "ep_post_J_final"))
+    levels = sorted({p["level"] for p in pts}, key=_level_order)
+    sizes = sorted({(p["n"], p["m"]) for p in pts})
+    groups: list[tuple[str, Any]] = [("all", lambda p: True)]
+    groups += [(f"n={n}, m={m}", lambda p, n=n, m=m: (p["n"], p["m"]) == (n, m)) for n, m in sizes]
+    groups += [("stable (rho < 1)", lambda p: p["rho"] < 1.0), ("unstable (rho >= 1)", lambda p: p["rho"] >= 1.0)]
+    shape = (len(measures), len(levels), len(groups))
+    counts = {k: np.zeros(shape, dtype=np.int64) for k in ("systems", "dual_beats", "ce_beats", "no_interval")}
+    shares = {k: np.full(shape, np.nan) for k in ("share", "share_low", "share_high")}
+    for a, (_name, var) in enumerate(measures):
+        cmp = compare_points(ds, var)
+        lo, hi = cmp["ci_low"].values, cmp["ci_high"].values
+        for b, level in enumerate(levels):
+            for c, (_g, member) in enumerate(groups):
+                cell = [p for p in pts if p["level"] == level and member(p)]
+                counts["systems"][a, b, c] = len({p["system"] for p in cell})
+                counts["dual_beats"][a, b, c] = sum(bool(hi[p["index"]] < 0) for p in cell)
+                counts["ce_beats"][a, b, c] = sum(bool(lo[p["index"]] > 0) for p in cell)
+                counts["no_interval"][a, b, c] = sum(not np.isfinite(hi[p["index"]]) for p in cell)
+                K, x = int(counts["systems"][a, b, c]), int(counts["dual_beats"][a, b, c])
+                if K:
+                    shares["share"][a, b, c] = x / K
+                    shares["share_low"][a, b, c], shares["share_high"][a, b, c] = wilson_interval(x, K)
+    dims = ["measure", "level", "group"]
+    out = xr.Dataset(
+        {k: (dims, val) for k, val in {**counts, **shares}.items()},
+        coords={"measure": [m for m, _ in measures], "level": levels, "group": [g for g, _ in groups]},
+    )
+    out.attrs.update(
+        {
+            "rule": "a system counts for dual when the paired 95% t-interval of dual - CE lies below 0 (ci_high < 0)",
+            "share_interval": "95% Wilson score interval",
+        }
+    )
+    return out
+
+
+def render_systems_summary(summary: xr.Dataset) -> list[str]:
+    """The lines of the report's many-systems section from :func:`systems_summary`.
+
+    Parameters
+    ----------
+    summary : xarray.Dataset
+        The output of :func:`systems_summary`.
+
+    Returns
+    -------
+    list of str
+        Markdown: one table per measure, a row per (alpha level, group).
+    """
+    lines = ["## Over systems", ""]
+    lines += [
+        "A system counts for dual when the paired 95% t-interval of dual - CE at its point lies below 0, for CE "
+        "when it lies above 0; share = dual / systems with a 95% Wilson interval. Alpha levels are fractions of "
+        "each system's largest convex alpha (max_alpha_stage at Sigma_0), and the paper's alpha = 1.",
+        "",
+    ]
+    titles = {"cumulative": "Cumulative cost (J_reg at T-1)", "post_learning": "Post-learning cost"}
+    for measure in summary["measure"].values:
+        lines += [f"### {titles.get(str(measure), str(measure))}", ""]
+        lines += ["| alpha | systems | K | dual beats CE | share [95% CI] | CE beats dual | no interval |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for level in summary["level"].values:
+            for group in summary["group"].values:
+                cell = summary.sel(measure=measure, level=level, group=group)
+                K = int(cell["systems"])
+                if K == 0:
+                    continue
+                share = f"{float(cell['share']):.2f} [{float(cell['share_low']):.2f}, {float(cell['share_high']):.2f}]"
+                lines.append(
+                    f"| {level} | {group} | {K} | {int(cell['dual_beats'])} | {share} | {int(cell['ce_beats'])} | "
+                    f"{int(cell['no_interval'])} |"
+                )
+        lines.append("")
+    return lines
