@@ -21,7 +21,7 @@ asks for, unlike the paper's own ``alpha = 1`` (D-NONCONVEX, D-PRESET-ALPHA).
 :func:`random_system` draws system ``index`` of a documented distribution of random systems
 (:class:`SystemDistribution`: spectral radius in [0.8, 1.1], Gaussian ``B`` checked for
 controllability, prior offsets relative to ``‖A‖_F`` and ``‖B‖_F``, an input box checked to
-stabilise) from its own ``SeedSequence`` stream (D-RANDOM-SYSTEMS); the ``many_systems`` sweep
+stabilise) from its own ``SeedSequence`` stream (docs/sweeps.md, "The many_systems preset"); the ``many_systems`` sweep
 preset (:func:`dualmpc.sweep.config.many_systems_preset`) studies K of them.
 """
 
@@ -390,7 +390,7 @@ with seed ``s`` never shares a stream with the noise of a study seeded ``s``.
 
 @dataclass(frozen=True)
 class SystemDistribution:
-    """A documented distribution of random linear systems and the study around each (D-RANDOM-SYSTEMS).
+    """A documented distribution of random linear systems and the study around each (docs/sweeps.md).
 
     One draw (:func:`random_system`) of an ``n``-state, ``m``-input system, in this order from its
     generator:
@@ -632,7 +632,7 @@ def _gains(
 def random_system(
     seed: int, index: int, *, n: int, m: int, distribution: SystemDistribution | None = None
 ) -> RandomSystem:
-    """System ``index`` of the random-system distribution with root seed ``seed`` (D-RANDOM-SYSTEMS).
+    """System ``index`` of the random-system distribution with root seed ``seed`` (docs/sweeps.md).
 
     Attempt ``j`` draws from ``numpy.random.default_rng(SeedSequence(seed, spawn_key=(RANDOM_SYSTEM_STREAM,
     index, j)))``, in the order of :class:`SystemDistribution`, until a draw is accepted; so system

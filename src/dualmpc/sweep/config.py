@@ -638,7 +638,7 @@ def many_systems_preset(
     steps: int | None = None,
     chunk_episodes: int | None = None,
 ) -> SweepConfig:
-    """The built-in many-systems study: K random systems, each at several exploration weights (D-RANDOM-SYSTEMS).
+    """The built-in many-systems study: K random systems, each at several exploration weights (docs/sweeps.md).
 
     System ``i`` (``i = 0 .. systems - 1``) is ``random_system(seed, i, n=n_i, m=m_i)`` with
     ``(n_i, m_i) = sizes[i % len(sizes)]`` (:func:`dualmpc.model.systems.random_system`; the
