@@ -127,7 +127,7 @@ def test_summary_counts_equal_those_recomputed_from_compare_points(small_ds):
     rhos = [random_system(0, i, n=n, m=m).rho for i, (n, m) in enumerate(sizes)]
     for measure, var in (("cumulative", "ep_J_final"), ("post_learning", "ep_post_J_final")):
         cmp = compare_points(ds, var)
-        hi, lo = cmp["ci_high"].values, cmp["ci_low"].values
+        verdict = cmp["verdict"].values  # the one rule of D-CLAIM-STATS, per point
         for j, level in enumerate(summary["level"].values):
             idx = [4 * i + j for i in range(3)]  # system-major points
             groups = {
@@ -139,8 +139,8 @@ def test_summary_counts_equal_those_recomputed_from_compare_points(small_ds):
             }
             for group, members in groups.items():
                 cell = summary.sel(measure=measure, level=level, group=group)
-                wins = sum(bool(hi[idx[i]] < 0) for i in members)
-                losses = sum(bool(lo[idx[i]] > 0) for i in members)
+                wins = sum(verdict[idx[i]] == "lower" for i in members)
+                losses = sum(verdict[idx[i]] == "higher" for i in members)
                 assert int(cell["systems"]) == len(members)
                 assert int(cell["dual_beats"]) == wins
                 assert int(cell["ce_beats"]) == losses

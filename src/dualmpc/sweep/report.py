@@ -19,7 +19,7 @@ import xarray as xr
 
 from dualmpc import _validate as v
 from dualmpc.analysis import stats
-from dualmpc.analysis.report import LOWER, difference_verdict, t_interval
+from dualmpc.analysis.report import HIGHER, LOWER, difference_verdict
 from dualmpc.analysis.stats import paired_verdict
 from dualmpc.exceptions import OutOfRangeError, ResultsError
 from dualmpc.model.information import max_alpha_stage
@@ -417,9 +417,9 @@ def _level_order(label: str) -> tuple[int, float]:
 def systems_summary(ds: xr.Dataset) -> xr.Dataset:
     """On how many systems dual beats CE, per alpha level and per group of systems.
 
-    A system counts for dual at a level when the paired 95% interval of dual - CE of its point lies
-    below 0 (``ci_high < 0`` of :func:`compare_points`), for CE when it lies above 0
-    (``ci_low > 0``); a point without an interval (fewer than 2 finite episodes) counts for neither.
+    A system counts for dual at a level when the verdict of its point's paired comparison of dual - CE
+    (:func:`compare_points`, the one rule of D-CLAIM-STATS) is "lower", for CE when it is "higher"; a
+    point with fewer than 2 finite episodes (``no_interval``) counts for neither.
     The share ``dual_beats / systems`` has a 95% Wilson interval (:func:`wilson_interval`).
 
     Parameters
@@ -462,14 +462,14 @@ def systems_summary(ds: xr.Dataset) -> xr.Dataset:
     shares = {k: np.full(shape, np.nan) for k in ("share", "share_low", "share_high")}
     for a, (_name, var) in enumerate(measures):
         cmp = compare_points(ds, var)
-        lo, hi = cmp["ci_low"].values, cmp["ci_high"].values
+        verdict, nfin = cmp["verdict"].values, cmp["n"].values
         for b, level in enumerate(levels):
             for c, (_g, member) in enumerate(groups):
                 cell = [p for p in pts if p["level"] == level and member(p)]
                 counts["systems"][a, b, c] = len({p["system"] for p in cell})
-                counts["dual_beats"][a, b, c] = sum(bool(hi[p["index"]] < 0) for p in cell)
-                counts["ce_beats"][a, b, c] = sum(bool(lo[p["index"]] > 0) for p in cell)
-                counts["no_interval"][a, b, c] = sum(not np.isfinite(hi[p["index"]]) for p in cell)
+                counts["dual_beats"][a, b, c] = sum(verdict[p["index"]] == LOWER for p in cell)
+                counts["ce_beats"][a, b, c] = sum(verdict[p["index"]] == HIGHER for p in cell)
+                counts["no_interval"][a, b, c] = sum(not nfin[p["index"]] >= 2 for p in cell)
                 K, x = int(counts["systems"][a, b, c]), int(counts["dual_beats"][a, b, c])
                 if K:
                     shares["share"][a, b, c] = x / K
@@ -481,7 +481,8 @@ def systems_summary(ds: xr.Dataset) -> xr.Dataset:
     )
     out.attrs.update(
         {
-            "rule": "a system counts for dual when the paired 95% t-interval of dual - CE lies below 0 (ci_high < 0)",
+            "rule": "a system counts for dual when its paired comparison of dual - CE has the verdict 'lower' "
+            "(D-CLAIM-STATS), for CE when 'higher'",
             "share_interval": "95% Wilson score interval",
         }
     )
@@ -503,8 +504,9 @@ def render_systems_summary(summary: xr.Dataset) -> list[str]:
     """
     lines = ["## Over systems", ""]
     lines += [
-        "A system counts for dual when the paired 95% t-interval of dual - CE at its point lies below 0, for CE "
-        "when it lies above 0; share = dual / systems with a 95% Wilson interval. Alpha levels are fractions of "
+        "A system counts for dual when the paired comparison of dual - CE at its point has the verdict 'lower' "
+        "(sign and Wilcoxon tests and the bootstrap median agree, the mean does not object: D-CLAIM-STATS), for CE "
+        "when 'higher'; share = dual / systems with a 95% Wilson interval. Alpha levels are fractions of "
         "each system's largest convex alpha (max_alpha_stage at Sigma_0), and the paper's alpha = 1.",
         "",
     ]
