@@ -28,6 +28,7 @@ nav:
   - Equation map: equations.md
   - Findings: findings.md
   - Parameter sweeps: sweeps.md
+  - Bayes-optimal control: bayes.md
   - Errors and guarantees: errors.md
   - Backends: backends.md
   - Performance: performance.md

@@ -98,7 +98,7 @@ def _parser() -> argparse.ArgumentParser:
         "--methods",
         type=_method_list,
         help="applied methods, comma-separated, or 'all' (paper: dual,ce,oracle; also ce_excite, thompson, "
-        "dual_horizon)",
+        "dual_horizon, and bayes_optimal for a scalar system with a known a)",
     )
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
     pp.add_argument(
@@ -180,6 +180,18 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _all_methods(cfg: Any) -> list[str]:
+    """``--methods all``: every method for any system, and ``bayes_optimal`` where the study poses its problem."""
+    from dualmpc.exceptions import ConfigError
+    from dualmpc.study.methods import GENERAL_METHODS
+
+    try:
+        cfg.bayes_solution_inputs()
+    except ConfigError:
+        return list(GENERAL_METHODS)
+    return [*GENERAL_METHODS, "bayes_optimal"]
+
+
 def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
     from dualmpc.study.config import load_config, paper_config, preset_config
 
@@ -191,9 +203,7 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         cfg = paper_config() if base is None else base
     changes = {k: getattr(args, k) for k in ("episodes", "steps", "seed", "alpha") if getattr(args, k) is not None}
     if args.methods is not None:
-        from dualmpc.study.config import ALL_METHODS
-
-        changes["methods"] = list(ALL_METHODS) if args.methods == ["all"] else args.methods
+        changes["methods"] = _all_methods(cfg) if args.methods == ["all"] else args.methods
     if args.sensitivity:
         changes["sensitivity"] = True
     if changes:
@@ -243,10 +253,22 @@ def _cmd_paper(args: argparse.Namespace, argv: Sequence[str]) -> int:
         report_path = _write_report(ds, out, command)
     finally:
         figures = wait_figures() if wait_figures is not None else []
+    if not args.no_figures:
+        figures += _bayes_figure(cfg, out)
     written = [res_path, out / "config.toml", *figures, report_path]
     t_end = time.perf_counter()
     _print_summary(ds, written, timings={"study": t_study - t_start, "total": t_end - t_start})
     return 0
+
+
+def _bayes_figure(cfg: Any, out: Path) -> list[Path]:
+    """``fig_bayes_policy`` (D-BAYES-OPTIMAL) for a study that applied ``bayes_optimal``; none otherwise."""
+    if "bayes_optimal" not in cfg.study.methods:
+        return []
+    from dualmpc.analysis.yardstick import policy_curves
+    from dualmpc.plots.bayes import save_bayes_figure
+
+    return save_bayes_figure(policy_curves(cfg), out)
 
 
 def _cmd_sweep(args: argparse.Namespace, argv: Sequence[str]) -> int:
@@ -447,7 +469,14 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     ds = read_results(args.file, forms=STUDY_FORMS)
     out = args.out if args.out is not None else args.file.parent
     check_writable_folder(out)
-    for path in save_figures(ds, out):
+    written = save_figures(ds, out)
+    if "config_toml" in ds.attrs:
+        import tomllib
+
+        from dualmpc.study.config import StudyConfig
+
+        written += _bayes_figure(StudyConfig.from_dict(tomllib.loads(ds.attrs["config_toml"])), out)
+    for path in written:
         print(f"wrote {path}")
     return 0
 

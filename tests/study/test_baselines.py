@@ -14,7 +14,8 @@ from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy
 from dualmpc.policies.horizon import SQP_CONVERGED, HorizonDualPolicy, horizon_objective
 from dualmpc.policies.mpc import DualPolicy
 from dualmpc.study.config import StudyConfig, load_config, paper_config, preset_config
-from dualmpc.study.methods import ALL_METHODS, PAPER_METHODS
+from dualmpc.study.methods import GENERAL_METHODS as ALL_METHODS
+from dualmpc.study.methods import PAPER_METHODS
 from dualmpc.study.noise import method_draws
 from dualmpc.study.run import run_study
 

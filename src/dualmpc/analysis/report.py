@@ -33,6 +33,7 @@ from dualmpc._codes import DIVERGED_NOT_RUN
 from dualmpc.analysis import stats
 from dualmpc.analysis.stats import PairedTest, paired_verdict
 from dualmpc.analysis.stats import t_interval as t_interval  # re-exported: it was defined here
+from dualmpc.analysis.yardstick import render_yardstick
 from dualmpc.exceptions import OutOfRangeError
 
 __all__ = [
@@ -664,6 +665,9 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             f"| {mth} | {_fmt(float(d['ep_J_final'].mean()))} | {_fmt(float(d['ep_trSigma_T'].mean()))} | "
             f"{_fmt(float(d['ep_E_par_T'].mean()))} | {_fmt(float(d['ep_M_orc_mean'].mean()))} |"
         )
+    yardstick = render_yardstick(ds)
+    if yardstick:
+        lines += ["", *yardstick]
     comparisons = compare_methods(ds)
     if comparisons:
         lines += [

@@ -47,6 +47,7 @@ __all__ = [
     "double_integrator",
     "mass_spring_damper",
     "random_system",
+    "scalar_gain",
     "scalar_unstable",
     "two_input",
 ]
@@ -159,6 +160,17 @@ def double_integrator(Ts: float = 0.1, *, sigma_w2: float = 5e-4) -> LinearSyste
     A = np.array([[1.0, ts], [0.0, 1.0]])
     B = np.array([[0.5 * ts**2], [ts]])
     return LinearSystem(A=A, B=B, sigma_w2=sigma_w2, name="double_integrator")
+
+
+def scalar_gain(a: float = 1.0, b: float = 0.5, *, sigma_w2: float = 0.25) -> LinearSystem:
+    """The scalar system of the classic unknown-gain dual-control problem, ``x+ = a x + b u + w``.
+
+    ``a`` is known to the preset's prior; ``b`` is its prior mean (the preset draws each episode's true
+    ``b`` from the prior, ``N(0.5, 0.5)``; decision D-BAYES-OPTIMAL).
+    """
+    av = v.scalar("a", a)
+    bv = v.scalar("b", b)
+    return LinearSystem(A=np.array([[av]]), B=np.array([[bv]]), sigma_w2=sigma_w2, name="scalar_gain")
 
 
 def scalar_unstable(a: float = 1.2, b: float = 1.0, *, sigma_w2: float = 1e-2) -> LinearSystem:
@@ -277,6 +289,14 @@ class Benchmark:
         Initial state.
     alpha : float
         Exploration weight of the dual MPC.
+    Sigma0 : tuple of tuples, optional
+        An explicit prior covariance instead of ``Sigma0_scale * I_p``.
+    steps : int, optional
+        Steps ``T`` of the preset's study (default: the paper's 100).
+    methods : tuple of str, optional
+        Applied methods of the preset's study (default: the paper's).
+    true_model : str, optional
+        ``study.true_model`` of the preset (default ``"fixed"``).
     """
 
     name: str
@@ -294,6 +314,10 @@ class Benchmark:
     Sigma0_scale: float
     x0: tuple[float, ...]
     alpha: float
+    Sigma0: Matrix | None = None
+    steps: int | None = None
+    methods: tuple[str, ...] | None = None
+    true_model: str | None = None
 
     def system(self, Ts: float | None = None, sigma_w2: float | None = None) -> LinearSystem:
         """The true system, with the preset's ``Ts`` and ``sigma_w2`` unless given."""
@@ -373,6 +397,30 @@ SYSTEMS: dict[str, Benchmark] = {
         x0=(0.5, 0.0, -0.5, 0.0),
         # W(Sigma_0) = 400 I, L(Sigma_0) > 0 for alpha < 2.5e-4
         alpha=1e-4,
+    ),
+    "scalar_gain": Benchmark(
+        name="scalar_gain",
+        description="x+ = x + b u + w with an unknown gain b ~ N(0.5, 0.5), a known; T = 20, truth drawn from the "
+        "prior; the Bayes-optimal DP (bayes_optimal) is the yardstick",
+        make=lambda Ts, s2: scalar_gain(sigma_w2=s2),
+        Ts=1.0,
+        sigma_w2=0.25,
+        Q=((1.0,),),
+        R=((1.0,),),
+        N=5,
+        u_min=(-2.0,),
+        u_max=(2.0,),
+        A_offset=((0.0,),),
+        B_offset=((0.0,),),
+        Sigma0_scale=0.5,
+        x0=(1.0,),
+        # W(Sigma_0) = diag(4e-10, 2), L(Sigma_0) > 0 for alpha < 0.5: half of it (D-PRESET-ALPHA)
+        alpha=0.25,
+        # a known to within a standard deviation of 1e-5 (the study's belief), b ~ N(0.5, 0.5)
+        Sigma0=((1e-10, 0.0), (0.0, 0.5)),
+        steps=20,
+        methods=("dual", "ce", "oracle", "ce_excite", "thompson", "dual_horizon", "bayes_optimal"),
+        true_model="prior",
     ),
 }
 """The benchmark registry: name -> :class:`Benchmark` (system, default prior, cost, ``x0``, ``alpha``)."""

@@ -69,11 +69,12 @@ METHOD_COLORS: dict[str, str] = {
     "dual": "tab:blue",
     "ce": "tab:orange",
     "oracle": "tab:green",
+    "bayes_optimal": "tab:red",
     "true": "black",
 }
 """The colour of each applied method (and of the true model), the same in every figure."""
 
-_EXTRA_COLORS = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray", "tab:red")
+_EXTRA_COLORS = ("tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")
 
 _METHOD_LABELS = {
     "dual": "dual MPC",
@@ -82,6 +83,7 @@ _METHOD_LABELS = {
     "ce_excite": "CE + excitation",
     "thompson": "Thompson-sampling MPC",
     "dual_horizon": r"dual MPC, $\Sigma$ propagated",
+    "bayes_optimal": "Bayes-optimal (DP)",
 }
 _MODEL_LABELS = {
     "dual": "dual-learned",

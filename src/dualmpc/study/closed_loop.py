@@ -26,6 +26,8 @@ own shadow input; the baselines beyond the paper apply
 * ``thompson``: CE MPC with a model drawn from the method's posterior each step
   (:class:`~dualmpc.policies.exploration.ThompsonPolicy`; the kernels use their own Cholesky factor,
   so the two backends agree to rounding);
+* ``bayes_optimal``: the Bayes-optimal dual controller of a scalar system with an unknown gain, by
+  dynamic programming (:mod:`dualmpc.study.bayes`; numpy path);
 * ``dual_horizon``: the dual MPC with the covariance propagated over the horizon, solved by
   SQP from the step's fixed-covariance dual plan (:class:`~dualmpc.policies.horizon.HorizonDualPolicy`).
 
@@ -49,8 +51,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dualmpc._runtime import Backend, resolve_backend
-from dualmpc.exceptions import OutOfRangeError, ShapeError, UncertifiedSolutionError
-from dualmpc.model.belief import blr_update_unchecked, mat
+from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError, UncertifiedSolutionError
+from dualmpc.model.belief import Belief, blr_update_unchecked, mat
 from dualmpc.model.metrics import (
     covariance_sensitivity,
     information_gain_approx_unchecked,
@@ -140,6 +142,10 @@ def simulate_learning(
         raise OutOfRangeError(
             f"x0: expected a state within divergence_bound = {bound:g} (max |x0[i]|), found "
             f"max |x0[i]| = {np.max(np.abs(spec.x0)):g}"
+        )
+    if "bayes_optimal" in spec.methods and spec.bayes_policy is None:
+        raise InvalidTypeError(
+            "bayes_policy: expected a BayesOptimalPolicy in the LearningSpec for method 'bayes_optimal', found None"
         )
     needed = {"ce_excite": "excite", "thompson": "thompson"}
     draws = {} if draws is None else draws
@@ -306,6 +312,8 @@ def _simulate_learning_numpy(
                     ws_ts = r_ts.qp.active
                     u[i] = r_ts.u
                     kkt[i] = np.maximum(kkt[i], r_ts.qp.kkt)
+                elif mth == "bayes_optimal":  # the DP's input at the method's own belief (D-BAYES-OPTIMAL)
+                    u[i] = spec.bayes_policy(x[i], Belief(theta[i], Sigma[i], n, validate=False), t=t).u
                 else:  # dual_horizon, from the step's fixed-covariance dual plan
                     assert r_du.U is not None
                     r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])

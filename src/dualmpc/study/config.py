@@ -31,9 +31,11 @@ from dualmpc import _validate as v
 from dualmpc._codes import DIVERGENCE_BOUND
 from dualmpc._files import read_toml
 from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
+from dualmpc.model.bayes import DPGrid, ScalarGainProblem
 from dualmpc.model.belief import vec
 from dualmpc.model.systems import SYSTEMS, LinearSystem, double_integrator
 from dualmpc.policies.base import MPCCost
+from dualmpc.study.bayes import BayesGridConfig, bayes_problem, check_bayes_study
 from dualmpc.study.methods import ALL_METHODS
 
 __all__ = [
@@ -208,7 +210,13 @@ class RunConfig:
     true_model: str = "fixed"
 
 
-SECTIONS = {"system": SystemConfig, "cost": CostConfig, "prior": PriorConfig, "study": RunConfig}
+SECTIONS = {
+    "system": SystemConfig,
+    "cost": CostConfig,
+    "prior": PriorConfig,
+    "study": RunConfig,
+    "bayes": BayesGridConfig,
+}
 
 
 @dataclass(frozen=True)
@@ -219,6 +227,7 @@ class StudyConfig:
     cost: CostConfig = field(default_factory=CostConfig)
     prior: PriorConfig = field(default_factory=PriorConfig)
     study: RunConfig = field(default_factory=RunConfig)
+    bayes: BayesGridConfig = field(default_factory=BayesGridConfig)
 
     # ---- construction -------------------------------------------------------------------
     @classmethod
@@ -276,6 +285,8 @@ class StudyConfig:
         """The configuration as commented TOML text (round-trips through :func:`load_config`)."""
         lines: list[str] = []
         for name, table in self.to_dict().items():
+            if not table:  # an empty [bayes] table: every key at its default
+                continue
             if lines:
                 lines.append("")
             lines.append(f"# {_SECTION_DOC[name]}")
@@ -285,6 +296,15 @@ class StudyConfig:
         return "\n".join(lines) + "\n"
 
     # ---- derived objects -----------------------------------------------------------------
+    def bayes_solution_inputs(self) -> tuple[ScalarGainProblem, DPGrid]:
+        """The DP problem and grid of the method ``bayes_optimal`` (:mod:`dualmpc.study.bayes`), checked."""
+        system, cost = self.system.build(), self.cost.build()
+        theta0, Sigma0 = self.prior.build(system)
+        check_bayes_study(system, cost, theta0, Sigma0)
+        problem = bayes_problem(system, cost, self.study.steps)
+        x0 = float(np.asarray(self.study.x0, dtype=float)[0])
+        return problem, self.bayes.build(problem, float(theta0[1]), float(Sigma0[1, 1]), x0)
+
     def validate(self) -> None:
         """Build every derived object once so that bad values fail before any work starts."""
         system = self.system.build()
@@ -330,6 +350,8 @@ class StudyConfig:
         v.integer("study.horizon_max_iter", s.horizon_max_iter, low=1)
         v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
+        if "bayes_optimal" in s.methods:
+            self.bayes_solution_inputs()
         _check_infinite_bounds(cost, Sigma0, s.alpha, s.nonconvex, system.sigma_w2)
 
 
@@ -366,6 +388,8 @@ _SECTION_DOC = {
     "or a registered benchmark (dualmpc.model.systems.SYSTEMS)",
     "cost": "MPC weights Q, R, terminal P (omit for P = Q), horizon N, input box u_min <= u <= u_max",
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
+    "bayes": "the DP grid of the method bayes_optimal (dualmpc.model.bayes.DPGrid): x_max, n_x, mu_min, mu_max, "
+    "n_mu, s2_min, s2_max, n_s2, n_u, n_quad, u_tol; keys left out follow dualmpc.study.bayes.default_grid",
     "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps, "
     "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings; "
     "episodes whose state passes divergence_bound (max |x_t[i]|; inf: non-finite only) are stopped and flagged; "
@@ -456,7 +480,8 @@ def preset_config(name: str) -> StudyConfig:
 
     The benchmark's system, prior (mean offsets and ``Sigma0_scale``), cost (``Q``, ``R``,
     ``P = Q``, ``N``, input box), ``x0`` and ``alpha``; every other setting (steps, episodes,
-    seed, eps, methods, ...) is the paper's. ``preset_config("double_integrator")`` equals
+    seed, eps, ...) is the paper's, and so are ``steps``, ``methods`` and ``true_model`` unless the benchmark
+    sets them (``scalar_gain`` does). ``preset_config("double_integrator")`` equals
     :func:`paper_config`.
 
     Raises
@@ -471,11 +496,23 @@ def preset_config(name: str) -> StudyConfig:
     def rows(mat: tuple[tuple[float, ...], ...]) -> Matrix:
         return [list(map(float, r)) for r in mat]
 
+    run = dataclasses.replace(RunConfig(), x0=list(b.x0), alpha=b.alpha)
+    if b.steps is not None:
+        run = dataclasses.replace(run, steps=b.steps)
+    if b.methods is not None:
+        run = dataclasses.replace(run, methods=list(b.methods))
+    if b.true_model is not None:
+        run = dataclasses.replace(run, true_model=b.true_model)
     return StudyConfig(
         system=SystemConfig(name=b.name, Ts=b.Ts, sigma_w2=b.sigma_w2),
         cost=CostConfig(Q=rows(b.Q), R=rows(b.R), N=b.N, u_min=list(b.u_min), u_max=list(b.u_max)),
-        prior=PriorConfig(A_offset=rows(b.A_offset), B_offset=rows(b.B_offset), Sigma0_scale=b.Sigma0_scale),
-        study=dataclasses.replace(RunConfig(), x0=list(b.x0), alpha=b.alpha),
+        prior=PriorConfig(
+            A_offset=rows(b.A_offset),
+            B_offset=rows(b.B_offset),
+            Sigma0_scale=b.Sigma0_scale,
+            Sigma0=None if b.Sigma0 is None else rows(b.Sigma0),
+        ),
+        study=run,
     )
 
 

@@ -68,8 +68,17 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         horizon_tol=s.horizon_tol,
         divergence_bound=s.divergence_bound,
         true_model=s.true_model,
+        bayes_policy=_bayes_policy(cfg) if "bayes_optimal" in s.methods else None,
     )
     return system, cost, spec
+
+
+def _bayes_policy(cfg: StudyConfig) -> Any:
+    """The DP policy of ``bayes_optimal`` (solved once per process for a problem and grid: D-BAYES-OPTIMAL)."""
+    from dualmpc.policies.bayes import BayesOptimalPolicy
+    from dualmpc.study.bayes import bayes_solution
+
+    return BayesOptimalPolicy(bayes_solution(*cfg.bayes_solution_inputs()))
 
 
 def full_form_bytes(cfg: StudyConfig, episodes: int | None = None) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,4 +38,6 @@ class LearningSpec:
     divergence_bound: float = DIVERGENCE_BOUND
     """Episodes whose state leaves ``max_i |x_t[i]| <= divergence_bound`` are stopped (D-DIVERGENCE)."""
     true_model: str = "fixed"
+    bayes_policy: Any = None
+    """The DP policy of ``bayes_optimal`` (:class:`~dualmpc.policies.bayes.BayesOptimalPolicy`), when applied."""
     """``"fixed"``: the system's model in every episode; ``"prior"``: drawn per episode (``draws["true_theta"]``)."""

@@ -32,6 +32,7 @@ __all__ = [
     "is_systems_sweep",
     "render_sweep_report",
     "render_systems_summary",
+    "render_yardstick_points",
     "systems_points",
     "systems_summary",
     "where_dual_beats_ce",
@@ -308,7 +309,55 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
         ]
     if is_systems_sweep(ds):
         lines += ["", *render_systems_summary(systems_summary(ds))]
+    lines += render_yardstick_points(ds)
     return "\n".join(lines) + "\n"
+
+
+def render_yardstick_points(ds: xr.Dataset) -> list[str]:
+    """The sweep report's section on the Bayes-optimal yardstick (D-BAYES-OPTIMAL), when ``bayes_optimal`` ran.
+
+    Per point and method: the paired excess cost ``J_reg(T-1)`` of the method over ``bayes_optimal``
+    (:func:`compare_points` with ``b = "bayes_optimal"``: mean, 95% t-interval, the rule's verdict, where
+    "higher" means costlier than the optimum) and, for the methods other than CE, the share of the CE gap
+    closed, ``(mean J_ce - mean J) / (mean J_ce - mean J_opt)``.
+    """
+    from dualmpc.analysis.yardstick import KNOWS_TRUTH, YARDSTICK
+
+    methods = [str(x) for x in ds["method"].values]
+    if YARDSTICK not in methods:
+        return []
+    pdims = json.loads(ds.attrs["point_dims"])
+    others = [m for m in methods if m != YARDSTICK]
+    cmps = {m: compare_points(ds, "ep_J_final", a=m, b=YARDSTICK) for m in others}
+    mean_j = ds["ep_J_final"].mean("episode")
+    lines = [
+        "",
+        "## Against the Bayes-optimal controller",
+        "",
+        "Excess cost J_reg(T-1) of each method over `bayes_optimal`, paired over episodes: mean [95% t-interval] "
+        "and the verdict of D-CLAIM-STATS ('higher': costlier than the optimum; 'lower' would mean it beats the "
+        "optimum, which only a method that knows the truth may do where the truth is drawn from the prior). "
+        "Gap: the share of the CE-to-optimal gap closed.",
+        "",
+    ]
+    head = [*pdims, *(f"{m}{' (knows the truth)' if m in KNOWS_TRUTH else ''}" for m in others)]
+    with_gap = [m for m in others if m != "ce" and "ce" in methods]
+    head += [f"gap {m}" for m in with_gap]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for idx in np.ndindex(*cmps[others[0]]["mean"].shape):
+        sel = dict(zip(pdims, idx, strict=True))
+        row = [_label(ds[d].values[i].item()) for d, i in sel.items()]
+        for m in others:
+            c = cmps[m]
+            row.append(
+                f"{_fmt(float(c['mean'].values[idx]))} [{_fmt(float(c['ci_low'].values[idx]))}, "
+                f"{_fmt(float(c['ci_high'].values[idx]))}] {c['verdict'].values[idx]}"
+            )
+        for m in with_gap:
+            ce, jm, jo = (float(mean_j.sel({"method": k}).values[idx]) for k in ("ce", m, YARDSTICK))
+            row.append(_fmt((ce - jm) / (ce - jo)) if ce != jo else "n/a")
+        lines.append("| " + " | ".join(row) + " |")
+    return lines
 
 
 # ---- many-systems summary ------------------------------------------------------------------
