@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import xarray as xr
@@ -11,14 +13,15 @@ import dualmpc as dm
 from dualmpc.cli import main
 from dualmpc.model.systems import SYSTEMS, Benchmark, mass_spring_damper, scalar_unstable, two_input
 from dualmpc.results.io import read_results
+from dualmpc.study.bayes import BayesGridConfig
 from dualmpc.study.config import StudyConfig, SystemConfig, load_config, paper_config, preset_config
 from dualmpc.study.run import run_study
 
 NAMES = sorted(SYSTEMS)
 
 
-def test_registry_holds_the_four_benchmarks():
-    assert NAMES == ["double_integrator", "mass_spring_damper", "scalar_unstable", "two_input"]
+def test_registry_holds_the_five_benchmarks():
+    assert NAMES == ["double_integrator", "mass_spring_damper", "scalar_gain", "scalar_unstable", "two_input"]
     for name, b in SYSTEMS.items():
         assert isinstance(b, Benchmark) and b.name == name and b.description
         system = b.system()
@@ -74,7 +77,10 @@ def test_preset_configs():
         cfg = preset_config(name)
         b = SYSTEMS[name]
         assert cfg.system.name == name and cfg.study.alpha == b.alpha and cfg.study.x0 == list(b.x0)
-        assert cfg.study.steps == paper_config().study.steps  # every other setting is the paper's
+        # every other setting is the paper's, unless the benchmark sets it (scalar_gain: D-BAYES-OPTIMAL)
+        assert cfg.study.steps == (b.steps or paper_config().study.steps)
+        assert cfg.study.methods == list(b.methods or paper_config().study.methods)
+        assert cfg.study.true_model == (b.true_model or "fixed")
         # the TOML text round-trips (a file naming the system takes the rest from the same preset)
         path_cfg = StudyConfig.from_dict(__import__("tomllib").loads(cfg.to_toml()))
         assert path_cfg == cfg
@@ -107,7 +113,7 @@ def test_config_file_naming_a_preset_takes_its_defaults(tmp_path):
 
 
 def test_unknown_names_list_the_registered_ones(tmp_path, capsys):
-    listed = r"\['double_integrator', 'mass_spring_damper', 'scalar_unstable', 'two_input'\], found 'pendulum'"
+    listed = r"\['double_integrator', 'mass_spring_damper', 'scalar_gain', 'scalar_unstable', 'two_input'\], found 'pendulum'"
     with pytest.raises(dm.ConfigError, match=listed):
         preset_config("pendulum")
     with pytest.raises(dm.ConfigError, match=r"system.name: expected 'double_integrator' or 'custom' or a registered"):
@@ -139,9 +145,13 @@ def _assert_agree(ref: xr.Dataset, fast: xr.Dataset) -> None:
 @pytest.mark.parametrize("name", NAMES)
 def test_every_system_runs_on_both_backends(name):
     cfg = preset_config(name).replace(steps=10, episodes=2)
+    if name == "scalar_gain":  # a coarse DP grid (the default takes about 25 s)
+        cfg = dataclasses.replace(cfg, bayes=BayesGridConfig(n_x=9, n_mu=11, n_s2=4, n_quad=6, n_u=21))
     ref = run_study(cfg, backend="numpy")
     fast = run_study(cfg, backend="numba")  # named: "auto" may pick numpy for so small a study
-    assert ref.attrs["backend"] == "numpy" and fast.attrs["backend"] == "numba"
+    # a study whose truth is drawn per episode runs on numpy whatever is asked (D-TRUE-MODEL), and says so
+    want = "numpy" if cfg.study.true_model == "prior" else "numba"
+    assert ref.attrs["backend"] == "numpy" and fast.attrs["backend"] == want
     assert ref.attrs["system_name"] == name
     _assert_agree(ref, fast)
     assert np.nanmax(fast["kkt_max"].values) <= 1e-10  # every QP certified

@@ -284,6 +284,8 @@ def run_study(
     n, m = system.n, system.m
     work = len(s.methods) * s.episodes * s.steps
     used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work)
+    if s.true_model == "prior":  # per-episode true models: the numpy path whatever is asked (D-TRUE-MODEL)
+        used = "numpy"
     spz = resolve_specialize(specialize, work)
     t_seconds = np.asarray(cfg.system.Ts * np.arange(s.steps + 1), dtype=np.float64)
     methods = list(s.methods)
