@@ -62,19 +62,19 @@ def test_the_oracle_and_the_true_post_learning_model_are_each_episodes_truth(pri
 
 
 def test_a_point_mass_prior_at_the_system_gives_the_fixed_studys_numbers():
-    """Prior mean = the true system, Sigma_0 tiny: every draw is the system up to 1e-7, so the two modes agree."""
+    """Prior mean = the true system, Sigma_0 tiny: every draw is the system up to 1e-9, so the two modes agree."""
     base = paper_config().replace(steps=25, episodes=4)
     tight = StudyConfig(
         system=base.system,
         cost=base.cost,
-        prior=PriorConfig(A_offset=None, B_offset=None, Sigma0_scale=1e-14),
+        prior=PriorConfig(A_offset=None, B_offset=None, Sigma0_scale=1e-20),
         study=base.study,
     )
     fixed = run_study(tight, backend="numpy")
     prior = run_study(tight.replace(true_model="prior"), backend="numpy")
-    np.testing.assert_allclose(prior["theta_true"].values, fixed.attrs["theta_star"] * np.ones((4, 1)), atol=1e-6)
+    np.testing.assert_allclose(prior["theta_true"].values, fixed.attrs["theta_star"] * np.ones((4, 1)), atol=1e-9)
     for name in ("x", "u", "u_oracle", "J_reg", "post_J_reg"):
-        np.testing.assert_allclose(prior[name].values, fixed[name].values, rtol=1e-5, atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(prior[name].values, fixed[name].values, rtol=1e-7, atol=1e-8, err_msg=name)
 
 
 def test_bad_true_model_is_refused_naming_the_key():
@@ -95,3 +95,12 @@ def test_evaluate_policy_runs_each_episode_on_its_drawn_truth():
         t = div[e] + 1 if div[e] >= 0 else 26
         np.testing.assert_allclose(ev["x"].values[e, :t], st["x"].values[0, e, :t], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(ev["u_oracle"].values[e, : t - 1], st["u_oracle"].values[0, e, : t - 1], atol=1e-9)
+
+
+def test_every_stream_prefix_names_one_stream():
+    from dualmpc.model.systems import RANDOM_SYSTEM_STREAM
+    from dualmpc.study import noise
+
+    prefixes = [noise.LEARN_PHASE, noise.EVAL_PHASE, noise.EXCITE_STREAM, noise.THOMPSON_STREAM]
+    prefixes += [noise.POLICY_STREAM, RANDOM_SYSTEM_STREAM, TRUE_MODEL_STREAM]
+    assert len(set(prefixes)) == len(prefixes)

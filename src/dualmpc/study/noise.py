@@ -6,7 +6,7 @@ Episode ``e`` of phase ``k`` (0 learning, 1 post-learning) draws from
 of episodes, the batch or the chunk it is computed in. The excitation of ``ce_excite`` and the
 posterior samples of ``thompson`` come from streams of their own (``spawn_key = (2, e)`` and
 ``(3, e)``), so adding a method changes no other method's numbers. With ``study.true_model = "prior"``
-episode ``e``'s true parameters are drawn from the prior by a stream of their own, ``(5, e)``
+episode ``e``'s true parameters are drawn from the prior by a stream of their own, ``(6, e)``
 (:func:`true_model_draws`).
 """
 
@@ -46,8 +46,12 @@ and the policy at ``(1 + eps) Sigma`` see the same draws at a step (common rando
 """
 
 
-TRUE_MODEL_STREAM = 5
-"""``spawn_key`` prefix of the true parameters of an episode drawn from the prior (``study.true_model = "prior"``)."""
+TRUE_MODEL_STREAM = 6
+"""``spawn_key`` prefix of the true parameters of an episode drawn from the prior (``study.true_model = "prior"``).
+
+5 is :data:`dualmpc.model.systems.RANDOM_SYSTEM_STREAM` (the random systems of a many-systems sweep); every
+prefix names one stream only (a test holds them distinct).
+"""
 
 
 def episode_noise(
