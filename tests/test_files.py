@@ -47,6 +47,27 @@ def test_an_interrupt_the_writer_swallowed_is_raised_again_before_the_rename(tmp
     assert target.read_bytes() == b"old" and _temps(tmp_path) == []
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_an_interrupt_a_writers_clean_up_masked_is_raised_instead_of_the_clean_up_error(tmp_path, signum):
+    """numpy's savez: the signal's exception in zlib, then zipfile's close() raises ValueError in a finally."""
+    import numpy as np
+
+    target = tmp_path / "unit.npz"
+    target.write_bytes(b"old")
+    expected = Terminated if signum == signal.SIGTERM else KeyboardInterrupt
+    with pytest.raises(expected) as info, atomic_target(target) as tmp, open(tmp, "wb") as fh:
+        try:
+            np.savez_compressed(fh, a=np.zeros(3))
+            _files.signal_handler(signum, None)  # the signal arrives inside the writer ...
+        finally:
+            raise ValueError("Can't close the ZIP file while there is an open writing handle on it")  # ... masked
+    assert isinstance(info.value.__cause__, ValueError)
+    assert target.read_bytes() == b"old" and _temps(tmp_path) == []
+    # without a signal, the writer's own error goes through unchanged
+    with pytest.raises(ValueError, match="plain"), atomic_target(target):
+        raise ValueError("plain")
+
+
 def test_a_signal_during_the_rename_is_deferred_then_raised_with_the_new_file_complete(tmp_path, monkeypatch):
     target = tmp_path / "results.nc"
     target.write_bytes(b"old")

@@ -10,7 +10,9 @@ Signals. The ``dualmpc`` command installs :func:`signal_handler` for SIGINT and 
 signal and raises ``KeyboardInterrupt`` (SIGINT) or :class:`~dualmpc.exceptions.Terminated` (SIGTERM). A
 writer that runs Python code inside C callbacks (h5py, netCDF) may swallow that exception ("Exception
 ignored in ..."); :func:`atomic_target` therefore checks the record when the writer returns and raises
-again, removing the temporary file, before anything is renamed. The rename itself (fsync, rename, folder
+again, removing the temporary file, before anything is renamed; and when a writer's clean-up replaces that
+exception with another (zipfile's ``close`` in numpy's ``savez`` raises ``ValueError`` over it), the signal's
+exception is raised instead, chained to it. The rename itself (fsync, rename, folder
 sync) runs with signals deferred: one that arrives meanwhile is raised right after it, so the target is
 then the complete new file. A killed run (SIGKILL) leaves its temporary file; :func:`remove_stale_temps`
 removes those whose process is gone.
@@ -116,7 +118,14 @@ def atomic_target(path: str | Path) -> Iterator[Path]:
     tmp = target.with_name(f".{target.name}.{os.getpid()}{TMP_SUFFIX}")
     since = len(_signals)
     try:
-        yield tmp
+        try:
+            yield tmp
+        except Exception as exc:
+            # a signal whose exception a writer's clean-up masked with another one (zipfile's close() in
+            # numpy's savez raises ValueError over it): the signal is what ended the write
+            if len(_signals) > since:
+                raise interrupt_for(_signals[-1]) from exc
+            raise
         with _signals_deferred():
             # a signal during the write whose exception the writer swallowed (h5py callbacks): raise it now
             _raise_if_signalled(since)
