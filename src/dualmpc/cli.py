@@ -182,7 +182,6 @@ def _parser() -> argparse.ArgumentParser:
 
 def _all_methods(cfg: Any) -> list[str]:
     """``--methods all``: every method for any system, and ``bayes_optimal`` where the study poses its problem."""
-    from dualmpc.exceptions import ConfigError
     from dualmpc.study.methods import GENERAL_METHODS
 
     try:
