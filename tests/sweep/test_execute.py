@@ -148,3 +148,33 @@ def test_kill_9_of_the_coordinator_leaves_no_workers_and_resume_is_bit_identical
     assert f"resuming {out}: {done_before} of 24 units already done" in resumed.stderr
     ref = run_sweep(load_sweep_config(cfg), out=tmp_path / "ref", scheduler="serial")
     assert_same_sweep(read_sweep(out / "sweep.nc"), ref)
+
+
+def test_stopping_the_pool_frees_a_manager_thread_stuck_on_half_a_result():
+    """A worker stopped mid-send leaves half a message; the pool's manager thread must not wait for it forever.
+
+    The interpreter joins that thread at exit, so a stuck one hangs an interrupted ``dualmpc sweep`` (seen
+    once in the signal tests). Half a message is written into the result pipe by hand here, then the pool is
+    stopped as an interrupted sweep stops it; the thread must end within seconds.
+    """
+    import multiprocessing
+    import os
+    import struct
+    import time
+    from concurrent.futures import ProcessPoolExecutor
+
+    from dualmpc.sweep.execute import _stop_pool
+
+    pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    fut = pool.submit(time.sleep, 30)
+    deadline = time.monotonic() + 30
+    while not fut.running() and time.monotonic() < deadline:  # the worker has started and taken the task
+        time.sleep(0.05)
+    manager = pool._executor_manager_thread
+    assert manager is not None and manager.is_alive()
+    writer = pool._result_queue._writer
+    os.write(writer.fileno(), struct.pack("!i", 1000) + b"half")  # a header announcing 1000 bytes, then 4
+    time.sleep(0.5)  # the manager thread is now in recv(), waiting for the other 996
+    _stop_pool(pool)
+    manager.join(timeout=10)
+    assert not manager.is_alive(), "the pool's manager thread still waits for the rest of the message"

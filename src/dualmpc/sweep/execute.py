@@ -190,6 +190,29 @@ def _run_serial(tasks: list[UnitTask], points: Sequence[SweepPoint], on_result: 
         on_result(task, res)
 
 
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop a process pool's running units now (its workers ignore SIGINT), so that nothing outlives this process.
+
+    There is no public way before Python 3.14 (``terminate_workers``), so the pool's process table is read first.
+    A worker stopped while it was sending a result leaves half a message in the result pipe, and the pool's
+    manager thread then waits in ``recv()`` for the rest forever (this process holds the pipe's write end), so
+    the interpreter, which joins that thread at exit, would hang. With the workers gone, closing our write end
+    turns that wait into end-of-file, which the thread handles as a broken pool and exits.
+    """
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    writer = getattr(getattr(pool, "_result_queue", None), "_writer", None)  # shutdown() drops the queue
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.join(timeout=5)
+    with contextlib.suppress(Exception):
+        if writer is not None:
+            writer.close()
+
+
 def _run_processes(tasks: list[UnitTask], points: Sequence[SweepPoint], workers: int, on_result: OnResult) -> None:
     ctx = multiprocessing.get_context("spawn")  # no fork of a process that may hold threads
     pool = ProcessPoolExecutor(
@@ -210,13 +233,7 @@ def _run_processes(tasks: list[UnitTask], points: Sequence[SweepPoint], workers:
             for fut in sorted(done, key=lambda f: pending[f].unit):
                 _deliver(pending.pop(fut), fut.result, points, on_result)
     except BaseException:
-        # stop the running units now (workers ignore SIGINT; finished units are already on disk). There is no
-        # public way before Python 3.14 (terminate_workers), so the pool's process table is read first.
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            with contextlib.suppress(Exception):
-                proc.terminate()
+        _stop_pool(pool)
         raise
     pool.shutdown(wait=True)
 
