@@ -9,6 +9,7 @@ process group alive.
 
 from __future__ import annotations
 
+import os
 import shutil
 import signal
 import subprocess
@@ -46,9 +47,13 @@ def _interrupt(args: list[str], ready: bytes, signum: int, delay: float) -> tupl
     time.sleep(delay)
     t_signal = time.monotonic()
     proc.send_signal(signum)
-    err = head + proc.stderr.read()
-    proc.stderr.close()
-    proc.wait(timeout=60)
+    try:
+        _out, tail = proc.communicate(timeout=60)  # a hung command fails the test instead of hanging the suite
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise AssertionError(f"the command did not end within 60 s of the signal {signum!r}") from None
+    err = head + tail
     assert time.monotonic() - t_signal < 15, "the command did not end promptly after the signal"
     deadline = time.monotonic() + 10
     while live_processes(group=proc.pid) and time.monotonic() < deadline:
