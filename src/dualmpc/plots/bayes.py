@@ -12,7 +12,7 @@ from pathlib import Path
 import xarray as xr
 from matplotlib.figure import Figure
 
-from dualmpc.plots.paper import _color, _grid, _new_figure, _output_target, save_figure_atomic
+from dualmpc.plots.paper import _color, _grid, _new_figure, _output_target, write_figure
 
 __all__ = ["BAYES_FIGURE", "fig_bayes_policy", "save_bayes_figure"]
 
@@ -47,12 +47,4 @@ def save_bayes_figure(
 ) -> list[Path]:
     """Write :func:`fig_bayes_policy` as ``fig_bayes_policy.<fmt>`` into ``out_dir``, atomically, per format."""
     folder, fmts = _output_target(out_dir, formats)
-    fig = fig_bayes_policy(curves)
-    written = []
-    for i, fmt in enumerate(fmts):
-        target = folder / f"{BAYES_FIGURE}.{fmt}"
-        save_figure_atomic(fig, target, fmt)
-        written.append(target)
-        if i == 0:
-            fig.set_layout_engine("none")
-    return written
+    return write_figure(fig_bayes_policy(curves), folder, BAYES_FIGURE, fmts)

@@ -53,7 +53,7 @@ from dualmpc.plots.paper import (
     _time_axis,
     _time_series,
     _valid_steps,
-    save_figure_atomic,
+    write_figure,
 )
 
 __all__ = ["INFORMATION_FIGURE", "fig_information", "save_information_figure"]
@@ -176,12 +176,4 @@ def save_information_figure(
     """
     ds = check_full_information(ds, "save_information_figure")
     folder, fmts = _output_target(out_dir, formats)
-    fig = fig_information(ds)
-    written = []
-    for i, fmt in enumerate(fmts):
-        target = folder / f"{INFORMATION_FIGURE}.{fmt}"
-        save_figure_atomic(fig, target, fmt)
-        written.append(target)
-        if i == 0:
-            fig.set_layout_engine("none")  # layout solved by the first draw; keep it (as plots.save_figures)
-    return written
+    return write_figure(fig_information(ds), folder, INFORMATION_FIGURE, fmts)

@@ -63,6 +63,7 @@ __all__ = [
     "fig_alpha",
     "fig_convexity",
     "save_figures",
+    "write_figure",
 ]
 
 METHOD_COLORS: dict[str, str] = {
@@ -975,10 +976,20 @@ def _render_group(stems: Sequence[str]) -> None:
 
 
 def _render_one(ds: xr.Dataset, stem: str, folder: Path, fmts: Sequence[str]) -> None:
-    fig = _FIGURES[stem](ds)
+    write_figure(_FIGURES[stem](ds), folder, stem, fmts)
+
+
+def write_figure(fig: Figure, folder: Path, stem: str, fmts: Sequence[str]) -> list[Path]:
+    """Write ``fig`` as ``folder/stem.<fmt>`` per format, each atomically (:func:`save_figure_atomic`).
+
+    The constrained layout is solved by the first draw and kept for the other formats instead of being
+    solved again (same positions, a fraction of the time).
+    """
+    written = []
     for i, fmt in enumerate(fmts):
-        save_figure_atomic(fig, folder / f"{stem}.{fmt}", fmt)
+        target = folder / f"{stem}.{fmt}"
+        save_figure_atomic(fig, target, fmt)
+        written.append(target)
         if i == 0:
-            # the constrained layout has been solved by the first draw; keep it for the other
-            # formats instead of solving it again (same positions, a fraction of the time)
             fig.set_layout_engine("none")
+    return written
