@@ -36,7 +36,7 @@ def test_each_episode_draws_its_own_truth_from_its_own_stream(prior_ds):
     np.testing.assert_array_equal(part["ep_J_final"].values, prior_ds["ep_J_final"].values[:, 3:])
     summ = run_study(cfg, summary=True, chunk_episodes=2, backend="numpy")
     np.testing.assert_array_equal(summ["ep_J_final"].values, prior_ds["ep_J_final"].values)
-    assert prior_ds.attrs["true_model"] == "prior"
+    assert prior_ds.attrs["true_model"] == "prior" and "6 the episode's true model" in prior_ds.attrs["noise_streams"]
 
 
 def test_the_oracle_and_the_true_post_learning_model_are_each_episodes_truth(prior_ds):

@@ -299,7 +299,8 @@ def run_study(
         "seed": int(s.seed),
         "seed_entropy": str(np.random.SeedSequence(s.seed).entropy),
         "noise_streams": "SeedSequence(seed, spawn_key=(phase, episode)), phase 0 learning, 1 post-learning; "
-        "2 excitation of ce_excite, 3 posterior samples of thompson",
+        "2 excitation of ce_excite, 3 posterior samples of thompson"
+        + ("; 6 the episode's true model, drawn from the prior" if s.true_model == "prior" else ""),
         "dualmpc_version": __version__,
         "system_name": system.name,
         "theta_star": system.theta.tolist(),
