@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import shlex
 import signal
 import sys
@@ -497,12 +498,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = _parser()
     args = parser.parse_args(args_list)
+    exiting = argv is None
     try:
-        with _signal_handlers(exiting=argv is None):
-            return _run(parser, args, args_list)
+        with _signal_handlers(exiting=exiting):
+            code = _run(parser, args, args_list)
     except KeyboardInterrupt as exc:  # a signal that came during the command's own clean-up, after _run's handler
         print(f"dualmpc: {_interrupted(exc)}", file=sys.stderr)
-        return _interrupt_code(exc)
+        code = _interrupt_code(exc)
+    if exiting and code in (128 + signal.SIGINT, 128 + signal.SIGTERM):
+        _exit_interrupted(code)
+    return code
+
+
+def _exit_interrupted(code: int) -> None:
+    """End an interrupted command now, with ``code``, skipping the interpreter's teardown.
+
+    Every file is already whole or removed (:mod:`dualmpc._files`) and every worker stopped; what the
+    teardown would still do (join the threads and process pools of the aborted work, atexit handlers) can
+    only wait on that work or, seen in the signal tests once, end the process by SIGINT (exit -2) instead of
+    with its exit code.
+    """
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, args_list: list[str]) -> int:
