@@ -13,7 +13,7 @@ from dualmpc.cli import _all_methods
 from dualmpc.exceptions import ConfigError
 from dualmpc.model.bayes import BayesDPSolution
 from dualmpc.study.bayes import BayesGridConfig, bayes_solution, default_grid
-from dualmpc.study.config import PriorConfig, paper_config, preset_config
+from dualmpc.study.config import paper_config, preset_config
 from dualmpc.study.run import run_study
 
 COARSE = BayesGridConfig(n_x=9, n_mu=11, n_s2=4, n_quad=6, n_u=21)
@@ -56,7 +56,6 @@ def test_a_study_that_does_not_pose_the_problem_is_refused_naming_the_key():
     bad_grid = dataclasses.replace(base, bayes=BayesGridConfig(n_x=2))
     with pytest.raises(ConfigError, match=r"^bayes\.n_x: expected an integer >= 4, found 2"):
         bad_grid.validate()
-    assert isinstance(PriorConfig(), PriorConfig)
 
 
 def test_the_method_applies_the_dps_input_at_its_own_belief(ds):
