@@ -74,9 +74,11 @@ from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_o
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
 from dualmpc.qp.box import (
     PATH_ACTIVE_SET,
+    PATH_BNB,
     PATH_ENUMERATION,
     PATH_FALLBACK,
     STATUS_FAILED,
+    STATUS_GAP,
     STATUS_GLOBAL,
     STATUS_OPTIMAL,
     BoxQPSolution,
@@ -198,10 +200,12 @@ __all__ = [
     "kkt_residual",
     "STATUS_OPTIMAL",
     "STATUS_GLOBAL",
+    "STATUS_GAP",
     "STATUS_FAILED",
     "PATH_ACTIVE_SET",
     "PATH_FALLBACK",
     "PATH_ENUMERATION",
+    "PATH_BNB",
     # policies
     "check_policy",
     "is_randomized",

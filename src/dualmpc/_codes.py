@@ -12,9 +12,12 @@ STATUS_OPTIMAL = 0
 """Convex problem, KKT conditions certified to ``tol``: the unique global minimiser."""
 STATUS_GLOBAL = 1
 """Non-convex (or forced) problem solved by face enumeration: a global minimiser, KKT certified."""
+STATUS_GAP = 2
+"""Non-convex problem, branch and bound stopped at its node limit: the best point found (a certified KKT point), with
+a lower bound on the global minimum that is further from it than the gap tolerance."""
 STATUS_FAILED = -1
 """No certified solution (only returned with ``on_failure="flag"``)."""
-STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_FAILED: "failed"}
+STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_GAP: "gap", STATUS_FAILED: "failed"}
 
 PATH_ACTIVE_SET = 0
 """Convex path: primal-dual active-set iteration."""
@@ -22,7 +25,14 @@ PATH_FALLBACK = 1
 """Convex path: primal active-set method with Bland's rule (problems the first path left unsettled)."""
 PATH_ENUMERATION = 2
 """Exact face enumeration (non-convex problems, or ``method="enumerate"``)."""
-PATH_NAMES = {PATH_ACTIVE_SET: "active_set", PATH_FALLBACK: "fallback", PATH_ENUMERATION: "enumeration"}
+PATH_BNB = 3
+"""Non-convex problems above the enumeration size (or ``method="bnb"``): branch and bound (decision D-GLOBAL-BNB)."""
+PATH_NAMES = {
+    PATH_ACTIVE_SET: "active_set",
+    PATH_FALLBACK: "fallback",
+    PATH_ENUMERATION: "enumeration",
+    PATH_BNB: "bnb",
+}
 
 # ----------------------------------------------------------------------------------------------------------------------
 # default tolerances and limits
@@ -36,6 +46,14 @@ MAX_ENUM_SIZE = 12
 """Default largest number of variables of the exact non-convex enumeration (3^k faces)."""
 MAX_ENUM_SIZE_LIMIT = 16
 """Largest ``max_enum_size`` a caller may ask for."""
+BNB_GAP_TOL = 1e-9
+"""Branch and bound proves a point globally optimal when ``upper - lower <= BNB_GAP_TOL * max(1, |upper|)``."""
+BNB_NODE_LIMIT = 200_000
+"""Default largest number of nodes branch and bound processes per problem before it stops with status gap."""
+BNB_DELTA_REL = 1e-10
+"""The smallest eigenvalue of a branch-and-bound relaxation's Hessian, relative to ``max(1, max|H_FF|)``: keeps the
+relaxation strictly convex (its own solver needs that) at a cost of at most ``BNB_DELTA_REL / 8`` times the squared
+widths in the bound."""
 DIVERGENCE_BOUND = 1e6
 """Default bound on ``max_i |x_t[i]|``: an episode whose state exceeds it (or is not finite) is stopped as diverged.
 

@@ -186,12 +186,14 @@ def test_nonconvex_raise_and_too_large_raise_on_both(backend):
     H[3] = -H[3]
     with pytest.raises(dm.NonConvexError, match=r"H: expected a positive definite Hessian.*lambda_min"):
         dm.solve_box_qp(H, f, lb, ub, nonconvex="raise", backend=backend)
+    # above the enumeration size: branch and bound, the same on both backends
     Hn, fn, lbn, ubn = _indefinite(rng, 2, 13)
-    with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 12.*k = 13"):
-        dm.solve_box_qp(Hn, fn, lbn, ubn, backend=backend)
+    sol = dm.solve_box_qp(Hn, fn, lbn, ubn, backend=backend)
+    other = dm.solve_box_qp(Hn, fn, lbn, ubn, backend="numpy" if backend == "numba" else "numba")
+    assert np.all(sol.path == dm.PATH_BNB) and sol.certified
+    np.testing.assert_array_equal(sol.u, other.u)
+    np.testing.assert_array_equal(sol.nodes, other.nodes)
     Hn, fn, lbn, ubn = _indefinite(rng, 2, 4)
-    with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 3.*k = 4"):
-        dm.solve_box_qp(Hn, fn, lbn, ubn, max_enum_size=3, backend=backend)
     with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 3.*k = 4"):
         dm.solve_box_qp(Hn, fn, lbn, ubn, max_enum_size=3, method="enumerate", backend=backend)
 

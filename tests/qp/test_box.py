@@ -155,15 +155,15 @@ def _workspace_solve(H, f, lb, ub, *, warm_start=None, compute_lambda_min=True, 
     nb = ff.shape[0]
     ws = None if warm_start is None else np.broadcast_to(np.asarray(warm_start), (*batch, k)).reshape(nb, k)
     work = dm.BoxQPWorkspace(k, compute_lambda_min=compute_lambda_min, **kw)
-    out = {name: np.empty((nb, k) if name in ("u", "active") else nb) for name in FIELDS}
+    out = {name: np.empty((nb, k) if name in ("u", "active") else nb) for name in (*FIELDS, "lower_bound", "nodes")}
     for i in range(nb):
         u = out["u"][i]
         got = work.solve(Hf[i], ff[i], lbf[i], ubf[i], out=u, warm_start=None if ws is None else ws[i])
         assert got is u or np.shares_memory(got, u)
-        for name in ("objective", "status", "path", "kkt", "lambda_min", "iterations"):
+        for name in ("objective", "status", "path", "kkt", "lambda_min", "iterations", "lower_bound", "nodes"):
             out[name][i] = getattr(work, name)
         out["active"][i] = work.active
-    dtypes = {"status": np.int8, "path": np.int8, "iterations": np.int32, "active": np.int8}
+    dtypes = {"status": np.int8, "path": np.int8, "iterations": np.int32, "active": np.int8, "nodes": np.int64}
     res = {n: a.astype(dtypes.get(n, np.float64)).reshape((*batch, *a.shape[1:])) for n, a in out.items()}
     return SimpleNamespace(**res, certified=bool(np.all(res["status"] != dm.STATUS_FAILED)),
                            convex=res["path"] != dm.PATH_ENUMERATION)  # fmt: skip
@@ -515,20 +515,25 @@ def test_nonconvex_raise_raises(solver):
     assert issubclass(dm.NonConvexError, dm.DualMPCError) and issubclass(dm.NonConvexError, ValueError)
 
 
-def test_too_large_nonconvex_problem_raises(solver):
+def test_nonconvex_problem_above_the_enumeration_size_goes_to_branch_and_bound(solver):
     rng = np.random.default_rng(616)
-    H, f, lb, ub = _indefinite(rng, 1, 13)
-    with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 12.*k = 13"):
-        _solve(solver, H, f, lb, ub)
-    H4, f4, lb4, ub4 = _indefinite(rng, 1, 4)
-    with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 3.*k = 4"):
-        _solve(solver, H4, f4, lb4, ub4, max_enum_size=3)
+    # k = 4 with max_enum_size = 3: branch and bound, against the enumeration of the same problems
+    H4, f4, lb4, ub4 = _indefinite(rng, 6, 4)
+    ref = dm.solve_box_qp(H4, f4, lb4, ub4, method="enumerate", backend="numpy")
+    for i in range(6):
+        sol = _solve(solver, H4[i : i + 1] if solver != "workspace" else H4[i], f4[i], lb4[i], ub4[i], max_enum_size=3)
+        assert np.all(sol.path == C.PATH_BNB) and np.all(sol.status == C.STATUS_GLOBAL)
+        np.testing.assert_allclose(sol.objective, ref.objective[i], rtol=1e-9, atol=1e-9)
+        assert np.all(sol.lower_bound <= sol.objective) and np.all(sol.lower_bound >= ref.objective[i] - 1e-9)
+        assert np.all(sol.kkt <= 1e-10) and np.all(sol.nodes >= 1)
+    # face enumeration itself stays limited, and says what to use instead
     if solver != "workspace":
-        with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 3.*k = 4"):
+        with pytest.raises(dm.ProblemTooLargeError, match=r"max_enum_size = 3.*k = 4.*'bnb'"):
             dm.solve_box_qp(H4, f4, lb4, ub4, max_enum_size=3, method="enumerate", backend=solver)
-    # a convex problem of any size does not need enumeration
+    # a convex problem of any size does not need either
     Hc, fc, lbc, ubc = _convex_batch(rng, 2, 20, special_bounds=False)
-    assert _solve(solver, Hc, fc, lbc, ubc).certified
+    sol = _solve(solver, Hc, fc, lbc, ubc)
+    assert sol.certified and np.all(sol.nodes == 0) and np.all(sol.lower_bound == sol.objective)
 
 
 @pytest.mark.parametrize("solver", ["numpy", "workspace"])

@@ -11,13 +11,16 @@ Two paths, chosen per problem from the smallest eigenvalue of ``H``:
   active set; problems that do not settle within ``max_iter`` iterations go to a
   primal active-set method with Bland's rule (finite for strictly convex QPs), and,
   if that does not certify either and the problem is small, to face enumeration.
-* **non-convex** (everything else): the exact global minimiser over the box by
-  enumerating the ``3^k`` faces of the box (each variable at its lower bound, its upper
-  bound, or free). On a face whose free block ``H_FF`` is positive definite the face's
-  stationary point is a candidate; faces with an indefinite or singular ``H_FF`` attain
-  their minimum on their boundary, i.e. on a smaller face, so the candidates contain the
-  global minimiser. Limited to ``k <= max_enum_size`` variables (default 12, i.e.
-  531,441 faces per problem); larger problems raise :class:`ProblemTooLargeError`.
+* **non-convex** (everything else): the global minimiser over the box (finite bounds), for
+  ``k <= max_enum_size`` variables (default 12) exactly, by enumerating the ``3^k`` faces of
+  the box (each variable at its lower bound, its upper bound, or free). On a face whose free
+  block ``H_FF`` is positive definite the face's stationary point is a candidate; faces with
+  an indefinite or singular ``H_FF`` attain their minimum on their boundary, i.e. on a smaller
+  face, so the candidates contain the global minimiser. Above that size (or with
+  ``method="bnb"``), by branch and bound (:mod:`dualmpc._numba.bnb`, decision D-GLOBAL-BNB):
+  a point and a lower bound on the global minimum, proved within ``gap_tol`` relative
+  (status ``global``) or, when ``node_limit`` nodes did not suffice, the best point found with
+  both bounds (status ``gap``).
 
 Every returned solution carries its KKT residual (relative, see :func:`kkt_residual`);
 a solution whose residual exceeds ``tol`` is never returned silently: by default the
@@ -42,10 +45,12 @@ from dualmpc import _validate as v
 from dualmpc._codes import (
     MAX_ENUM_SIZE_LIMIT,
     PATH_ACTIVE_SET,
+    PATH_BNB,
     PATH_ENUMERATION,
     PATH_FALLBACK,
     PATH_NAMES,
     STATUS_FAILED,
+    STATUS_GAP,
     STATUS_GLOBAL,
     STATUS_NAMES,
     STATUS_OPTIMAL,
@@ -61,10 +66,12 @@ from dualmpc.exceptions import (
 
 __all__ = [
     "PATH_ACTIVE_SET",
+    "PATH_BNB",
     "PATH_ENUMERATION",
     "PATH_FALLBACK",
     "PATH_NAMES",
     "STATUS_FAILED",
+    "STATUS_GAP",
     "STATUS_GLOBAL",
     "STATUS_NAMES",
     "STATUS_OPTIMAL",
@@ -88,7 +95,8 @@ class BoxQPSolution:
     objective : ndarray, shape (...)
         ``1/2 u' H u + f' u`` at ``u``.
     status : ndarray of int, shape (...)
-        :data:`STATUS_OPTIMAL`, :data:`STATUS_GLOBAL` or :data:`STATUS_FAILED`.
+        :data:`STATUS_OPTIMAL`, :data:`STATUS_GLOBAL`, :data:`STATUS_GAP` (branch and bound at its node limit:
+        ``u`` is the best point found, ``lower_bound`` the proved bound) or :data:`STATUS_FAILED`.
     path : ndarray of int, shape (...)
         Which path produced ``u`` (:data:`PATH_NAMES`).
     kkt : ndarray, shape (...)
@@ -99,6 +107,11 @@ class BoxQPSolution:
         Active-set iterations (0 for enumeration).
     active : ndarray of int8, shape (..., k)
         -1 at the lower bound, +1 at the upper bound, 0 free; a warm start for the next solve.
+    lower_bound : ndarray, shape (...)
+        A proved lower bound on the global minimum: ``objective`` itself where the solution is certified optimal
+        (the convex path, the enumeration), the branch and bound's bound on its path. NaN for a failed problem.
+    nodes : ndarray of int, shape (...)
+        Nodes the branch and bound processed (0 on the other paths).
     """
 
     u: F64
@@ -109,6 +122,13 @@ class BoxQPSolution:
     lambda_min: F64
     iterations: NDArray[np.int32]
     active: NDArray[np.int8]
+    lower_bound: F64
+    nodes: NDArray[np.int64]
+
+    @property
+    def gap(self) -> F64:
+        """Relative gap ``(objective - lower_bound) / max(1, |objective|)`` (0 where proved exactly)."""
+        return np.asarray((self.objective - self.lower_bound) / np.maximum(1.0, np.abs(self.objective)))
 
     @property
     def certified(self) -> bool:
@@ -118,7 +138,7 @@ class BoxQPSolution:
     @property
     def convex(self) -> NDArray[np.bool_]:
         """Per problem: whether ``H`` was positive definite (the convex path)."""
-        return self.path != PATH_ENUMERATION
+        return (self.path != PATH_ENUMERATION) & (self.path != PATH_BNB)
 
 
 def kkt_residual(H: F64, f: F64, lb: F64, ub: F64, u: F64) -> F64:
@@ -351,12 +371,14 @@ def solve_box_qp(
     ub: ArrayLike,
     *,
     nonconvex: Literal["global", "raise"] = "global",
-    method: Literal["auto", "enumerate"] = "auto",
+    method: Literal["auto", "enumerate", "bnb"] = "auto",
     warm_start: ArrayLike | None = None,
     tol: float = 1e-10,
     pd_tol: float = 1e-12,
     max_iter: int | None = None,
     max_enum_size: int = 12,
+    gap_tol: float = C.BNB_GAP_TOL,
+    node_limit: int = C.BNB_NODE_LIMIT,
     on_failure: Literal["raise", "flag"] = "raise",
     validate: bool = True,
     backend: Literal["auto", "numba", "numpy"] = "auto",
@@ -374,10 +396,12 @@ def solve_box_qp(
     lb, ub : array_like, shape (..., k)
         Bounds, ``lb <= ub``; infinite bounds are allowed on convex problems only.
     nonconvex : {"global", "raise"}
-        What to do with a problem whose ``H`` is not positive definite: its exact global
-        minimiser by face enumeration (default), or raise :class:`NonConvexError`.
-    method : {"auto", "enumerate"}
-        ``"enumerate"`` solves every problem by face enumeration (a brute-force reference).
+        What to do with a problem whose ``H`` is not positive definite: its global minimiser
+        (default; face enumeration up to ``max_enum_size`` variables, branch and bound above), or
+        raise :class:`NonConvexError`.
+    method : {"auto", "enumerate", "bnb"}
+        ``"enumerate"`` solves every problem by face enumeration (a brute-force reference);
+        ``"bnb"`` solves every non-convex problem by branch and bound, whatever its size.
     warm_start : array_like of int, shape (..., k), optional
         Active set to start from (-1 lower, 0 free, +1 upper), e.g. ``previous.active``.
     tol : float
@@ -387,7 +411,13 @@ def solve_box_qp(
     max_iter : int, optional
         Iterations of the batched active-set path before the fallback (default ``max(10, 2 k)``).
     max_enum_size : int
-        Largest ``k`` for face enumeration (``3^k`` faces), at most 16.
+        Largest ``k`` for face enumeration (``3^k`` faces), at most 16; non-convex problems with more
+        variables go to branch and bound.
+    gap_tol : float
+        Branch and bound stops, proved, when ``objective - lower_bound <= gap_tol * max(1, |objective|)``.
+    node_limit : int
+        Branch and bound stops after this many nodes per problem, returning the best point found with
+        status :data:`STATUS_GAP` and its lower bound (``gap_tol`` not reached).
     on_failure : {"raise", "flag"}
         Raise :class:`UncertifiedSolutionError` if any solution fails certification (default),
         or return it with ``status == STATUS_FAILED``.
@@ -412,8 +442,10 @@ def solve_box_qp(
     """
     if nonconvex not in ("global", "raise"):
         raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {nonconvex!r}")
-    if method not in ("auto", "enumerate"):
-        raise OutOfRangeError(f"method: expected 'auto' or 'enumerate', found {method!r}")
+    if method not in ("auto", "enumerate", "bnb"):
+        raise OutOfRangeError(f"method: expected 'auto', 'enumerate' or 'bnb', found {method!r}")
+    node_limit = v.integer("node_limit", node_limit, low=1)
+    gap_tol = v.scalar("gap_tol", gap_tol, low=0.0)
     if on_failure not in ("raise", "flag"):
         raise OutOfRangeError(f"on_failure: expected 'raise' or 'flag', found {on_failure!r}")
     if threads is not None:
@@ -473,15 +505,19 @@ def solve_box_qp(
         return _solve_numba(
             Hf, ff, lbf, ubf, batch, k, warm=warm, tol=tol, pd_tol=pd_tol, max_iter=max_iter,
             max_enum_size=max_enum_size, nonconvex=nonconvex, method=method, on_failure=on_failure,
-            compute_lambda_min=compute_lambda_min, threads=threads,
+            compute_lambda_min=compute_lambda_min, threads=threads, gap_tol=gap_tol, node_limit=node_limit,
         )  # fmt: skip
 
     lam = np.linalg.eigvalsh(Hf) if nb else np.zeros((0, k))
     lam_min = lam[:, 0] if k else np.zeros(nb)
     lam_scale = np.maximum(1.0, np.max(np.abs(lam), axis=-1, initial=0.0))
     convex = lam_min > pd_tol * lam_scale
+    use_bnb = np.zeros(nb, dtype=bool)
     if method == "enumerate":
         use_enum = np.ones(nb, dtype=bool)
+    elif method == "bnb" or k > max_enum_size:
+        use_enum = np.zeros(nb, dtype=bool)
+        use_bnb = ~convex
     else:
         use_enum = ~convex
     if np.any(~convex) and method == "auto":
@@ -491,13 +527,14 @@ def solve_box_qp(
                 f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam_min[i]:.6g} "
                 f"for problem {np.unravel_index(i, batch) if batch else ()}"
             )
-    if np.any(use_enum):
-        if k > max_enum_size:
-            raise ProblemTooLargeError(
-                f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
-                f"(3^k faces), found k = {k}"
-            )
-        if np.any(~np.isfinite(lbf[use_enum])) or np.any(~np.isfinite(ubf[use_enum])):
+    if np.any(use_enum) and k > max_enum_size:
+        raise ProblemTooLargeError(
+            f"H: expected at most max_enum_size = {max_enum_size} variables for face enumeration "
+            f"(method='enumerate', 3^k faces), found k = {k}; method='auto' or 'bnb' solves it by branch and bound"
+        )
+    if np.any(use_enum | use_bnb):
+        glob = use_enum | use_bnb
+        if np.any(~np.isfinite(lbf[glob])) or np.any(~np.isfinite(ubf[glob])):
             raise NonConvexError(
                 "lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf"
             )
@@ -508,7 +545,9 @@ def solve_box_qp(
     status = np.full(nb, STATUS_FAILED, dtype=np.int8)
     feas_tol = 1e-9
 
-    cidx = np.flatnonzero(~use_enum)
+    lower = np.full(nb, np.nan)
+    nodes = np.zeros(nb, dtype=np.int64)
+    cidx = np.flatnonzero(~use_enum & ~use_bnb)
     if cidx.size:
         if warm is not None:
             state0 = warm[cidx]
@@ -550,9 +589,53 @@ def solve_box_qp(
         good = res_e <= tol
         status[eidx[good]] = np.where(convex[eidx[good]], STATUS_OPTIMAL, STATUS_GLOBAL)
 
+    _branch_and_bound(
+        Hf, ff, lbf, ubf, np.flatnonzero(use_bnb), u, status, path, lower, nodes, gap_tol, node_limit, pd_tol, tol
+    )
     kkt = kkt_residual(Hf, ff, lbf, ubf, u)
     lam_f = np.asarray(lam_min, dtype=np.float64)
-    return _finish(Hf, ff, u, status, path, kkt, lam_f, iters, _state_from_u(u, lbf, ubf), batch, tol, on_failure)
+    return _finish(
+        Hf, ff, u, status, path, kkt, lam_f, iters, _state_from_u(u, lbf, ubf), batch, tol, on_failure,
+        lower=lower, nodes=nodes,
+    )  # fmt: skip
+
+
+def _branch_and_bound(
+    H: F64,
+    f: F64,
+    lb: F64,
+    ub: F64,
+    idx: NDArray[np.intp],
+    u: F64,
+    status: NDArray[np.int8],
+    path: NDArray[np.int8],
+    lower: F64,
+    nodes: NDArray[np.int64],
+    gap_tol: float,
+    node_limit: int,
+    pd_tol: float,
+    tol: float,
+) -> None:
+    """Solve problems ``idx`` of a flat batch by the compiled branch and bound, writing their outputs.
+
+    The status is the search's (global, or gap at the node limit) when its point passes the KKT certificate, else
+    failed. Both backends run this one implementation (:func:`dualmpc._numba.bnb.bnb_box`).
+    """
+    if not idx.size:
+        return
+    from dualmpc._numba import bnb as BK
+
+    info = np.empty(BK.N_INFO)
+    ui = np.empty(H.shape[-1])
+    for i in idx:
+        Hi, fi, li, bi = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (H, f, lb, ub))
+        sta = int(BK.bnb_box(Hi, fi, li, bi, float(gap_tol), int(node_limit), float(pd_tol), float(tol), ui, info))
+        u[i] = ui
+        r = float(kkt_residual(Hi, fi, li, bi, ui))
+        status[i] = sta if (r <= tol and sta != STATUS_FAILED) else STATUS_FAILED
+        path[i] = PATH_BNB
+        lower[i] = info[BK.B_LOWER]
+        nodes[i] = int(info[BK.B_NODES])
 
 
 def _solve_numba(
@@ -573,6 +656,8 @@ def _solve_numba(
     on_failure: str,
     compute_lambda_min: bool,
     threads: int | None,
+    gap_tol: float,
+    node_limit: int,
 ) -> BoxQPSolution:
     """The compiled path of :func:`solve_box_qp` (flat batch in, shaped solution out).
 
@@ -589,9 +674,11 @@ def _solve_numba(
         warm = np.zeros((1, k), dtype=np.int8)  # not read
     if method == "enumerate" and k > max_enum_size:  # as the numpy path: never enumerate beyond the limit
         raise ProblemTooLargeError(
-            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
-            f"(3^k faces), found k = {k}"
+            f"H: expected at most max_enum_size = {max_enum_size} variables for face enumeration "
+            f"(method='enumerate', 3^k faces), found k = {k}; method='auto' or 'bnb' solves it by branch and bound"
         )
+    # branch and bound: the kernel flags the non-convex problems (as too large for its enumeration), solved below
+    enum_limit = 0 if method == "bnb" else max_enum_size
     # writeable C-contiguous float64 (read-only broadcast views would compile a second signature)
     Hc, fc, lc, uc = (np.require(a, dtype=np.float64, requirements=("C", "W", "A")) for a in (Hf, ff, lbf, ubf))
     u = np.empty((nb, k))
@@ -612,7 +699,7 @@ def _solve_numba(
     def work(a: int, b: int) -> None:
         flags.append(
             kernel(
-                Hc, fc, lc, uc, warm, use_warm, a, b, pd_tol, tol, mi, max_enum_size, want_lam,
+                Hc, fc, lc, uc, warm, use_warm, a, b, pd_tol, tol, mi, enum_limit, want_lam,
                 nonconvex == "raise", force_enum, u, objective, status, path, kkt, lam, iters, code, active,
             )
         )  # fmt: skip
@@ -631,14 +718,19 @@ def _solve_numba(
             f"H: expected a positive definite Hessian (nonconvex='raise'), found lambda_min = {lam_i:.6g} "
             f"for problem {np.unravel_index(i, batch) if batch else ()}"
         )
+    lower = nodes = None
     if seen & C.FLAG_TOO_LARGE:
-        raise ProblemTooLargeError(
-            f"H: expected at most max_enum_size = {max_enum_size} variables for the exact non-convex path "
-            f"(3^k faces), found k = {k}"
-        )
+        lower = np.full(nb, np.nan)
+        nodes = np.zeros(nb, dtype=np.int64)
+        big = np.flatnonzero(code == C.ERR_TOO_LARGE)
+        _branch_and_bound(Hc, fc, lc, uc, big, u, status, path, lower, nodes, gap_tol, node_limit, pd_tol, tol)
+        kkt[big] = kkt_residual(Hc[big], fc[big], lc[big], uc[big], u[big])
+        objective[big] = _objective(Hc[big], fc[big], u[big])
+        active[big] = _state_from_u(u[big], lc[big], uc[big])
+        code[big] = C.ERR_NONE
     return _finish(
-        Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure,
-        objective=objective, any_failed=bool(seen & C.FLAG_FAILED),
+        Hc, fc, u, status, path, kkt, lam, iters, active, batch, tol, on_failure, objective=objective,
+        any_failed=None if lower is not None else bool(seen & C.FLAG_FAILED), lower=lower, nodes=nodes,
     )  # fmt: skip
 
 
@@ -671,10 +763,14 @@ def _finish(
     *,
     objective: F64 | None = None,
     any_failed: bool | None = None,
+    lower: F64 | None = None,
+    nodes: NDArray[np.int64] | None = None,
 ) -> BoxQPSolution:
     """Raise for an uncertified solution (unless ``on_failure="flag"``), else shape the flat results.
 
     ``objective`` and ``any_failed`` (whether some status is failed), when the caller has them, are not recomputed.
+    ``lower`` holds the branch and bound's bounds (NaN elsewhere: there the bound is the objective) and ``nodes``
+    its node counts.
     """
     k = u.shape[-1]
     if any_failed is None:
@@ -686,15 +782,20 @@ def _finish(
             f"found residual {kkt[i]:.3g} for problem {np.unravel_index(i, batch) if batch else ()} "
             f"(lambda_min(H) = {lam[i]:.3g}, path {PATH_NAMES[int(path[i])]})"
         )
+    obj = _objective(H, f, u) if objective is None else objective
+    bound = obj.copy() if lower is None else np.where(np.isnan(lower), obj, np.minimum(lower, obj))
+    bound[status == STATUS_FAILED] = np.nan
     return BoxQPSolution(
         u=u.reshape(*batch, k),
-        objective=(_objective(H, f, u) if objective is None else objective).reshape(batch),
+        objective=obj.reshape(batch),
         status=status.reshape(batch),
         path=path.reshape(batch),
         kkt=kkt.reshape(batch),
         lambda_min=np.asarray(lam, dtype=np.float64).reshape(batch),
         iterations=iters.reshape(batch),
         active=active.reshape(*batch, k),
+        lower_bound=bound.reshape(batch),
+        nodes=(np.zeros(obj.shape, dtype=np.int64) if nodes is None else nodes).reshape(batch),
     )
 
 
@@ -795,7 +896,9 @@ class BoxQPWorkspace:
     (True, 2)
     """
 
-    __slots__ = ("_active", "_check", "_k", "_kernel", "_nonconvex", "_on_failure", "_tol", "_work")
+    __slots__ = (
+        "_active", "_bnb", "_check", "_k", "_kernel", "_lower", "_nodes", "_nonconvex", "_on_failure", "_tol", "_work",
+    )  # fmt: skip
 
     def __init__(
         self,
@@ -809,6 +912,8 @@ class BoxQPWorkspace:
         on_failure: Literal["raise", "flag"] = "raise",
         compute_lambda_min: bool = False,
         check: bool = False,
+        gap_tol: float = C.BNB_GAP_TOL,
+        node_limit: int = C.BNB_NODE_LIMIT,
     ) -> None:
         from dualmpc._numba import boxqp as FK
 
@@ -824,6 +929,9 @@ class BoxQPWorkspace:
         pd_tol = v.scalar("pd_tol", pd_tol, low=0.0)
         mi = max(10, 2 * k) if max_iter is None else v.integer("max_iter", max_iter, low=1)
         max_enum_size = v.integer("max_enum_size", max_enum_size, low=1, high=MAX_ENUM_SIZE_LIMIT)
+        self._bnb = (v.scalar("gap_tol", gap_tol, low=0.0), v.integer("node_limit", node_limit, low=1), pd_tol)
+        self._lower = np.nan
+        self._nodes = 0
         self._kernel = _single_kernel()
         self._k = k
         self._nonconvex = nonconvex
@@ -900,6 +1008,10 @@ class BoxQPWorkspace:
             code = self._kernel(H, f, lb, ub, out, self._work)
         except TypeError:  # numba found no compiled signature for these argument types
             code = self._solve_converted(H, f, lb, ub, out)
+        self._nodes = 0
+        self._lower = self.objective
+        if code == C.ERR_TOO_LARGE:  # non-convex above the enumeration size: branch and bound
+            code = self._branch_and_bound(H, f, lb, ub, out)
         if code:
             self._raise(code, H, f, lb, ub, out)
         return out
@@ -942,6 +1054,16 @@ class BoxQPWorkspace:
         return float(self._work[C.W_OBJECTIVE])
 
     @property
+    def lower_bound(self) -> float:
+        """Proved lower bound on the global minimum (:attr:`BoxQPSolution.lower_bound`)."""
+        return float(self._lower)
+
+    @property
+    def nodes(self) -> int:
+        """Nodes of the branch and bound (0 on the other paths)."""
+        return int(self._nodes)
+
+    @property
     def active(self) -> NDArray[np.int8]:
         """Active set of the solution, shape (k,): -1 at the lower bound, +1 at the upper, 0 free.
 
@@ -965,6 +1087,26 @@ class BoxQPWorkspace:
             f"BoxQPWorkspace(k={self._k}, nonconvex={self._nonconvex!r}, tol={self._tol:g}, "
             f"on_failure={self._on_failure!r}, check={self._check})"
         )
+
+    def _branch_and_bound(self, H: F64, f: F64, lb: F64, ub: F64, out: F64) -> int:
+        """Solve the last (non-convex) problem by branch and bound, as :func:`solve_box_qp`; return the error code."""
+        gap_tol, node_limit, pd_tol = self._bnb
+        Hc, fc, lc, uc = (np.ascontiguousarray(a, dtype=np.float64)[None] for a in (H, f, lb, ub))
+        if not (np.all(np.isfinite(lc)) and np.all(np.isfinite(uc))):
+            return C.ERR_INFINITE_BOUND
+        u, status, path = np.empty((1, self._k)), np.empty(1, dtype=np.int8), np.empty(1, dtype=np.int8)
+        lower, nodes = np.empty(1), np.empty(1, dtype=np.int64)
+        _branch_and_bound(Hc, fc, lc, uc, np.zeros(1, dtype=np.intp), u, status, path, lower, nodes, gap_tol,
+                          node_limit, pd_tol, self._tol)  # fmt: skip
+        out[...] = u[0]
+        w = self._work
+        w[C.W_STATUS], w[C.W_PATH], w[C.W_ITERS] = status[0], path[0], 0
+        w[C.W_KKT] = float(kkt_residual(Hc[0], fc[0], lc[0], uc[0], u[0]))
+        w[C.W_OBJECTIVE] = float(_objective(Hc, fc, u)[0])
+        self._active[:] = _state_from_u(u[0], lc[0], uc[0])
+        self._lower = min(float(lower[0]), float(w[C.W_OBJECTIVE]))
+        self._nodes = int(nodes[0])
+        return C.ERR_UNCERTIFIED if status[0] == STATUS_FAILED else C.ERR_NONE
 
     # ------------------------------------------------------------------------------------------------------------------
     # slow paths: warm starts given as other arrays, validation, conversion, errors

@@ -1,0 +1,498 @@
+"""The compiled branch and bound: the global minimiser of a non-convex box QP with a certified gap.
+
+``minimise q(u) = 1/2 u' H u + f' u  subject to  lb <= u <= ub`` (finite bounds, any inertia of ``H``), the algorithm
+of :func:`dualmpc.qp.box.solve_box_qp`'s path ``"bnb"`` (docs/decisions.md, D-GLOBAL-BNB):
+
+* **Nodes** are sub-boxes ``[lo, hi]`` of the box. A variable with ``H_jj < 0`` is *binary*: ``q`` is concave along
+  its axis, so moving it to the better end of its interval never increases ``q``, and some global minimiser has every
+  such variable at a bound; branching on it makes two children with ``lo_j = hi_j`` at either bound. Any other
+  variable is *continuous* and branched by bisection, at the relaxation's minimiser when that lies inside its
+  interval (else at the midpoint).
+* **Lower bound** of a node: the minimum over the node's box of the alpha-BB underestimator
+  ``q(u) + d/2 sum_j (u_j - lo_j)(u_j - hi_j)`` over its free variables (``lo_j < hi_j``), with the uniform shift
+  ``d = max(0, -lambda_min(H_FF)) + delta`` that makes it convex (``delta = DELTA_REL * max(1, max|H_FF|)`` keeps
+  it strictly convex), the fixed variables substituted. The convex box QP is solved by the box solver's convex path
+  (:func:`dualmpc._numba.boxqp.solve_list`), and the bound taken is the first-order bound at its solution ``v``,
+  ``phi(v) + sum_j min(g_j (lo_j - v_j), g_j (hi_j - v_j))`` with ``g`` the gradient of the underestimator
+  ``phi``: valid whatever the accuracy of ``v`` (phi is convex, so it lies above its tangent plane), and equal to
+  the relaxation's minimum at an exact ``v``. A child's bound is at least its parent's.
+* **Upper bound** (the incumbent): at every node, the relaxation's minimiser and its rounding (binary variables to
+  the nearer bound) are improved by coordinate descent (each variable in turn to the minimiser of ``q`` along its
+  axis within the box, until no pass lowers ``q`` by more than a relative ``1e-15``); a coordinate-wise minimiser
+  of a box QP satisfies its KKT conditions, which the caller certifies.
+* **Search**: best first (the open node of the lowest bound). It stops when that bound is within
+  ``gap_tol * max(1, |upper|)`` of the incumbent (proved: status global), or after ``node_limit`` nodes (status gap,
+  with both bounds). A node whose bound is within the same tolerance of the incumbent is pruned.
+
+The search is deterministic: no randomness, and ties between equal bounds broken by node number.
+"""
+
+# mypy: allow-untyped-defs
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from dualmpc._codes import BNB_DELTA_REL, STATUS_FAILED, STATUS_GAP, STATUS_GLOBAL, STATUS_OPTIMAL
+from dualmpc._numba.boxqp import scratch, solve_list
+
+# slots of the float64 info array of bnb_box
+B_UPPER = 0
+B_LOWER = 1
+B_NODES = 2
+B_STATUS = 3
+B_RELAX_FAILED = 4
+N_INFO = 5
+
+
+@njit(cache=True, nogil=True)
+def _q(H, f, k, u):  # pragma: no cover - compiled
+    s = 0.0
+    for i in range(k):
+        hi = 0.0
+        for j in range(k):
+            hi += H[i, j] * u[j]
+        s += u[i] * (0.5 * hi + f[i])
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _descend(H, f, lb, ub, k, u, g, max_pass):  # pragma: no cover - compiled
+    """Coordinate descent of ``q`` from ``u`` (in place) within the box; returns ``q(u)``."""
+    for i in range(k):
+        s = f[i]
+        for j in range(k):
+            s += H[i, j] * u[j]
+        g[i] = s
+    val = _q(H, f, k, u)
+    for _ in range(max_pass):
+        gain = 0.0
+        for j in range(k):
+            hjj = H[j, j]
+            uj = u[j]
+            gj = g[j]
+            # the minimiser along axis j of gj * t + hjj / 2 * t^2 over t in [lb_j - uj, ub_j - uj]
+            tlo = lb[j] - uj
+            thi = ub[j] - uj
+            best_t = 0.0
+            best_v = 0.0
+            for t in (tlo, thi):
+                vt = gj * t + 0.5 * hjj * t * t
+                if vt < best_v:
+                    best_v = vt
+                    best_t = t
+            if hjj > 0.0:
+                t = min(max(-gj / hjj, tlo), thi)
+                vt = gj * t + 0.5 * hjj * t * t
+                if vt < best_v:
+                    best_v = vt
+                    best_t = t
+            if best_t != 0.0 and best_v < 0.0:
+                nu = min(max(uj + best_t, lb[j]), ub[j])
+                dt = nu - uj
+                u[j] = nu
+                for i in range(k):
+                    g[i] += H[i, j] * dt
+                gain -= best_v
+        if not gain > 1e-15 * max(1.0, abs(val)):
+            break
+        val = _q(H, f, k, u)
+    return _q(H, f, k, u)
+
+
+@njit(cache=True, nogil=True)
+def _polish(H, f, lb, ub, k, u, w, g, val):  # pragma: no cover - compiled
+    """The stationary point of ``u``'s face (bounds of the variables at them kept, the others solved for), taken
+    when ``H_FF`` is positive definite, it lies inside the box and it does not raise ``q``; then coordinate descent.
+    Makes the incumbent a KKT point to rounding (descent alone converges only linearly). Returns ``q(u)``."""
+    for _ in range(3):
+        nf = 0
+        for j in range(k):
+            if lb[j] < u[j] < ub[j]:
+                nf += 1
+        if nf == 0:
+            break
+        HF = np.empty((nf, nf))
+        rhs = np.empty(nf)
+        fidx = np.empty(nf, dtype=np.int64)
+        a = 0
+        for j in range(k):
+            if lb[j] < u[j] < ub[j]:
+                fidx[a] = j
+                a += 1
+        for a in range(nf):
+            i = fidx[a]
+            s = -f[i]
+            for j in range(k):
+                if not (lb[j] < u[j] < ub[j]):
+                    s -= H[i, j] * u[j]
+            rhs[a] = s
+            for c in range(nf):
+                HF[a, c] = H[i, fidx[c]]
+        if np.linalg.eigvalsh(HF)[0] <= 0.0:
+            break
+        sol = np.linalg.solve(HF, rhs)
+        for j in range(k):
+            w[j] = u[j]
+        inside = True
+        for a in range(nf):
+            j = fidx[a]
+            inside = inside and lb[j] <= sol[a] <= ub[j]
+            w[j] = sol[a]
+        if not inside:
+            break
+        wv = _q(H, f, k, w)
+        if not wv <= val + 1e-14 * max(1.0, abs(val)):
+            break
+        for j in range(k):
+            u[j] = w[j]
+        val = _descend(H, f, lb, ub, k, u, g, 10 * k + 10)
+    return _q(H, f, k, u)
+
+
+@njit(cache=True, nogil=True)
+def _heap_push(keys, ids, tie, n, key, ident, t):  # pragma: no cover - compiled
+    i = n
+    keys[i] = key
+    ids[i] = ident
+    tie[i] = t
+    while i > 0:
+        p = (i - 1) // 2
+        if keys[p] < keys[i] or (keys[p] == keys[i] and tie[p] <= tie[i]):
+            break
+        keys[p], keys[i] = keys[i], keys[p]
+        ids[p], ids[i] = ids[i], ids[p]
+        tie[p], tie[i] = tie[i], tie[p]
+        i = p
+    return n + 1
+
+
+@njit(cache=True, nogil=True)
+def _heap_pop(keys, ids, tie, n):  # pragma: no cover - compiled
+    """Remove the top (smallest key) of a heap of ``n`` entries; returns the new size (the top moved to slot n-1)."""
+    n -= 1
+    keys[0], keys[n] = keys[n], keys[0]
+    ids[0], ids[n] = ids[n], ids[0]
+    tie[0], tie[n] = tie[n], tie[0]
+    i = 0
+    while True:
+        a = 2 * i + 1
+        if a >= n:
+            break
+        b = a + 1
+        c = a
+        if b < n and (keys[b] < keys[a] or (keys[b] == keys[a] and tie[b] < tie[a])):
+            c = b
+        if keys[i] < keys[c] or (keys[i] == keys[c] and tie[i] <= tie[c]):
+            break
+        keys[c], keys[i] = keys[i], keys[c]
+        ids[c], ids[i] = ids[i], ids[c]
+        tie[c], tie[i] = tie[i], tie[c]
+        i = c
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap):  # pragma: no cover - compiled
+    """Lower bound of ``q`` over the box ``[lo, hi]`` (see the module's docstring), its minimiser ``v`` and the
+    per-variable gap terms ``d/2 (v_j - lo_j)(hi_j - v_j)``; returns (bound, ok, d)."""
+    Hr, fr, lr, ur, warm, todo, S, uo, obj, sta, pa, kk, lam, its, code, act = R
+    nf = 0
+    hmax = 1.0
+    all_binary = True
+    for i in range(k):
+        if lo[i] < hi[i]:
+            nf += 1
+            all_binary = all_binary and H[i, i] < 0.0
+            for j in range(k):
+                if lo[j] < hi[j]:
+                    hmax = max(hmax, abs(H[i, j]))
+    d = 0.0
+    if nf:
+        HF = np.empty((nf, nf))
+        a = 0
+        for i in range(k):
+            if lo[i] < hi[i]:
+                c = 0
+                for j in range(k):
+                    if lo[j] < hi[j]:
+                        HF[a, c] = H[i, j]
+                        c += 1
+                a += 1
+        # d: the smallest eigenvalue of the relaxation's free block becomes delta; d < 0 (a tighter bound) only when
+        # every free variable is binary, where the added terms vanish at the points that matter
+        d = BNB_DELTA_REL * hmax - np.linalg.eigvalsh(HF)[0]
+        if not all_binary:
+            d = max(0.0, d)
+    # the shifted problem over the free variables; fixed ones substituted (identity rows, lb = ub = their value)
+    const = 0.0
+    for i in range(k):
+        if lo[i] < hi[i]:
+            s = f[i]
+            for j in range(k):
+                if not lo[j] < hi[j]:
+                    s += H[i, j] * lo[j]
+                    Hr[0, i, j] = 0.0
+                else:
+                    Hr[0, i, j] = H[i, j]
+            Hr[0, i, i] = H[i, i] + d
+            fr[0, i] = s - 0.5 * d * (lo[i] + hi[i])
+            const += 0.5 * d * lo[i] * hi[i]
+            lr[0, i] = lo[i]
+            ur[0, i] = hi[i]
+        else:
+            for j in range(k):
+                Hr[0, i, j] = 0.0
+            Hr[0, i, i] = 1.0
+            fr[0, i] = 0.0
+            lr[0, i] = lo[i]
+            ur[0, i] = lo[i]
+            s = f[i]
+            for j in range(k):
+                if not lo[j] < hi[j]:
+                    s += 0.5 * H[i, j] * lo[j]
+            const += s * lo[i]
+    todo[0] = 0
+    solve_list(
+        Hr, fr, lr, ur, warm, False, todo, 1, S, pd_tol, tol, 50, 0, False, True, False,
+        False, uo, obj, sta, pa, kk, lam, its, code, act,
+    )  # fmt: skip
+    if code[0] != 0 or sta[0] == STATUS_FAILED:
+        # no bound: the caller keeps the parent's; branch the widest free variable, from the box's centre
+        for i in range(k):
+            v[i] = 0.5 * (lo[i] + hi[i])
+            gap[i] = (hi[i] - lo[i]) ** 2
+        return -np.inf, False, d
+    # the first-order bound at the computed minimiser: phi(v) + sum_j min over [lo_j, hi_j] of g_j (w_j - v_j)
+    phi = const
+    bound = 0.0
+    for i in range(k):
+        v[i] = min(max(uo[0, i], lo[i]), hi[i])
+    for i in range(k):
+        g = fr[0, i]
+        hv = 0.0
+        for j in range(k):
+            hv += Hr[0, i, j] * v[j]
+        if lo[i] < hi[i]:
+            phi += v[i] * (0.5 * hv + fr[0, i])
+            g += hv
+            bound += min(g * (lo[i] - v[i]), g * (hi[i] - v[i]))
+            gap[i] = abs(0.5 * d * (v[i] - lo[i]) * (hi[i] - v[i]))
+        else:
+            gap[i] = 0.0
+    return phi + bound, True, d
+
+
+@njit(cache=True, nogil=True)
+def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
+    """Global minimiser of ``1/2 u'Hu + f'u`` over the finite box ``[lb, ub]`` by branch and bound.
+
+    Parameters
+    ----------
+    H : float64 (k, k); f, lb, ub : float64 (k,)
+        The problem (``lb <= ub`` finite).
+    gap_tol : float
+        Stop when ``upper - lower <= gap_tol * max(1, |upper|)``.
+    node_limit : int
+        Largest number of nodes processed (branched) before stopping with status gap.
+    pd_tol, tol : float
+        Convexity threshold of a node's relaxation and the box solver's certificate threshold.
+    u : float64 (k,)
+        Output: the best point found.
+    info : float64 (N_INFO,)
+        Output: upper bound ``q(u)``, lower bound, nodes processed, status (STATUS_GLOBAL, STATUS_GAP, or
+        STATUS_OPTIMAL for a convex ``H``: the root relaxation is the problem) and the number of relaxations whose
+        solve failed (their node kept its parent's bound).
+    """
+    k = f.shape[0]
+    R = (
+        np.zeros((1, k, k)), np.zeros((1, k)), np.zeros((1, k)), np.zeros((1, k)), np.zeros((1, k), dtype=np.int8),
+        np.zeros(1, dtype=np.int64), scratch(k), np.zeros((1, k)), np.zeros(1), np.zeros(1, dtype=np.int8),
+        np.zeros(1, dtype=np.int8), np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int32), np.zeros(1, dtype=np.int8),
+        np.zeros((1, k), dtype=np.int8),
+    )  # fmt: skip
+    cap = 1024
+    nlo = np.empty((cap, k))
+    nhi = np.empty((cap, k))
+    nlb = np.empty(cap)
+    nv = np.empty((cap, k))
+    ngap = np.empty((cap, k))
+    keys = np.empty(cap)
+    ids = np.empty(cap, dtype=np.int64)
+    tie = np.empty(cap, dtype=np.int64)
+    free_slots = np.empty(cap, dtype=np.int64)
+    nfree = 0
+    used = 0
+    v = np.empty(k)
+    gap = np.empty(k)
+    cv = np.empty(k)
+    cgap = np.empty(k)
+    w = np.empty(k)
+    gw = np.empty(k)
+    lo = np.empty(k)
+    hi = np.empty(k)
+    binary = np.empty(k, dtype=np.bool_)
+    for j in range(k):
+        binary[j] = H[j, j] < 0.0
+    relax_failed = 0
+
+    for j in range(k):
+        lo[j] = lb[j]
+        hi[j] = ub[j]
+        u[j] = min(max(0.0, lb[j]), ub[j])
+    upper = _descend(H, f, lb, ub, k, u, gw, 10 * k + 10)
+    lower, ok, d_root = _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap)
+    if not ok:
+        relax_failed += 1
+    convex_root = ok and d_root == 0.0
+    nodes = 0
+    nheap = 0
+    count = 0
+
+    # the root, then the loop: evaluate a node's relaxation point (incumbent), branch it, push its children
+    have = True  # (lo, hi, lower, v, gap) hold a node to branch
+    node_lb = lower
+    while True:
+        if have:
+            # incumbent candidates: the relaxation's minimiser, and its rounding, each improved by descent
+            for rnd in range(2):
+                for j in range(k):
+                    wj = v[j]
+                    if rnd == 1 and binary[j]:
+                        wj = lb[j] if (wj - lb[j]) <= (ub[j] - wj) else ub[j]
+                    w[j] = wj
+                val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10)
+                if val < upper:
+                    upper = val
+                    for j in range(k):
+                        u[j] = w[j]
+            thr = gap_tol * max(1.0, abs(upper))
+            if node_lb < upper - thr:
+                nodes += 1
+                jb = -1
+                gmax = 0.0
+                for j in range(k):
+                    if lo[j] < hi[j] and gap[j] > gmax:
+                        gmax = gap[j]
+                        jb = j
+                if jb < 0 or gmax <= 0.0:
+                    # the relaxation is exact where it is minimal (a convex node, or v at the bounds): the node's
+                    # minimum is q(v), already an incumbent candidate; nothing to branch
+                    jb = -1
+                if jb >= 0:
+                    if binary[jb]:
+                        cuts_lo0, cuts_hi0 = lo[jb], lo[jb]
+                        cuts_lo1, cuts_hi1 = hi[jb], hi[jb]
+                    else:
+                        width = hi[jb] - lo[jb]
+                        mid = v[jb]
+                        if not (lo[jb] + 1e-3 * width < mid < hi[jb] - 1e-3 * width):
+                            mid = 0.5 * (lo[jb] + hi[jb])
+                        cuts_lo0, cuts_hi0 = lo[jb], mid
+                        cuts_lo1, cuts_hi1 = mid, hi[jb]
+                    olo = lo[jb]
+                    ohi = hi[jb]
+                    for side in range(2):
+                        lo[jb] = cuts_lo0 if side == 0 else cuts_lo1
+                        hi[jb] = cuts_hi0 if side == 0 else cuts_hi1
+                        clb, ok, _ = _relax(H, f, lo, hi, k, pd_tol, tol, R, cv, cgap)
+                        if not ok:
+                            relax_failed += 1
+                            clb = node_lb
+                        clb = max(clb, node_lb)
+                        # the child's relaxation point is an incumbent candidate too (its rounding comes when
+                        # the child is branched)
+                        for j in range(k):
+                            w[j] = cv[j]
+                        val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10)
+                        if val < upper:
+                            upper = val
+                            for j in range(k):
+                                u[j] = w[j]
+                        thr = gap_tol * max(1.0, abs(upper))
+                        if clb < upper - thr:
+                            if nfree:
+                                nfree -= 1
+                                slot = free_slots[nfree]
+                            else:
+                                if used == cap:
+                                    cap2 = 2 * cap
+                                    a1 = np.empty((cap2, k))
+                                    a1[:cap] = nlo
+                                    nlo = a1
+                                    a2 = np.empty((cap2, k))
+                                    a2[:cap] = nhi
+                                    nhi = a2
+                                    a4 = np.empty((cap2, k))
+                                    a4[:cap] = nv
+                                    nv = a4
+                                    a5 = np.empty((cap2, k))
+                                    a5[:cap] = ngap
+                                    ngap = a5
+                                    a3 = np.empty(cap2)
+                                    a3[:cap] = nlb
+                                    nlb = a3
+                                    k1 = np.empty(cap2)
+                                    k1[:cap] = keys
+                                    keys = k1
+                                    i1 = np.empty(cap2, dtype=np.int64)
+                                    i1[:cap] = ids
+                                    ids = i1
+                                    t1 = np.empty(cap2, dtype=np.int64)
+                                    t1[:cap] = tie
+                                    tie = t1
+                                    f1 = np.empty(cap2, dtype=np.int64)
+                                    f1[:cap] = free_slots
+                                    free_slots = f1
+                                    cap = cap2
+                                slot = used
+                                used += 1
+                            for j in range(k):
+                                nlo[slot, j] = lo[j]
+                                nhi[slot, j] = hi[j]
+                                nv[slot, j] = cv[j]
+                                ngap[slot, j] = cgap[j]
+                            nlb[slot] = clb
+                            count += 1
+                            nheap = _heap_push(keys, ids, tie, nheap, clb, slot, count)
+                    lo[jb] = olo
+                    hi[jb] = ohi
+        have = False
+        if nodes >= node_limit:
+            break
+        # the next node: the open one of the lowest bound, unless it cannot improve the incumbent
+        thr = gap_tol * max(1.0, abs(upper))
+        if nheap == 0 or not keys[0] < upper - thr:
+            nheap_lb = upper if nheap == 0 else min(upper, keys[0])
+            lower = nheap_lb
+            break
+        nheap = _heap_pop(keys, ids, tie, nheap)
+        slot = ids[nheap]
+        node_lb = nlb[slot]
+        for j in range(k):
+            lo[j] = nlo[slot, j]
+            hi[j] = nhi[slot, j]
+            v[j] = nv[slot, j]
+            gap[j] = ngap[slot, j]
+        free_slots[nfree] = slot
+        nfree += 1
+        have = True
+    upper = _polish(H, f, lb, ub, k, u, w, gw, upper)
+    thr = gap_tol * max(1.0, abs(upper))
+    if nheap and keys[0] < upper - thr:
+        lower = keys[0]
+        status = STATUS_GAP
+    else:
+        lower = min(lower, upper)
+        status = STATUS_OPTIMAL if convex_root else STATUS_GLOBAL
+    if not math.isfinite(upper):
+        status = STATUS_FAILED
+    info[B_UPPER] = upper
+    info[B_LOWER] = lower
+    info[B_NODES] = nodes
+    info[B_STATUS] = status
+    info[B_RELAX_FAILED] = relax_failed
+    return status
