@@ -39,7 +39,7 @@ from dualmpc.policies.base import (
     checked_keywords,
 )
 from dualmpc.qp.box import BoxQPSolution, solve_box_qp
-from dualmpc.qp.condense import condense
+from dualmpc.qp.condense import CondensedQP, condense
 
 __all__ = ["CEPolicy", "DualPolicy", "OraclePolicy", "make_policy"]
 
@@ -50,7 +50,12 @@ NonConvexMode = Literal["global", "raise", "clip"]
 def _solve_mpc(
     cost: MPCCost, x: F64, A: F64, B: F64, L: F64, *, nonconvex: str, warm_start: ArrayLike | None
 ) -> tuple[PolicyResult, BoxQPSolution]:
-    qp = condense(A, B, x, L, cost.P, cost.N)
+    return _solve_condensed(cost, condense(A, B, x, L, cost.P, cost.N), nonconvex=nonconvex, warm_start=warm_start)
+
+
+def _solve_condensed(
+    cost: MPCCost, qp: CondensedQP, *, nonconvex: str, warm_start: ArrayLike | None
+) -> tuple[PolicyResult, BoxQPSolution]:
     sol = solve_box_qp(
         qp.H,
         qp.f,
@@ -62,6 +67,45 @@ def _solve_mpc(
     )
     U = sol.u.reshape(*sol.u.shape[:-1], cost.N, cost.m)
     return PolicyResult(u=U[..., 0, :], U=U, qp=sol), sol
+
+
+@dataclass(frozen=True, eq=False)
+class _DualProblem:
+    """The condensed dual QP of eq. (22) and what built it: ``L`` (eq. (20)), ``W`` (eq. (18)), the ``alpha`` used."""
+
+    qp: CondensedQP
+    L: F64
+    W: F64
+    alpha: F64
+
+
+def _dual_problem(
+    cost: MPCCost,
+    x: F64,
+    A: F64,
+    B: F64,
+    Sigma: F64,
+    *,
+    alpha: float,
+    sigma_w2: float,
+    clip_fraction: float | None = None,
+) -> _DualProblem:
+    """Eq. (22)'s condensed QP for (unchecked) arrays: the one construction of :class:`DualPolicy` and ``dual_qp``.
+
+    ``L = blkdiag(Q, R) - alpha W(Sigma)`` at every stage, ``P`` terminal; with ``clip_fraction``
+    (``nonconvex="clip"``) ``alpha`` is first clipped to that fraction of the largest alpha that keeps
+    the condensed Hessian positive definite.
+    """
+    W = info_weight_unchecked(Sigma, sigma_w2, cost.n)
+    M = cost.stage
+    alphas = np.full(W.shape[:-2], alpha)
+    if clip_fraction is not None and alpha > 0.0:
+        qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
+        qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
+        amax = max_alpha_pencil(qp_ce.H, qp_w.H)
+        alphas = np.minimum(alphas, clip_fraction * amax)
+    L = M - alphas[..., None, None] * W
+    return _DualProblem(qp=condense(A, B, x, L, cost.P, cost.N), L=L, W=W, alpha=alphas)
 
 
 class _PlansWithTheBelief:
@@ -175,19 +219,21 @@ class DualPolicy(_PlansWithTheBelief):
     def solve_model(self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
         """Eq. (22) for (unchecked) model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p)."""
         cost = self.cost
-        W = info_weight_unchecked(Sigma, self.sigma_w2, cost.n)
-        M = cost.stage
-        alpha = np.full(W.shape[:-2], self.alpha)
-        if self.nonconvex == "clip" and self.alpha > 0.0:
-            qp_ce = condense(A, B, np.zeros(cost.n), M, cost.P, cost.N)
-            qp_w = condense(A, B, np.zeros(cost.n), W, np.zeros_like(cost.P), cost.N)
-            amax = max_alpha_pencil(qp_ce.H, qp_w.H)
-            alpha = np.minimum(alpha, self.clip_fraction * amax)
-        L = M - alpha[..., None, None] * W
-        lam_L: F64 = np.asarray(np.linalg.eigvalsh(L)[..., 0], dtype=np.float64)
+        problem = _dual_problem(
+            cost,
+            x,
+            A,
+            B,
+            Sigma,
+            alpha=self.alpha,
+            sigma_w2=self.sigma_w2,
+            clip_fraction=self.clip_fraction if self.nonconvex == "clip" else None,
+        )
+        W, M, alpha = problem.W, cost.stage, problem.alpha
+        lam_L: F64 = np.asarray(np.linalg.eigvalsh(problem.L)[..., 0], dtype=np.float64)
         mode = "raise" if self.nonconvex == "raise" else "global"
         try:
-            res, sol = _solve_mpc(cost, x, A, B, L, nonconvex=mode, warm_start=warm_start)
+            res, sol = _solve_condensed(cost, problem.qp, nonconvex=mode, warm_start=warm_start)
         except NonConvexError as exc:
             if mode == "global":  # the exact non-convex path refused an infinite bound
                 raise NonConvexError(
