@@ -8,6 +8,8 @@ One concept per module:
 * :mod:`dualmpc.policies.exploration`: CE with excitation and Thompson sampling (``D-BASELINES``);
 * :mod:`dualmpc.policies.horizon`: the dual MPC with the covariance propagated over the horizon
   (``D-HORIZON-SQP``);
+* :mod:`dualmpc.policies.instances`: the dual QP of eq. (22) stand-alone (:func:`dual_qp`) and seeded
+  benchmark instances of the paper's system (:func:`paper_dual_qps`);
 * :mod:`dualmpc.policies.bayes`: the Bayes-optimal dual controller of the scalar unknown-gain problem (DP);
 * :mod:`dualmpc.policies.check`: :func:`check_policy`, the protocol's checks.
 """
@@ -18,12 +20,15 @@ from dualmpc.policies.bayes import BayesOptimalPolicy
 from dualmpc.policies.check import check_policy
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult
+from dualmpc.policies.instances import DualQP, DualQPSet, dual_qp, paper_dual_qps
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
 
 __all__ = [
     "BayesOptimalPolicy",
     "CEPolicy",
     "DualPolicy",
+    "DualQP",
+    "DualQPSet",
     "ExcitedCEPolicy",
     "FunctionPolicy",
     "HorizonDualPolicy",
@@ -35,7 +40,9 @@ __all__ = [
     "ThompsonPolicy",
     "as_policy",
     "check_policy",
+    "dual_qp",
     "is_randomized",
     "make_policy",
+    "paper_dual_qps",
     "posterior_sample",
 ]
