@@ -196,10 +196,43 @@ def _heap_pop(keys, ids, tie, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap):  # pragma: no cover - compiled
-    """Lower bound of ``q`` over the box ``[lo, hi]`` (see the module's docstring), its minimiser ``v`` and the
-    per-variable gap terms ``d/2 (v_j - lo_j)(hi_j - v_j)``; returns (bound, ok, d)."""
+def _bound(k, lo, hi, const, pd_tol, tol, R, v):  # pragma: no cover - compiled
+    """Minimise the convex relaxation held in ``R`` (``Hr``, ``fr``: identity rows and ``lb = ub`` for the fixed
+    variables) plus ``const``; its minimiser into ``v``; return (the first-order bound at it, ok)."""
     Hr, fr, lr, ur, warm, todo, S, uo, obj, sta, pa, kk, lam, its, code, act = R
+    for i in range(k):
+        lr[0, i] = lo[i]
+        ur[0, i] = hi[i] if lo[i] < hi[i] else lo[i]
+    todo[0] = 0
+    solve_list(
+        Hr, fr, lr, ur, warm, False, todo, 1, S, pd_tol, tol, 50, 0, False, True, False,
+        False, uo, obj, sta, pa, kk, lam, its, code, act,
+    )  # fmt: skip
+    if code[0] != 0 or sta[0] == STATUS_FAILED:
+        return -np.inf, False
+    # phi(v) + sum_j min over [lo_j, hi_j] of g_j (w_j - v_j): below phi everywhere on the box (phi is convex)
+    phi = const
+    bound = 0.0
+    for i in range(k):
+        v[i] = min(max(uo[0, i], lo[i]), hi[i])
+    for i in range(k):
+        if lo[i] < hi[i]:
+            hv = 0.0
+            for j in range(k):
+                hv += Hr[0, i, j] * v[j]
+            phi += v[i] * (0.5 * hv + fr[0, i])
+            g = fr[0, i] + hv
+            bound += min(g * (lo[i] - v[i]), g * (hi[i] - v[i]))
+    return phi + bound, True
+
+
+@njit(cache=True, nogil=True)
+def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - compiled
+    """Lower bound of ``q`` over the box ``[lo, hi]`` (see the module's docstring): the better of the alpha-BB and
+    the spectral relaxation; the minimiser of that one into ``v`` and its gap terms per variable into ``gap`` (what
+    branching on the variable can remove). Returns (bound, ok, d) with ``d`` the alpha-BB shift (0: the node's
+    problem is convex, and its relaxation is the problem)."""
+    Hr, fr = R[0], R[1]
     nf = 0
     hmax = 1.0
     all_binary = True
@@ -210,80 +243,132 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap):  # pragma: no cover - compi
             for j in range(k):
                 if lo[j] < hi[j]:
                     hmax = max(hmax, abs(H[i, j]))
-    d = 0.0
-    if nf:
-        HF = np.empty((nf, nf))
-        a = 0
-        for i in range(k):
-            if lo[i] < hi[i]:
-                c = 0
-                for j in range(k):
-                    if lo[j] < hi[j]:
-                        HF[a, c] = H[i, j]
-                        c += 1
-                a += 1
-        # d: the smallest eigenvalue of the relaxation's free block becomes delta; d < 0 (a tighter bound) only when
-        # every free variable is binary, where the added terms vanish at the points that matter
-        d = BNB_DELTA_REL * hmax - np.linalg.eigvalsh(HF)[0]
-        if not all_binary:
-            d = max(0.0, d)
-    # the shifted problem over the free variables; fixed ones substituted (identity rows, lb = ub = their value)
-    const = 0.0
+    delta = BNB_DELTA_REL * hmax
+    fidx = np.empty(nf, dtype=np.int64)
+    a = 0
     for i in range(k):
         if lo[i] < hi[i]:
-            s = f[i]
-            for j in range(k):
-                if not lo[j] < hi[j]:
-                    s += H[i, j] * lo[j]
-                    Hr[0, i, j] = 0.0
-                else:
-                    Hr[0, i, j] = H[i, j]
-            Hr[0, i, i] = H[i, i] + d
-            fr[0, i] = s - 0.5 * d * (lo[i] + hi[i])
-            const += 0.5 * d * lo[i] * hi[i]
-            lr[0, i] = lo[i]
-            ur[0, i] = hi[i]
-        else:
-            for j in range(k):
-                Hr[0, i, j] = 0.0
-            Hr[0, i, i] = 1.0
-            fr[0, i] = 0.0
-            lr[0, i] = lo[i]
-            ur[0, i] = lo[i]
+            fidx[a] = i
+            a += 1
+    # the problem over the free variables, the fixed ones substituted: 1/2 u_F' H_FF u_F + fF' u_F + c0
+    fF = np.empty(nf)
+    c0 = 0.0
+    for i in range(k):
+        if not lo[i] < hi[i]:
             s = f[i]
             for j in range(k):
                 if not lo[j] < hi[j]:
                     s += 0.5 * H[i, j] * lo[j]
-            const += s * lo[i]
-    todo[0] = 0
-    solve_list(
-        Hr, fr, lr, ur, warm, False, todo, 1, S, pd_tol, tol, 50, 0, False, True, False,
-        False, uo, obj, sta, pa, kk, lam, its, code, act,
-    )  # fmt: skip
-    if code[0] != 0 or sta[0] == STATUS_FAILED:
+            c0 += s * lo[i]
+    for a in range(nf):
+        i = fidx[a]
+        s = f[i]
+        for j in range(k):
+            if not lo[j] < hi[j]:
+                s += H[i, j] * lo[j]
+        fF[a] = s
+    for i in range(k):
+        for j in range(k):
+            Hr[0, i, j] = 0.0
+        if not lo[i] < hi[i]:
+            Hr[0, i, i] = 1.0
+            fr[0, i] = 0.0
+    if nf == 0:
+        for i in range(k):
+            v[i] = lo[i]
+            gap[i] = 0.0
+        return c0, True, 0.0
+    HF = np.empty((nf, nf))
+    for a in range(nf):
+        for c in range(nf):
+            HF[a, c] = H[fidx[a], fidx[c]]
+    lam, V = np.linalg.eigh(HF)
+    # alpha-BB: q + d/2 sum_F (u_j - lo_j)(u_j - hi_j), its smallest eigenvalue delta; d < 0 (tighter) only when
+    # every free variable is binary, where the added terms vanish at the points that matter
+    d = delta - lam[0]
+    if not all_binary:
+        d = max(0.0, d)
+    const = c0
+    for a in range(nf):
+        i = fidx[a]
+        for c in range(nf):
+            Hr[0, i, fidx[c]] = HF[a, c]
+        Hr[0, i, i] += d
+        fr[0, i] = fF[a] - 0.5 * d * (lo[i] + hi[i])
+        const += 0.5 * d * lo[i] * hi[i]
+    b1, ok1 = _bound(k, lo, hi, const, pd_tol, tol, R, v)
+    if ok1:
+        for a in range(nf):
+            i = fidx[a]
+            gap[i] = abs(0.5 * d * (v[i] - lo[i]) * (hi[i] - v[i]))
+    if d == 0.0 and ok1:
+        for i in range(k):
+            if not lo[i] < hi[i]:
+                gap[i] = 0.0
+        return b1, True, d
+    # spectral: the concave eigen-terms lam_i / 2 (V_i' u)^2 replaced by their secants over the range [a_i, b_i] of
+    # V_i' u on the box, delta I added to the rest and its -delta/2 u_j^2 replaced by secants too
+    ya = np.empty(nf)
+    yb = np.empty(nf)
+    const2 = c0
+    for i in range(nf):
+        if lam[i] < 0.0:
+            s_lo = 0.0
+            s_hi = 0.0
+            for a in range(nf):
+                j = fidx[a]
+                p1 = V[a, i] * lo[j]
+                p2 = V[a, i] * hi[j]
+                s_lo += min(p1, p2)
+                s_hi += max(p1, p2)
+            ya[i] = s_lo
+            yb[i] = s_hi
+            const2 -= 0.5 * lam[i] * s_lo * s_hi
+    for a in range(nf):
+        i = fidx[a]
+        for c in range(nf):
+            s = 0.0
+            for e in range(nf):
+                if lam[e] > 0.0:
+                    s += lam[e] * V[a, e] * V[c, e]
+            Hr[0, i, fidx[c]] = s
+        Hr[0, i, i] += delta
+        s = fF[a] - 0.5 * delta * (lo[i] + hi[i])
+        for e in range(nf):
+            if lam[e] < 0.0:
+                s += 0.5 * lam[e] * (ya[e] + yb[e]) * V[a, e]
+        fr[0, i] = s
+        const2 += 0.5 * delta * lo[i] * hi[i]
+    b2, ok2 = _bound(k, lo, hi, const2, pd_tol, tol, R, v2)
+    if ok2 and (not ok1 or b2 > b1):
+        # the gap of each concave direction at v2, shared among the variables by their part of its range's width
+        for i in range(k):
+            v[i] = v2[i]
+            gap[i] = 0.0
+        for e in range(nf):
+            if lam[e] < 0.0:
+                y = 0.0
+                wsum = 0.0
+                for a in range(nf):
+                    j = fidx[a]
+                    y += V[a, e] * v2[j]
+                    wsum += abs(V[a, e]) * (hi[j] - lo[j])
+                ge = 0.5 * lam[e] * (y - ya[e]) * (y - yb[e])
+                if ge > 0.0 and wsum > 0.0:
+                    for a in range(nf):
+                        j = fidx[a]
+                        gap[j] += ge * abs(V[a, e]) * (hi[j] - lo[j]) / wsum
+        return b2, True, d
+    if not ok1:
         # no bound: the caller keeps the parent's; branch the widest free variable, from the box's centre
         for i in range(k):
             v[i] = 0.5 * (lo[i] + hi[i])
             gap[i] = (hi[i] - lo[i]) ** 2
         return -np.inf, False, d
-    # the first-order bound at the computed minimiser: phi(v) + sum_j min over [lo_j, hi_j] of g_j (w_j - v_j)
-    phi = const
-    bound = 0.0
     for i in range(k):
-        v[i] = min(max(uo[0, i], lo[i]), hi[i])
-    for i in range(k):
-        g = fr[0, i]
-        hv = 0.0
-        for j in range(k):
-            hv += Hr[0, i, j] * v[j]
-        if lo[i] < hi[i]:
-            phi += v[i] * (0.5 * hv + fr[0, i])
-            g += hv
-            bound += min(g * (lo[i] - v[i]), g * (hi[i] - v[i]))
-            gap[i] = abs(0.5 * d * (v[i] - lo[i]) * (hi[i] - v[i]))
-        else:
+        if not lo[i] < hi[i]:
             gap[i] = 0.0
-    return phi + bound, True, d
+    return b1, True, d
 
 
 @njit(cache=True, nogil=True)
@@ -330,6 +415,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
     gap = np.empty(k)
     cv = np.empty(k)
     cgap = np.empty(k)
+    v2 = np.empty(k)
     w = np.empty(k)
     gw = np.empty(k)
     lo = np.empty(k)
@@ -344,7 +430,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
         hi[j] = ub[j]
         u[j] = min(max(0.0, lb[j]), ub[j])
     upper = _descend(H, f, lb, ub, k, u, gw, 10 * k + 10)
-    lower, ok, d_root = _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap)
+    lower, ok, d_root = _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2)
     if not ok:
         relax_failed += 1
     convex_root = ok and d_root == 0.0
@@ -398,7 +484,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                     for side in range(2):
                         lo[jb] = cuts_lo0 if side == 0 else cuts_lo1
                         hi[jb] = cuts_hi0 if side == 0 else cuts_hi1
-                        clb, ok, _ = _relax(H, f, lo, hi, k, pd_tol, tol, R, cv, cgap)
+                        clb, ok, _ = _relax(H, f, lo, hi, k, pd_tol, tol, R, cv, cgap, v2)
                         if not ok:
                             relax_failed += 1
                             clb = node_lb
