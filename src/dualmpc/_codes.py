@@ -27,6 +27,8 @@ PATH_ENUMERATION = 2
 """Exact face enumeration (non-convex problems, or ``method="enumerate"``)."""
 PATH_BNB = 3
 """Non-convex problems above the enumeration size (or ``method="bnb"``): branch and bound (decision D-GLOBAL-BNB)."""
+NONCONVEX_PATHS = (PATH_ENUMERATION, PATH_BNB)
+"""The paths of the non-convex problems (a study's dual QP is non-convex at a step when its path is one of them)."""
 PATH_NAMES = {
     PATH_ACTIVE_SET: "active_set",
     PATH_FALLBACK: "fallback",
@@ -127,7 +129,13 @@ I_KKT = 10
 I_PATH_DU = 11
 I_PATH_DE = 12
 I_ALPHA = 13
-N_SCAL = 14
+I_STAT_DU = 14
+I_STAT_DE = 15
+I_GAP_DU = 16
+I_GAP_DE = 17
+I_NODES_DU = 18
+I_NODES_DE = 19
+N_SCAL = 20
 
 # ----------------------------------------------------------------------------------------------------------------------
 # applied methods and non-convexity options as the compiled kernels number them

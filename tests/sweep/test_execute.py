@@ -79,7 +79,7 @@ def test_command_writes_results_and_resumes(tmp_path, capsys):
     ):
         assert (out / name).exists(), name
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["schema_version"] == SWEEP_SCHEMA_VERSION == 2 and len(manifest["units"]) == 4
+    assert manifest["schema_version"] == SWEEP_SCHEMA_VERSION == 3 and len(manifest["units"]) == 4
     assert manifest["config_hash"] == load_sweep_config(out / "sweep_config.toml").config_hash()
     first = read_sweep(out / "sweep.nc")
     assert first.attrs["command"].startswith("dualmpc sweep --config")

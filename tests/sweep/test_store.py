@@ -94,7 +94,7 @@ def test_kill_minus_9_then_rerun_gives_the_same_dataset(tmp_path):
 def test_the_folder_holds_the_manifest_and_the_canonical_config(ref):
     out, _ = ref
     manifest = json.loads((out / "manifest.json").read_text())
-    assert manifest["format"] == "dualmpc-sweep" and manifest["schema_version"] == SWEEP_SCHEMA_VERSION == 2
+    assert manifest["format"] == "dualmpc-sweep" and manifest["schema_version"] == SWEEP_SCHEMA_VERSION == 3
     assert (
         manifest["config_hash"]
         == small_sweep().config_hash()

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit
 
 from dualmpc._codes import (
+    BNB_GAP_TOL,
     CERTIFY_TOL,
     ERR_BELIEF,
     ERR_NONCONVEX,
@@ -31,6 +32,8 @@ from dualmpc._codes import (
     I_ALPHA,
     I_EPAR,
     I_G,
+    I_GAP_DE,
+    I_GAP_DU,
     I_INFO,
     I_INFO_APX,
     I_KKT,
@@ -38,17 +41,23 @@ from dualmpc._codes import (
     I_LAM_HE,
     I_LAM_L,
     I_MORC,
+    I_NODES_DE,
+    I_NODES_DU,
     I_PATH_DE,
     I_PATH_DU,
     I_S,
     I_STAGE,
+    I_STAT_DE,
+    I_STAT_DU,
     MAX_ENUM_SIZE,
     PATH_ACTIVE_SET,
+    PATH_BNB,
     PD_TOL,
     STATUS_FAILED,
     STATUS_OPTIMAL,
 )
-from dualmpc._numba.boxqp import qp3, scratch, solve_list
+from dualmpc._numba.bnb import B_LOWER, B_NODES, N_INFO, bnb_box
+from dualmpc._numba.boxqp import _matvec, _residual, qp3, scratch, solve_list
 from dualmpc._numba.condense import apply_f, condense_full, condense_hf, prediction
 from dualmpc._numba.linalg import chol, chol_solve, eig_min_max
 from dualmpc._numba.specialize import into_fixed_size, renamed
@@ -92,6 +101,7 @@ def learn_kernel(
     joseph,
     nonconvex_code,
     clip_fraction,
+    node_limit,
     store_belief,
     excite,
     exc_std,
@@ -120,7 +130,8 @@ def learn_kernel(
     (``clip(u_ce + exc_std[t] excite[e, t])``), 4 Thompson sampling (CE MPC with the model
     ``theta + chol(Sigma) tsamp[e, t]``). ``excite`` (E, T, m) and ``tsamp`` (E, T, p) are only
     read for methods 3 and 4 (pass any 3-d arrays otherwise).
-    nonconvex_code: 0 global (face enumeration), 1 raise (err flag), 2 clip alpha.
+    nonconvex_code: 0 global (face enumeration up to MAX_ENUM_SIZE variables, branch and bound with at most
+    ``node_limit`` nodes above), 1 raise (err flag), 2 clip alpha.
     ``tag_n, tag_m, tag_N``: empty tuples (sizes read from the arrays and ``N``: one compiled
     version for every size) or tuples of lengths n, m and N, which make the sizes compile-time
     constants. Pass those to :data:`learn_kernel_fixed` (this function under another name, with
@@ -178,6 +189,7 @@ def learn_kernel(
         its = np.empty(5, dtype=np.int32)
         todo = np.empty(5, dtype=np.int64)  # QPs left to the general solver: CE, oracle, Thompson ...
         todo_lam = np.empty(2, dtype=np.int64)  # ... and the dual ones
+        ubb, hub, binfo = np.empty(k), np.empty(k), np.empty(N_INFO)  # of the branch and bound
         x = x0.copy()
         th = theta0.copy()
         Sig = Sigma0.copy()
@@ -362,6 +374,29 @@ def learn_kernel(
                     Hq, fq, lb, ub, stq, True, todo_lam, n_lam, S, pd_tol, tol, max_iter, max_enum, True,
                     nonconvex_code == 1, False, True, uq, objs, stas, pas, kkts, lams, its, codes, stq,
                 )  # fmt: skip
+            for q in range(1, 3):
+                # a non-convex dual QP above the enumeration size: branch and bound, its gap and nodes recorded
+                gq = 0.0
+                nq_ = 0.0
+                if codes[q] == ERR_TOO_LARGE:
+                    st_ = bnb_box(Hq[q], fq[q], lb[q], ub[q], BNB_GAP_TOL, node_limit, pd_tol, tol, ubb, binfo)
+                    for i in range(k):
+                        uq[q, i] = ubb[i]
+                        stq[q, i] = -1 if ubb[i] <= lb[q, i] else (1 if ubb[i] >= ub[q, i] else 0)
+                    _matvec(Hq, q, k, ubb, hub)
+                    r = _residual(fq, lb, ub, q, k, ubb, hub)
+                    Jq = 0.0
+                    for i in range(k):
+                        Jq += ubb[i] * (0.5 * hub[i] + fq[q, i])
+                    kkts[q] = r
+                    stas[q] = st_ if r <= tol else STATUS_FAILED
+                    pas[q] = PATH_BNB
+                    codes[q] = ERR_NONE
+                    gq = max(0.0, (Jq - min(binfo[B_LOWER], Jq)) / max(1.0, abs(Jq)))
+                    nq_ = binfo[B_NODES]
+                scal[I_STAT_DU if q == 1 else I_STAT_DE, pr, t] = stas[q]
+                scal[I_GAP_DU if q == 1 else I_GAP_DE, pr, t] = gq
+                scal[I_NODES_DU if q == 1 else I_NODES_DE, pr, t] = nq_
             # their residuals and errors, in the order CE, dual, dual at (1 + eps) Sigma, oracle, Thompson
             kmax = kkts[0]
             if stas[0] == STATUS_FAILED:

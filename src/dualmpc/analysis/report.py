@@ -29,7 +29,14 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from dualmpc._codes import DIVERGED_NOT_RUN
+from dualmpc._codes import (
+    DIVERGED_NOT_RUN,
+    NONCONVEX_PATHS,
+    PATH_BNB,
+    PATH_ENUMERATION,
+    STATUS_GAP,
+    STATUS_GLOBAL,
+)
 from dualmpc.analysis import stats
 from dualmpc.analysis.stats import PairedTest, paired_verdict
 from dualmpc.analysis.stats import t_interval as t_interval  # re-exported: it was defined here
@@ -510,6 +517,49 @@ def _p(p: float) -> str:
     return f"{p:.2g}"
 
 
+def _global_solves(ds: xr.Dataset) -> dict[str, Any]:
+    """Counts of a full-form run's non-convex dual QP solves (shadow and perturbed) by how they were proved.
+
+    Face enumeration, branch and bound within its gap, or left at the node limit.
+    """
+    paths = np.concatenate([ds[f"qp_path_{s}"].values.ravel() for s in ("dual", "dual_eps")])
+    status = np.concatenate([ds[f"qp_status_{s}"].values.ravel() for s in ("dual", "dual_eps")])
+    gaps = np.concatenate([ds[f"qp_gap_{s}"].values.ravel() for s in ("dual", "dual_eps")])
+    nodes = np.concatenate([ds[f"qp_nodes_{s}"].values.ravel() for s in ("dual", "dual_eps")])
+    bnb = paths == PATH_BNB
+    return {
+        "nonconvex": int(np.isin(paths, NONCONVEX_PATHS).sum()),
+        "enumeration": int((paths == PATH_ENUMERATION).sum()),
+        "bnb_proved": int((bnb & (status == STATUS_GLOBAL)).sum()),
+        "bnb_gap": int((bnb & (status == STATUS_GAP)).sum()),
+        "largest_gap": float(np.max(gaps[bnb])) if bnb.any() else 0.0,
+        "median_nodes": float(np.median(nodes[bnb])) if bnb.any() else 0.0,
+        "max_nodes": int(np.max(nodes[bnb])) if bnb.any() else 0,
+    }
+
+
+def _global_solves_line(g: dict[str, Any]) -> str:
+    """The report's line on how the non-convex dual QPs were proved globally optimal."""
+    n = g["nonconvex"]
+    if n == 0:
+        return "- no dual QP (shadow or perturbed) was non-convex"
+    proved = g["enumeration"] + g["bnb_proved"]
+    text = (
+        f"- non-convex dual QPs solved (shadow and perturbed, every step of every run): {n}; proved globally "
+        f"optimal: {proved} ({100 * proved / n:.1f}%), {g['enumeration']} by face enumeration and "
+        f"{g['bnb_proved']} by branch and bound (relative gap <= 1e-9"
+    )
+    if g["bnb_proved"] + g["bnb_gap"]:
+        text += f"; nodes: median {g['median_nodes']:.0f}, at most {g['max_nodes']}"
+    text += ")"
+    if g["bnb_gap"]:
+        text += (
+            f"; left at study.node_limit with a certified gap: {g['bnb_gap']} (largest relative gap "
+            f"{g['largest_gap']:.3g})"
+        )
+    return text
+
+
 def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
     """Convexity and certificate facts of the run for the report (either result form)."""
     out: dict[str, Any] = {}
@@ -518,15 +568,24 @@ def diagnostics(ds: xr.Dataset) -> dict[str, Any]:
     if "qp_path_dual" in ds:
         path = ds["qp_path_dual"].values
         valid = path >= 0
-        out["nonconvex_fraction"] = {mth: float(np.mean(path[i][valid[i]] == 2)) for i, mth in enumerate(methods)}
+        nonconvex = np.isin(path, NONCONVEX_PATHS)
+        out["nonconvex_fraction"] = {mth: float(np.mean(nonconvex[i][valid[i]])) for i, mth in enumerate(methods)}
         if "dual" in methods:
             pd_ = ds["qp_path_dual"].sel({"method": "dual"}).values
+            nc_ = np.isin(pd_, NONCONVEX_PATHS)
             out["first_convex_step_dual"] = [
-                int(np.argmax(row != 2)) if np.any(row[row >= 0] != 2) else None for row in pd_
+                int(np.argmax(~nc_[e])) if np.any(~nc_[e][pd_[e] >= 0]) else None for e in range(pd_.shape[0])
             ]
+        if "qp_status_dual" in ds:
+            out["global_solves"] = _global_solves(ds)
     elif summary and "nonconvex_dual" in ds:
         share = ds["nonconvex_dual"].sel(stat="mean").isel(time=slice(0, -1))
         out["nonconvex_fraction"] = {mth: float(share.sel({"method": mth}).mean()) for mth in methods}
+        if "unproved_dual" in ds:
+            unp = ds["unproved_dual"].sel(stat="mean").isel(time=slice(0, -1))
+            gap = ds["qp_gap_dual"].sel(stat="max").isel(time=slice(0, -1))
+            out["unproved_fraction"] = {mth: float(unp.sel({"method": mth}).mean()) for mth in methods}
+            out["largest_gap"] = float(np.nanmax(gap.values)) if np.any(np.isfinite(gap.values)) else 0.0
     if "kkt_max" in ds:
         k = ds["kkt_max"].sel(stat="max") if summary else ds["kkt_max"]
         out["kkt_max"] = float(np.nanmax(k.values))
@@ -641,7 +700,16 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
     if "nonconvex_fraction" in diag:
         frac = ", ".join(f"{k}: {100 * val:.1f}%" for k, val in diag["nonconvex_fraction"].items())
         lines.append(
-            f"- share of steps whose dual shadow QP was non-convex (solved exactly by face enumeration): {frac}"
+            "- share of steps whose dual shadow QP was non-convex (solved globally: face enumeration up to 12 "
+            f"inputs, branch and bound above): {frac}"
+        )
+    if "global_solves" in diag:
+        lines.append(_global_solves_line(diag["global_solves"]))
+    elif "unproved_fraction" in diag:
+        frac = ", ".join(f"{k}: {100 * val:.2f}%" for k, val in diag["unproved_fraction"].items())
+        lines.append(
+            "- share of steps whose dual shadow QP branch and bound left unproved at study.node_limit (the "
+            f"others are proved globally optimal): {frac}; largest relative gap {diag['largest_gap']:.3g}"
         )
     if diag.get("first_convex_step_dual"):
         fc = [s for s in diag["first_convex_step_dual"] if s is not None]

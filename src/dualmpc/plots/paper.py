@@ -51,6 +51,7 @@ from matplotlib.patches import Patch, Rectangle
 from matplotlib.ticker import FuncFormatter
 from numpy.typing import NDArray
 
+from dualmpc._codes import NONCONVEX_PATHS
 from dualmpc._files import write_with
 from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError, ResultsError
 
@@ -736,7 +737,7 @@ def fig_convexity(ds: xr.Dataset) -> Figure:
     the minimum to the maximum, per applied method (the dual QP is solved as a shadow for
     every method's belief), on a symmetric-log y axis with the zero line drawn and the
     non-convex side shaded; (c) the fraction of episodes whose dual QP was non-convex and
-    solved by exact enumeration (``qp_path_dual == 2``) at each step.
+    solved globally (``qp_path_dual`` 2, face enumeration, or 3, branch and bound) at each step.
 
     Parameters
     ----------
@@ -803,7 +804,7 @@ def fig_convexity(ds: xr.Dataset) -> Figure:
         else:
             valid = (paths[i] >= 0) & np.isfinite(paths[i])
             keep = valid.any(axis=0)
-            frac = (paths[i] == 2).sum(axis=0)[keep] / valid.sum(axis=0)[keep]
+            frac = np.isin(paths[i], NONCONVEX_PATHS).sum(axis=0)[keep] / valid.sum(axis=0)[keep]
         # widest line first and distinct dashes, so that methods with the same fraction all stay visible
         ax.plot(
             t[keep],
@@ -818,7 +819,7 @@ def fig_convexity(ds: xr.Dataset) -> Figure:
     ax.set_xlim(axes[0].get_xlim())
     _finish(
         ax,
-        title="(c) fraction of episodes whose dual QP is non-convex (exact enumeration, qp_path_dual = 2)",
+        title="(c) fraction of episodes whose dual QP is non-convex (solved globally, qp_path_dual = 2 or 3)",
         xlabel=tlabel,
         ylabel="fraction of episodes [-]",
         legend_loc="center right",

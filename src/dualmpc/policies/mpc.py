@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
+from dualmpc._codes import BNB_NODE_LIMIT
 from dualmpc.exceptions import InvalidTypeError, NonConvexError, OutOfRangeError, ShapeError
 from dualmpc.model.belief import Belief
 from dualmpc.model.information import info_weight_unchecked, max_alpha_pencil
@@ -54,7 +55,7 @@ def _solve_mpc(
 
 
 def _solve_condensed(
-    cost: MPCCost, qp: CondensedQP, *, nonconvex: str, warm_start: ArrayLike | None
+    cost: MPCCost, qp: CondensedQP, *, nonconvex: str, warm_start: ArrayLike | None, node_limit: int = BNB_NODE_LIMIT
 ) -> tuple[PolicyResult, BoxQPSolution]:
     sol = solve_box_qp(
         qp.H,
@@ -64,6 +65,7 @@ def _solve_condensed(
         nonconvex="raise" if nonconvex == "raise" else "global",
         warm_start=warm_start,
         validate=False,
+        node_limit=node_limit,
     )
     U = sol.u.reshape(*sol.u.shape[:-1], cost.N, cost.m)
     return PolicyResult(u=U[..., 0, :], U=U, qp=sol), sol
@@ -184,12 +186,17 @@ class DualPolicy(_PlansWithTheBelief):
     sigma_w2 : float
         Noise variance in ``W`` (eq. (18)), ``> 0`` (``D-FILTER-NOISE``).
     nonconvex : {"global", "raise", "clip"}
-        When the condensed Hessian is not positive definite (``D-NONCONVEX``): the exact global
-        minimiser over the box (default); raise :class:`~dualmpc.exceptions.NonConvexError` naming
-        alpha, lambda_min and the largest safe alpha; or ``"clip"`` alpha to ``clip_fraction``
-        times the largest alpha that keeps the Hessian positive definite.
+        When the condensed Hessian is not positive definite (``D-NONCONVEX``): the global
+        minimiser over the box (default; exact face enumeration up to 12 decision variables,
+        branch and bound with a certified gap above, ``D-GLOBAL-BNB``); raise
+        :class:`~dualmpc.exceptions.NonConvexError` naming alpha, lambda_min and the largest safe
+        alpha; or ``"clip"`` alpha to ``clip_fraction`` times the largest alpha that keeps the
+        Hessian positive definite.
     clip_fraction : float
         In (0, 1); used with ``nonconvex="clip"``.
+    node_limit : int
+        Largest number of branch-and-bound nodes per QP (``>= 1``); a QP that reaches it returns
+        its best point with status ``gap`` (``qp.status``, ``qp.lower_bound``).
 
     Raises
     ------
@@ -203,6 +210,7 @@ class DualPolicy(_PlansWithTheBelief):
     sigma_w2: float
     nonconvex: NonConvexMode = "global"
     clip_fraction: float = 0.9
+    node_limit: int = BNB_NODE_LIMIT
     _alpha: float = field(init=False, repr=False, default=0.0)
 
     def __post_init__(self) -> None:
@@ -212,6 +220,7 @@ class DualPolicy(_PlansWithTheBelief):
         if self.nonconvex not in ("global", "raise", "clip"):
             raise OutOfRangeError(f"nonconvex: expected 'global', 'raise' or 'clip', found {self.nonconvex!r}")
         v.scalar("clip_fraction", self.clip_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
+        object.__setattr__(self, "node_limit", v.integer("node_limit", self.node_limit, low=1))
 
     def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None) -> PolicyResult:
         return self.solve_model(x, belief.A, belief.B, belief.Sigma, warm_start=warm_start)
@@ -233,12 +242,14 @@ class DualPolicy(_PlansWithTheBelief):
         lam_L: F64 = np.asarray(np.linalg.eigvalsh(problem.L)[..., 0], dtype=np.float64)
         mode = "raise" if self.nonconvex == "raise" else "global"
         try:
-            res, sol = _solve_condensed(cost, problem.qp, nonconvex=mode, warm_start=warm_start)
+            res, sol = _solve_condensed(
+                cost, problem.qp, nonconvex=mode, warm_start=warm_start, node_limit=self.node_limit
+            )
         except NonConvexError as exc:
             if mode == "global":  # the exact non-convex path refused an infinite bound
                 raise NonConvexError(
-                    "cost.u_min, cost.u_max: expected finite input bounds for a non-convex dual QP (its exact "
-                    f"global solution enumerates the faces of the box), found an infinite bound with alpha = "
+                    "cost.u_min, cost.u_max: expected finite input bounds for a non-convex dual QP (its global "
+                    f"solution searches the box), found an infinite bound with alpha = "
                     f"{self.alpha:g} and lambda_min(L) = {np.min(lam_L):.6g}; give finite bounds, or "
                     "nonconvex='clip' (alpha clipped to keep the QP convex)"
                 ) from None

@@ -36,6 +36,7 @@ __all__ = [
     "SCHEMA",
     "SCHEMA_VERSION",
     "SENSITIVITY_VARIABLES",
+    "QP_INT_STEPS",
     "STEP_SCALARS",
     "STATS",
     "SUMMARY_VARIABLES",
@@ -57,11 +58,24 @@ STEP_SCALARS = (
     "lambda_min_H",
     "lambda_min_H_eps",
     "kkt_max",
+    "qp_gap_dual",
+    "qp_gap_dual_eps",
 )
 """The per-step float outputs of the learning closed loop, shape (methods, episodes, T) each (``E_par`` also has a
 value at ``t = T``, after the last update, kept apart as ``E_par_final``)."""
 
-SCHEMA_VERSION = 2
+QP_INT_STEPS = (
+    "qp_path_dual",
+    "qp_path_dual_eps",
+    "qp_status_dual",
+    "qp_status_dual_eps",
+    "qp_nodes_dual",
+    "qp_nodes_dual_eps",
+)
+"""The per-step integer records of the dual QPs' solves, shape (methods, episodes, T) each: int8 codes, int32 node
+counts; -1 where no QP was solved (after an episode stopped, and at ``t = T``)."""
+
+SCHEMA_VERSION = 3
 """Version of the results contract, stored in every results file (``schema_version``)."""
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -176,10 +190,27 @@ _FULL = [
     _v("full", "lambda_min_H_eps", MET, "the same at (1 + eps) Sigma_t", "eq:Gt"),
     _v(
         "full", "qp_path_dual", MET,
-        "solver path of the dual shadow QP: 0 convex active set, 1 convex fallback, 2 exact enumeration (non-convex), -1 none",
+        "solver path of the dual shadow QP: 0 convex active set, 1 convex fallback, 2 exact enumeration (non-convex), "
+        "3 branch and bound (non-convex, above 12 decision variables), -1 none",
         "D-NONCONVEX",
     ),
     _v("full", "qp_path_dual_eps", MET, "solver path of the perturbed dual QP (codes as qp_path_dual)", "D-NONCONVEX"),
+    _v(
+        "full", "qp_status_dual", MET,
+        "status of the dual shadow QP: 0 optimal (convex), 1 global (non-convex, proved globally optimal), "
+        "2 gap (branch and bound at study.node_limit: the best point found), -1 none",
+        "D-GLOBAL-BNB",
+    ),
+    _v("full", "qp_status_dual_eps", MET, "status of the perturbed dual QP (codes as qp_status_dual)", "D-GLOBAL-BNB"),
+    _v(
+        "full", "qp_gap_dual", MET,
+        "relative gap (objective - lower bound) / max(1, |objective|) of the dual shadow QP: 0 where solved exactly "
+        "(convex, enumeration), at most 1e-9 where branch and bound proved it",
+        "D-GLOBAL-BNB",
+    ),
+    _v("full", "qp_gap_dual_eps", MET, "the same for the perturbed dual QP", "D-GLOBAL-BNB"),
+    _v("full", "qp_nodes_dual", MET, "branch-and-bound nodes of the dual shadow QP (0 on the other paths, -1 none)", "D-GLOBAL-BNB"),
+    _v("full", "qp_nodes_dual_eps", MET, "the same for the perturbed dual QP", "D-GLOBAL-BNB"),
     _v("full", "kkt_max", MET, "largest relative KKT residual of the step's QPs (the four shadow QPs, and thompson's own)", "D-CERTIFIED"),
     _v("full", "sqp_iterations", MET, "dual_horizon: SQP iterations of the step (-1 for the other methods)", "D-HORIZON-SQP"),
     _v(
@@ -264,6 +295,15 @@ _SUMMARY = [
     _v("summary", "lambda_min_H", _SMT, "lambda_min of the dual condensed Hessian", "eq:dual_mpc"),
     _v("summary", "lambda_min_H_eps", _SMT, "the same at (1 + eps) Sigma_t", "eq:Gt"),
     _v("summary", "kkt_max", _SMT, "largest relative KKT residual of the step's QPs", "D-CERTIFIED"),
+    _v("summary", "qp_gap_dual", _SMT, "relative gap of the dual shadow QP's solution", "D-GLOBAL-BNB"),
+    _v("summary", "qp_gap_dual_eps", _SMT, "the same for the perturbed dual QP", "D-GLOBAL-BNB"),
+    _v(
+        "summary",
+        "unproved_dual",
+        _SMT,
+        "1 where branch and bound stopped the dual shadow QP at its node limit, unproved (its mean: the share)",
+        "D-GLOBAL-BNB",
+    ),
     _v(
         "summary",
         "nonconvex_dual",

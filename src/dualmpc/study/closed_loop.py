@@ -63,7 +63,7 @@ from dualmpc.model.metrics import (
     stage_cost,
 )
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
-from dualmpc.results.schema import STEP_SCALARS
+from dualmpc.results.schema import QP_INT_STEPS, STEP_SCALARS
 from dualmpc.study.divergence import beyond_bound, blank_learning, breakdown_hint
 from dualmpc.study.kernels import (
     resolve_specialize,
@@ -218,7 +218,7 @@ def _simulate_learning_numpy(
     M = len(spec.methods)
     s2 = sysm.sigma_w2
     ce = CEPolicy(cost)
-    dual = DualPolicy(cost, alpha=spec.alpha, sigma_w2=s2, nonconvex=spec.nonconvex)  # type: ignore[arg-type]
+    dual = DualPolicy(cost, alpha=spec.alpha, sigma_w2=s2, nonconvex=spec.nonconvex, node_limit=spec.node_limit)  # type: ignore[arg-type]
     oracle = OraclePolicy(cost, sysm)
     excite = ExcitedCEPolicy(cost, variance=spec.excitation_var, decay=spec.excitation_decay)
     thompson = ThompsonPolicy(cost)
@@ -275,8 +275,8 @@ def _simulate_learning_numpy(
         out[key] = np.empty((M, E, T, m))
     for key in STEP_SCALARS:
         out[key] = np.empty((M, E, T))
-    out["qp_path_dual"] = np.empty((M, E, T), dtype=np.int8)
-    out["qp_path_dual_eps"] = np.empty((M, E, T), dtype=np.int8)
+    for key in QP_INT_STEPS:
+        out[key] = np.empty((M, E, T), dtype=np.int32 if key.startswith("qp_nodes") else np.int8)
     _with_sqp_defaults(out)
 
     div: NDArray[Any] = np.full((M, E), -1, dtype=np.int32)
@@ -344,8 +344,11 @@ def _simulate_learning_numpy(
             out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
             out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
             out["kkt_max"][:, :, t] = kkt
-            out["qp_path_dual"][:, :, t] = r_du.qp.path
-            out["qp_path_dual_eps"][:, :, t] = r_de.qp.path
+            for sfx, r_q in (("dual", r_du.qp), ("dual_eps", r_de.qp)):
+                out[f"qp_path_{sfx}"][:, :, t] = r_q.path
+                out[f"qp_status_{sfx}"][:, :, t] = r_q.status
+                out[f"qp_nodes_{sfx}"][:, :, t] = r_q.nodes
+                out[f"qp_gap_{sfx}"][:, :, t] = np.maximum(r_q.gap, 0.0)
 
             theta, Sigma = blr_update_unchecked(theta, Sigma, z, x_next, s2, spec.belief_form)
             x = x_next

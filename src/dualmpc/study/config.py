@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from dualmpc import _validate as v
-from dualmpc._codes import DIVERGENCE_BOUND
+from dualmpc._codes import BNB_NODE_LIMIT, DIVERGENCE_BOUND
 from dualmpc._files import read_toml
 from dualmpc.exceptions import ConfigError, DualMPCError, InvalidTypeError, OutOfRangeError, UnknownKeywordError
 from dualmpc.model.bayes import DPGrid, ScalarGainProblem
@@ -208,6 +208,7 @@ class RunConfig:
     divergence_bound: float = DIVERGENCE_BOUND
     sensitivity: bool = False
     true_model: str = "fixed"
+    node_limit: int = BNB_NODE_LIMIT
 
 
 SECTIONS = {
@@ -348,6 +349,7 @@ class StudyConfig:
         v.scalar("study.excitation_var", s.excitation_var, low=0.0)
         v.scalar("study.excitation_decay", s.excitation_decay, low=0.0)
         v.integer("study.horizon_max_iter", s.horizon_max_iter, low=1)
+        v.integer("study.node_limit", s.node_limit, low=1)
         v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
         if "bayes_optimal" in s.methods:

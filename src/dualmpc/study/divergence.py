@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dualmpc._codes import DIVERGED_NOT_RUN
+from dualmpc.results.schema import QP_INT_STEPS
 
 __all__ = ["beyond_bound", "blank_learning", "blank_post_learning", "breakdown_hint"]
 
@@ -27,7 +28,7 @@ F64 = NDArray[np.float64]
 
 _STATE_TIMES = ("x", "tr_Sigma", "theta_hat", "Sigma")
 """Learning outputs over the times ``0 .. T``: kept up to and including the step of divergence."""
-_INT_STEPS = ("qp_path_dual", "qp_path_dual_eps", "sqp_iterations", "sqp_status")
+_INT_STEPS = (*QP_INT_STEPS, "sqp_iterations", "sqp_status")
 """Per-step integer codes: -1 from the step of divergence on."""
 _FINAL = ("E_par_final", "theta_final")
 

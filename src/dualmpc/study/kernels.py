@@ -93,6 +93,8 @@ _SCALAR_NAMES = (
     ("lambda_min_H", "I_LAM_H"),
     ("lambda_min_H_eps", "I_LAM_HE"),
     ("kkt_max", "I_KKT"),
+    ("qp_gap_dual", "I_GAP_DU"),
+    ("qp_gap_dual_eps", "I_GAP_DE"),
 )
 
 
@@ -175,6 +177,7 @@ def simulate_learning_compiled(
         spec.belief_form == "joseph",
         C.NONCONVEX_CODES[spec.nonconvex],
         0.9,
+        int(spec.node_limit),
         bool(store_belief),
         _c(draws["excite"]) if "excite" in draws else np.zeros((1, 1, 1)),
         _c(excitation_std(spec, T)),
@@ -213,12 +216,16 @@ def simulate_learning_compiled(
         out["Sigma"] = r(Sigs)
     for name, idx in _SCALAR_NAMES:
         out[name] = r(scal[getattr(K, idx)])  # views of scal: no copies
+    ints = (
+        ("qp_path_dual", C.I_PATH_DU), ("qp_path_dual_eps", C.I_PATH_DE), ("qp_status_dual", C.I_STAT_DU),
+        ("qp_status_dual_eps", C.I_STAT_DE), ("qp_nodes_dual", C.I_NODES_DU), ("qp_nodes_dual_eps", C.I_NODES_DE),
+    )  # fmt: skip
     if np.any(div >= 0):  # the steps a stopped pair never reached hold no numbers yet: no casts of them
         never = np.arange(T)[None, :] >= np.where(div >= 0, div, T)[:, None]
-        scal[C.I_PATH_DU][never] = -1
-        scal[C.I_PATH_DE][never] = -1
-    out["qp_path_dual"] = r(scal[C.I_PATH_DU].astype(np.int8))
-    out["qp_path_dual_eps"] = r(scal[C.I_PATH_DE].astype(np.int8))
+        for _, slot in ints:
+            scal[slot][never] = -1
+    for name, slot in ints:
+        out[name] = r(scal[slot].astype(np.int32 if name.startswith("qp_nodes") else np.int8))
     out["diverged_step"] = r(div)
     blank_learning(out, out["diverged_step"])
     return out

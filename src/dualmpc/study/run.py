@@ -22,6 +22,7 @@ import numpy as np
 import xarray as xr
 from numpy.typing import NDArray
 
+from dualmpc import _codes as C
 from dualmpc import _validate as v
 from dualmpc._runtime import Backend, available_memory, resolve_backend
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
@@ -68,6 +69,7 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         horizon_tol=s.horizon_tol,
         divergence_bound=s.divergence_bound,
         true_model=s.true_model,
+        node_limit=s.node_limit,
         bayes_policy=_bayes_policy(cfg) if "bayes_optimal" in s.methods else None,
     )
     return system, cost, spec
@@ -197,7 +199,10 @@ def _summarise_chunk(
         "tr_Sigma": learn["tr_Sigma"],
         "J_reg": np.cumsum(learn["stage_cost"], axis=-1),
         # NaN for the steps of stopped episodes (path -1), which are no QP at all
-        "nonconvex_dual": np.where(learn["qp_path_dual"] < 0, np.nan, learn["qp_path_dual"] == 2),
+        "nonconvex_dual": np.where(
+            learn["qp_path_dual"] < 0, np.nan, np.isin(learn["qp_path_dual"], C.NONCONVEX_PATHS)
+        ),
+        "unproved_dual": np.where(learn["qp_status_dual"] < 0, np.nan, learn["qp_status_dual"] == C.STATUS_GAP),
     }
     for name in _SUMMARISED:
         per_step[name] = learn[name]
@@ -352,6 +357,7 @@ def run_study(
         "tr_Sigma": RunningSummary((M, T + 1)),
         "J_reg": RunningSummary((M, T)),
         "nonconvex_dual": RunningSummary((M, T)),
+        "unproved_dual": RunningSummary((M, T)),
     }
     for name in _SUMMARISED:
         acc[name] = RunningSummary((M, T))

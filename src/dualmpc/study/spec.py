@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from dualmpc._codes import DIVERGENCE_BOUND
+from dualmpc._codes import BNB_NODE_LIMIT, DIVERGENCE_BOUND
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import MPCCost
 
@@ -38,6 +38,8 @@ class LearningSpec:
     divergence_bound: float = DIVERGENCE_BOUND
     """Episodes whose state leaves ``max_i |x_t[i]| <= divergence_bound`` are stopped (D-DIVERGENCE)."""
     true_model: str = "fixed"
+    """``"fixed"``: the system's model in every episode; ``"prior"``: drawn per episode (``draws["true_theta"]``)."""
     bayes_policy: Any = None
     """The DP policy of ``bayes_optimal`` (:class:`~dualmpc.policies.bayes.BayesOptimalPolicy`), when applied."""
-    """``"fixed"``: the system's model in every episode; ``"prior"``: drawn per episode (``draws["true_theta"]``)."""
+    node_limit: int = BNB_NODE_LIMIT
+    """Branch-and-bound nodes per non-convex dual QP above the enumeration size (D-GLOBAL-BNB)."""

@@ -55,7 +55,7 @@ __all__ = [
     "write_unit",
 ]
 
-SWEEP_SCHEMA_VERSION = 2
+SWEEP_SCHEMA_VERSION = 3
 """Version of the unit files, the manifest and the sweep Dataset layout."""
 
 MANIFEST = "manifest.json"

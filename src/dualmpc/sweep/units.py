@@ -38,6 +38,7 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from dualmpc._codes import NONCONVEX_PATHS, STATUS_GAP
 from dualmpc._runtime import Backend
 from dualmpc.results.running import NBINS, bin_index
 from dualmpc.results.schema import EPISODE_VARIABLES, SUMMARY_VARIABLES
@@ -251,7 +252,10 @@ def compute_unit(task: UnitTask) -> dict[str, Any]:
     for name, _shape in cell_layout(cfg):
         if name == "nonconvex_dual":
             q = ds["qp_path_dual"].transpose("method", "episode", ...).values
-            arr = np.where(q < 0, np.nan, (q == 2).astype(np.float64))
+            arr = np.where(q < 0, np.nan, np.isin(q, NONCONVEX_PATHS).astype(np.float64))
+        elif name == "unproved_dual":
+            q = ds["qp_status_dual"].transpose("method", "episode", ...).values
+            arr = np.where(q < 0, np.nan, (q == STATUS_GAP).astype(np.float64))
         else:
             first = SUMMARY_VARIABLES[name].dims[1]
             arr = ds[name].transpose(first, "episode", ...).values.astype(np.float64)
