@@ -25,6 +25,55 @@ PATH_ENUMERATION = 2
 PATH_NAMES = {PATH_ACTIVE_SET: "active_set", PATH_FALLBACK: "fallback", PATH_ENUMERATION: "enumeration"}
 
 # ----------------------------------------------------------------------------------------------------------------------
+# general-inequality QP (dualmpc.qp.dense): solution status and path
+QP_OPTIMAL = 0
+"""Convex QP, KKT conditions certified to ``tol``: the unique minimiser (same value as :data:`STATUS_OPTIMAL`)."""
+QP_GLOBAL = 1
+"""Reserved for the branch-and-bound of non-convex QPs: a global minimiser (same value as :data:`STATUS_GLOBAL`)."""
+QP_GAP = 2
+"""Reserved for the branch-and-bound of non-convex QPs: stopped with a certified optimality gap."""
+QP_INFEASIBLE = 3
+"""No feasible point: a Farkas certificate was found and checked (:func:`dualmpc.qp.dense.farkas_residual`)."""
+QP_STATUS_NAMES = {
+    QP_OPTIMAL: "optimal",
+    QP_GLOBAL: "global",
+    QP_GAP: "gap",
+    QP_INFEASIBLE: "infeasible",
+    STATUS_FAILED: "failed",
+}
+"""Names of the QP status codes (``STATUS_FAILED`` = -1 is shared with the box solver)."""
+
+QP_PATH_DUAL = 0
+"""Convex path: the dual active-set method of Goldfarb and Idnani."""
+QP_PATH_NAMES = {QP_PATH_DUAL: "dual_active_set"}
+"""Names of the QP path codes."""
+
+QP_DEP_TOL = 1e-10
+"""A constraint counts as linearly dependent on the working set when ``|J_2' n| <= QP_DEP_TOL * |J' n|``."""
+QP_VIOL_TOL = 1e-13
+"""A constraint ``a'U <= c`` counts as violated when ``a'U - c > QP_VIOL_TOL * (1 + |c| + max|a| max|U|)``."""
+QP_FARKAS_GAP_TOL = 1e-10
+"""An infeasibility certificate counts when its relative value is below ``-QP_FARKAS_GAP_TOL``."""
+
+# slots of the float64 work array of the compiled single-problem QP solver (dualmpc._numba.dense)
+QW_TOL = 0
+QW_PD_TOL = 1
+QW_MAX_ITER = 2
+QW_WARM = 3
+"""1: start from the working set in ``active`` (every solve resets it to 0); 0: cold start."""
+QW_K = 4
+QW_M = 5
+QW_STATUS = 6
+QW_ITERS = 7
+QW_KKT = 8
+QW_OBJECTIVE = 9
+QW_FARKAS_RES = 10
+QW_FARKAS_GAP = 11
+QW_LAM_PIVOT = 12
+"""The smallest Cholesky pivot of ``H`` relative to ``max(1, max|H|)`` (the convexity test)."""
+QW_SCRATCH = 16
+
+# ----------------------------------------------------------------------------------------------------------------------
 # default tolerances and limits
 CERTIFY_TOL = 1e-10
 """A solution is certified when its relative KKT residual is at most this (decision D-CERTIFIED)."""
@@ -68,6 +117,10 @@ ERR_SHAPE_UB = -4
 ERR_SHAPE_OUT = -5
 ERR_INVALID = -6
 """H or f not finite, a bound NaN, lb > ub or an empty box (nothing solved)."""
+ERR_SHAPE_G = -7
+"""An argument of the single-problem QP solver (``dualmpc._numba.dense.dense_single``) does not have the
+workspace's size: G, h."""
+ERR_SHAPE_RHS = -8
 
 # bits of the summary a compiled batch block returns
 FLAG_NONCONVEX = 1

@@ -1,0 +1,769 @@
+"""The compiled dense QP solver with general inequalities: the algorithm of :mod:`dualmpc.qp.dense`.
+
+``minimise 1/2 U'HU + f'U  subject to  lb <= U <= ub,  G U <= h`` by the dual active-set method of Goldfarb and
+Idnani, with the decisions of the numpy reference ``dualmpc.qp.dense._gi_numpy`` (the same tests, thresholds and
+order of constraints); the factorisation ``J = L^{-T} Q``, ``R`` is updated by Givens rotations here where the
+reference recomputes it by LAPACK, so the two agree to rounding.
+
+Constraint ``i`` of a problem with k variables and m rows, in the form ``n_i' U >= b_i``:
+``i < k``: ``U_i >= lb_i``; ``k <= i < 2k``: ``-U_{i-k} >= -ub_{i-k}``; ``i >= 2k``: ``-g_r' U >= -h_r`` with
+``r = i - 2k``. Constraints with an infinite ``b_i`` are never added.
+
+Entry points, usable from other numba code:
+
+* :func:`dense_single` ``(H, f, lb, ub, G, h, u, zl, zu, y, active, work) -> int``: one problem, arguments checked
+  (sizes against ``work``, finiteness, ``lb <= ub``, ``h`` not NaN or -inf; ``ERR_SHAPE_*`` / ``ERR_INVALID``
+  with nothing solved), then :func:`dense_core`;
+* :func:`dense_core` (same arguments, nothing checked): the solver. ``H`` (k, k), ``f``, ``lb``, ``ub`` (k,),
+  ``G`` (m, k) and ``h`` (m,) C-contiguous float64; outputs ``u`` (k,), ``zl``, ``zu`` (k,), ``y`` (m,) float64
+  and ``active`` (k + m,) int8 (the working set as ``QPSolution.active``; read as the warm start when
+  ``work[QW_WARM]`` is 1, which the call resets to 0); ``work`` float64 of length :func:`work_size` ``(k, m)``,
+  prepared by :func:`init_work` (options ``QW_TOL``, ``QW_PD_TOL``, ``QW_MAX_ITER``, sizes ``QW_K``, ``QW_M``).
+  Results in ``work``: ``QW_STATUS`` (QP_OPTIMAL, QP_INFEASIBLE or STATUS_FAILED), ``QW_ITERS``, ``QW_KKT``,
+  ``QW_OBJECTIVE``, ``QW_FARKAS_RES``, ``QW_FARKAS_GAP``, ``QW_LAM_PIVOT``. When infeasible, ``zl``, ``zu``, ``y``
+  hold the Farkas certificate and ``u`` is NaN. Returns ERR_NONE, ERR_UNCERTIFIED (status failed) or
+  ERR_NONCONVEX (nothing solved). One ``work`` per thread;
+* :func:`dense_range`: problems ``a0 .. a1 - 1`` of a flat batch (``dualmpc.qp.dense.solve_qp``'s threads).
+"""
+
+# mypy: allow-untyped-defs
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from dualmpc._codes import (
+    ERR_INVALID,
+    ERR_NONCONVEX,
+    ERR_NONE,
+    ERR_SHAPE_F,
+    ERR_SHAPE_G,
+    ERR_SHAPE_H,
+    ERR_SHAPE_LB,
+    ERR_SHAPE_OUT,
+    ERR_SHAPE_RHS,
+    ERR_SHAPE_UB,
+    ERR_UNCERTIFIED,
+    FLAG_FAILED,
+    FLAG_NONCONVEX,
+    QP_DEP_TOL,
+    QP_FARKAS_GAP_TOL,
+    QP_INFEASIBLE,
+    QP_OPTIMAL,
+    QP_VIOL_TOL,
+    QW_FARKAS_GAP,
+    QW_FARKAS_RES,
+    QW_ITERS,
+    QW_K,
+    QW_KKT,
+    QW_LAM_PIVOT,
+    QW_M,
+    QW_MAX_ITER,
+    QW_OBJECTIVE,
+    QW_PD_TOL,
+    QW_SCRATCH,
+    QW_STATUS,
+    QW_TOL,
+    QW_WARM,
+    STATUS_FAILED,
+)
+
+_STEP_TOL = 1e-12  # as dualmpc.qp.dense._STEP_TOL
+
+
+@njit(cache=True, nogil=True)
+def work_size(k, m):  # pragma: no cover - compiled
+    """Length of the work array: header, L, J, R (k x k each), 10 vectors of k, 2 of 2k + m."""
+    return QW_SCRATCH + 3 * k * k + 10 * k + 2 * (2 * k + m)
+
+
+@njit(cache=True, nogil=True)
+def init_work(work, k, m, tol, pd_tol, max_iter):  # pragma: no cover - compiled
+    """Set the options and sizes of a work array (results NaN / failed until the first solve)."""
+    work[QW_TOL] = tol
+    work[QW_PD_TOL] = pd_tol
+    work[QW_MAX_ITER] = max_iter
+    work[QW_WARM] = 0.0
+    work[QW_K] = k
+    work[QW_M] = m
+    work[QW_STATUS] = STATUS_FAILED
+    work[QW_ITERS] = 0.0
+    work[QW_KKT] = np.nan
+    work[QW_OBJECTIVE] = np.nan
+    work[QW_FARKAS_RES] = np.nan
+    work[QW_FARKAS_GAP] = np.nan
+    work[QW_LAM_PIVOT] = np.nan
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# constraints
+@njit(cache=True, nogil=True, inline="always")
+def _bval(i, k, lb, ub, h):  # pragma: no cover - compiled
+    if i < k:
+        return lb[i]
+    if i < 2 * k:
+        return -ub[i - k]
+    return -h[i - 2 * k]
+
+
+@njit(cache=True, nogil=True)
+def _ndot(i, k, G, x):  # pragma: no cover - compiled
+    """``n_i' x``."""
+    if i < k:
+        return x[i]
+    if i < 2 * k:
+        return -x[i - k]
+    r = i - 2 * k
+    s = 0.0
+    for j in range(k):
+        s -= G[r, j] * x[j]
+    return s
+
+
+@njit(cache=True, nogil=True)
+def _jtn(i, k, G, J, d):  # pragma: no cover - compiled
+    """``d = J' n_i``."""
+    if i < k:
+        for c in range(k):
+            d[c] = J[i, c]
+    elif i < 2 * k:
+        for c in range(k):
+            d[c] = -J[i - k, c]
+    else:
+        r = i - 2 * k
+        for c in range(k):
+            d[c] = 0.0
+        for j in range(k):
+            g = G[r, j]
+            if g != 0.0:
+                for c in range(k):
+                    d[c] -= g * J[j, c]
+
+
+@njit(cache=True, nogil=True)
+def _norm(d, a, b):  # pragma: no cover - compiled
+    s = 0.0
+    for i in range(a, b):
+        s += d[i] * d[i]
+    return math.sqrt(s)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the factorisation J = L^{-T} Q, R: additions and drops by Givens rotations
+@njit(cache=True, nogil=True)
+def _rot_cols(J, k, a, b, c, s):  # pragma: no cover - compiled
+    for i in range(k):
+        ja = J[i, a]
+        jb = J[i, b]
+        J[i, a] = c * ja + s * jb
+        J[i, b] = -s * ja + c * jb
+
+
+@njit(cache=True, nogil=True)
+def _add(k, q, J, R, d):  # pragma: no cover - compiled
+    """Append the constraint with ``d = J' n`` as column q of R (zeroing ``d[q+1:]``); returns q + 1."""
+    for j in range(k - 1, q, -1):
+        if d[j] == 0.0:
+            continue
+        hyp = math.hypot(d[j - 1], d[j])
+        c = d[j - 1] / hyp
+        s = d[j] / hyp
+        d[j - 1] = hyp
+        d[j] = 0.0
+        _rot_cols(J, k, j - 1, j, c, s)
+    for i in range(q + 1):
+        R[i, q] = d[i]
+    return q + 1
+
+
+@njit(cache=True, nogil=True)
+def _drop(k, q, J, R, u, act, l):  # pragma: no cover - compiled
+    """Remove position l of the working set (its column of R, multiplier and id); returns q - 1."""
+    for c in range(l, q - 1):
+        for i in range(q):
+            R[i, c] = R[i, c + 1]
+        u[c] = u[c + 1]
+        act[c] = act[c + 1]
+    for i in range(q):
+        R[i, q - 1] = 0.0
+    for j in range(l, q - 1):
+        a = R[j, j]
+        b = R[j + 1, j]
+        if b == 0.0:
+            continue
+        hyp = math.hypot(a, b)
+        c = a / hyp
+        s = b / hyp
+        for col in range(j, q - 1):
+            ra = R[j, col]
+            rb = R[j + 1, col]
+            R[j, col] = c * ra + s * rb
+            R[j + 1, col] = -s * ra + c * rb
+        R[j + 1, j] = 0.0
+        _rot_cols(J, k, j, j + 1, c, s)
+    return q - 1
+
+
+@njit(cache=True, nogil=True)
+def _back(R, q, d, r):  # pragma: no cover - compiled
+    """``r = R^{-1} d`` (R upper triangular, q x q)."""
+    for i in range(q - 1, -1, -1):
+        s = d[i]
+        for j in range(i + 1, q):
+            s -= R[i, j] * r[j]
+        r[i] = s / R[i, i]
+
+
+@njit(cache=True, nogil=True)
+def _fwd_t(R, q, b, w):  # pragma: no cover - compiled
+    """``w = R^{-T} b``."""
+    for i in range(q):
+        s = b[i]
+        for j in range(i):
+            s -= R[j, i] * w[j]
+        w[i] = s / R[i, i]
+
+
+@njit(cache=True, nogil=True)
+def _eqp_step(k, q, J, R, g, e, x, uu, add, t1, t2):  # pragma: no cover - compiled
+    """``x (+)= -J_2 J_2' g + J_1 R^{-T} e`` and ``uu (+)= R^{-1}(R^{-T} e + J_1' g)`` (``add``: increments)."""
+    for c in range(k):
+        s = 0.0
+        for i in range(k):
+            s += J[i, c] * g[i]
+        t1[c] = s  # J' g
+    _fwd_t(R, q, e, t2)  # w
+    for i in range(k):
+        s = 0.0
+        for c in range(q, k):
+            s -= J[i, c] * t1[c]
+        for c in range(q):
+            s += J[i, c] * t2[c]
+        x[i] = x[i] + s if add else s
+    for c in range(q):
+        t2[c] += t1[c]
+    _back(R, q, t2, t1)
+    for c in range(q):
+        uu[c] = uu[c] + t1[c] if add else t1[c]
+
+
+@njit(cache=True, nogil=True)
+def _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4):  # pragma: no cover - compiled
+    """Minimiser and multipliers of the QP with the working set as equalities, refined once."""
+    for c in range(q):
+        t3[c] = _bval(act[c], k, lb, ub, h)
+    _eqp_step(k, q, J, R, f, t3, x, uu, False, t1, t2)
+    # residuals: t4 = H x + f - N_A uu, t3 = -(N_A' x - b_A)
+    for i in range(k):
+        s = f[i]
+        for j in range(k):
+            s += H[i, j] * x[j]
+        t4[i] = s
+    for c in range(q):
+        i = act[c]
+        w = uu[c]
+        if i < k:
+            t4[i] -= w
+        elif i < 2 * k:
+            t4[i - k] += w
+        else:
+            r = i - 2 * k
+            for j in range(k):
+                t4[j] += w * G[r, j]
+        t3[c] = -(_ndot(i, k, G, x) - _bval(i, k, lb, ub, h))
+    _eqp_step(k, q, J, R, t4, t3, x, uu, True, t1, t2)
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# certificates (the definitions of dualmpc.qp.dense.qp_kkt_residual and farkas_residual)
+@njit(cache=True, nogil=True)
+def kkt_residual(H, f, lb, ub, G, h, x, zl, zu, y, tmp):  # pragma: no cover - compiled
+    """Relative KKT residual of one problem (``tmp``: k scratch), as ``qp_kkt_residual``."""
+    k = f.shape[0]
+    m = h.shape[0]
+    fmax = humax = gymax = zlmax = zumax = xmax = 0.0
+    for i in range(k):
+        s = 0.0
+        for j in range(k):
+            s += H[i, j] * x[j]
+        g = 0.0
+        for r in range(m):
+            g += G[r, i] * y[r]
+        humax = max(humax, abs(s))
+        gymax = max(gymax, abs(g))
+        fmax = max(fmax, abs(f[i]))
+        zlmax = max(zlmax, abs(zl[i]))
+        zumax = max(zumax, abs(zu[i]))
+        xmax = max(xmax, abs(x[i]))
+        tmp[i] = s + f[i] - zl[i] + zu[i] + g
+    sigma = 1.0 + fmax + humax + gymax + zlmax + zumax
+    res = 0.0
+    for i in range(k):
+        t = abs(tmp[i]) / sigma
+        if not t <= res:
+            res = t  # NaN kept
+        if res != res:
+            return np.nan
+    for i in range(2 * k + m):
+        if i < k:
+            lam = zl[i]
+            c = -lb[i]
+            slack = x[i] - lb[i]
+            am = 1.0
+        elif i < 2 * k:
+            lam = zu[i - k]
+            c = ub[i - k]
+            slack = ub[i - k] - x[i - k]
+            am = 1.0
+        else:
+            r = i - 2 * k
+            lam = y[r]
+            c = h[r]
+            s = 0.0
+            am = 0.0
+            for j in range(k):
+                s += G[r, j] * x[j]
+                am = max(am, abs(G[r, j]))
+            slack = c - s
+        lr = abs(lam) / sigma
+        t = max(-lam, 0.0) / sigma
+        if lam != lam:
+            return np.nan
+        if math.isinf(c):
+            t = max(t, lr)
+        else:
+            scale = 1.0 + abs(c) + am * xmax
+            if slack != slack:
+                return np.nan
+            t = max(t, max(-slack, 0.0) / scale)
+            t = max(t, min(lr, abs(slack) / scale))
+        if t > res:
+            res = t
+    return res
+
+
+@njit(cache=True, nogil=True)
+def farkas_residual(lb, ub, G, h, y, zl, zu, tmp):  # pragma: no cover - compiled
+    """(residual, value) of an infeasibility certificate of one problem, as ``dualmpc.qp.dense.farkas_residual``."""
+    k = lb.shape[0]
+    m = h.shape[0]
+    D = 0.0
+    E = 0.0
+    val = 0.0
+    num = 0.0
+    for i in range(k):
+        g = 0.0
+        for r in range(m):
+            g += G[r, i] * y[r]
+        tmp[i] = g - zl[i] + zu[i]
+    for i in range(k):
+        num = max(num, abs(tmp[i])) if tmp[i] == tmp[i] else np.nan
+    for i in range(2 * k + m):
+        if i < k:
+            lam = zl[i]
+            c = -lb[i]
+            am = 1.0
+        elif i < 2 * k:
+            lam = zu[i - k]
+            c = ub[i - k]
+            am = 1.0
+        else:
+            r = i - 2 * k
+            lam = y[r]
+            c = h[r]
+            am = 0.0
+            for j in range(k):
+                am = max(am, abs(G[r, j]))
+        D += abs(lam) * am
+        if lam != lam:
+            num = np.nan
+        elif lam < 0.0:
+            num = max(num, -lam * am)
+        if lam != 0.0:
+            val += lam * c
+            E += abs(lam) * (1.0 + abs(c))
+    res = num / D if D > 0.0 else (np.nan if num != num else np.inf)
+    if val != val:
+        gap = np.nan
+    elif math.isfinite(E) and E > 0.0:
+        gap = val / E
+    else:
+        gap = np.inf if val > 0.0 else np.nan
+    return res, gap
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the solver
+@njit(cache=True, nogil=True)
+def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
+    """Solve one QP (nothing checked); see the module notes for the arguments and results."""
+    k = f.shape[0]
+    m = h.shape[0]
+    nc = 2 * k + m
+    tol = work[QW_TOL]
+    max_iter = int(work[QW_MAX_ITER])
+    warm = work[QW_WARM] != 0.0
+    work[QW_WARM] = 0.0
+    kk = k * k
+    o = QW_SCRATCH
+    L = work[o : o + kk].reshape((k, k))
+    J = work[o + kk : o + 2 * kk].reshape((k, k))
+    R = work[o + 2 * kk : o + 3 * kk].reshape((k, k))
+    o += 3 * kk
+    x = work[o : o + k]
+    d = work[o + k : o + 2 * k]
+    z = work[o + 2 * k : o + 3 * k]
+    r = work[o + 3 * k : o + 4 * k]
+    uu = work[o + 4 * k : o + 5 * k]
+    actf = work[o + 5 * k : o + 6 * k]  # ids of the working set (as floats)
+    t1 = work[o + 6 * k : o + 7 * k]
+    t2 = work[o + 7 * k : o + 8 * k]
+    t3 = work[o + 8 * k : o + 9 * k]
+    t4 = work[o + 9 * k : o + 10 * k]
+    o += 10 * k
+    isact = work[o : o + nc]
+    lamf = work[o + nc : o + 2 * nc]
+    act = np.empty(k, dtype=np.int64)  # small; numba allocates it on the heap (~50 ns)
+    work[QW_STATUS] = STATUS_FAILED
+    work[QW_ITERS] = 0.0
+    work[QW_KKT] = np.nan
+    work[QW_OBJECTIVE] = np.nan
+    work[QW_FARKAS_RES] = np.nan
+    work[QW_FARKAS_GAP] = np.nan
+    # Cholesky H = L L' with the pivot test of the convexity decision
+    hmax = 0.0
+    for i in range(k):
+        for j in range(k):
+            hmax = max(hmax, abs(H[i, j]))
+    thr = work[QW_PD_TOL] * max(1.0, hmax)
+    pmin = np.inf
+    for j in range(k):
+        s = H[j, j]
+        for c in range(j):
+            s -= L[j, c] * L[j, c]
+        pmin = min(pmin, s)
+        if not s > thr:
+            work[QW_LAM_PIVOT] = s / max(1.0, hmax)
+            return ERR_NONCONVEX
+        ljj = math.sqrt(s)
+        L[j, j] = ljj
+        for i in range(j + 1, k):
+            s = H[i, j]
+            for c in range(j):
+                s -= L[i, c] * L[j, c]
+            L[i, j] = s / ljj
+        for i in range(j):
+            L[i, j] = 0.0
+    work[QW_LAM_PIVOT] = pmin / max(1.0, hmax)
+    # J = L^{-T} (upper triangular): L' J = I, column by column
+    for c in range(k):
+        for i in range(k - 1, -1, -1):
+            s = 1.0 if i == c else 0.0
+            for j in range(i + 1, k):
+                s -= L[j, i] * J[j, c]
+            J[i, c] = s / L[i, i]
+    for i in range(k):
+        for j in range(k):
+            R[i, j] = 0.0
+    for i in range(nc):
+        isact[i] = 0.0
+    q = 0
+    if warm:
+        for pas in range(3):  # lower bounds, upper bounds, rows: the order of the reference
+            for i in range(k if pas < 2 else m):
+                if pas == 0:
+                    want = active[i] < 0
+                    cid = i
+                elif pas == 1:
+                    want = active[i] > 0
+                    cid = k + i
+                else:
+                    want = active[k + i] != 0
+                    cid = 2 * k + i
+                if not want or not math.isfinite(_bval(cid, k, lb, ub, h)) or q >= k:
+                    continue
+                _jtn(cid, k, G, J, d)
+                if _norm(d, q, k) > QP_DEP_TOL * _norm(d, 0, k):
+                    act[q] = cid
+                    q = _add(k, q, J, R, d)
+        while q > 0:
+            _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
+            neg = False
+            for c in range(q - 1, -1, -1):
+                if not uu[c] >= 0.0:
+                    neg = True
+            if not neg:
+                break
+            # drop every negative one, last first (positions below stay valid)
+            neg_pos = np.empty(q, dtype=np.bool_)
+            for c in range(q):
+                neg_pos[c] = not uu[c] >= 0.0
+            for c in range(q - 1, -1, -1):
+                if neg_pos[c]:
+                    q = _drop(k, q, J, R, uu, act, c)
+    if q > 0:
+        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
+    else:
+        for c in range(k):
+            s = 0.0
+            for i in range(k):
+                s += J[i, c] * f[i]
+            t1[c] = s
+        for i in range(k):
+            s = 0.0
+            for c in range(k):
+                s -= J[i, c] * t1[c]
+            x[i] = s
+    for c in range(q):
+        isact[act[c]] = 1.0
+    it = 0
+    status = STATUS_FAILED
+    while True:
+        # the most violated constraint (relative), not in the working set
+        xmax = 0.0
+        for i in range(k):
+            xmax = max(xmax, abs(x[i]))
+        p = -1
+        best = np.inf
+        for i in range(nc):
+            if isact[i] != 0.0:
+                continue
+            bi = _bval(i, k, lb, ub, h)
+            if not math.isfinite(bi):
+                continue
+            if i < 2 * k:
+                am = 1.0
+                si = _ndot(i, k, G, x) - bi
+            else:
+                rr = i - 2 * k
+                s = 0.0
+                am = 0.0
+                for j in range(k):
+                    g = G[rr, j]
+                    s -= g * x[j]
+                    am = max(am, abs(g))
+                si = s - bi
+            scale = 1.0 + abs(bi) + am * xmax
+            if si < -QP_VIOL_TOL * scale:
+                rel = si / scale
+                if rel < best:
+                    best = rel
+                    p = i
+        if p < 0:
+            status = QP_OPTIMAL
+            break
+        up = 0.0
+        sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
+        done = False
+        infeasible = False
+        while not done:
+            if it >= max_iter:
+                break
+            it += 1
+            _jtn(p, k, G, J, d)
+            for i in range(k):
+                s = 0.0
+                for c in range(q, k):
+                    s += J[i, c] * d[c]
+                z[i] = s
+            _back(R, q, d, r)
+            rm = 0.0
+            for c in range(q):
+                rm = max(rm, abs(r[c]))
+            rthr = _STEP_TOL * max(1.0, rm)
+            tp = np.inf
+            l = -1
+            for c in range(q):
+                if r[c] > rthr and uu[c] / r[c] < tp:
+                    tp = uu[c] / r[c]
+                    l = c
+            dep = _norm(d, q, k) <= QP_DEP_TOL * _norm(d, 0, k)
+            tf = np.inf
+            if not dep:
+                tf = -sp / _ndot(p, k, G, z)
+            if tp == np.inf and tf == np.inf:
+                infeasible = True
+                break
+            t = min(tp, tf)
+            if tf < np.inf:
+                for i in range(k):
+                    x[i] += t * z[i]
+            for c in range(q):
+                uu[c] -= t * r[c]
+            up += t
+            if tf <= tp:
+                act[q] = p
+                uu[q] = up
+                isact[p] = 1.0
+                _jtn(p, k, G, J, d)
+                q = _add(k, q, J, R, d)
+                done = True
+            else:
+                isact[act[l]] = 0.0
+                q = _drop(k, q, J, R, uu, act, l)
+                sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
+        if infeasible:
+            status = QP_INFEASIBLE
+            break
+        if not done:
+            break
+    work[QW_ITERS] = it
+    # outputs: the working set, multipliers or certificate
+    for i in range(k + m):
+        active[i] = 0
+    for c in range(q):
+        i = act[c]
+        if i < k:
+            active[i] = -1
+        else:
+            active[i - k] = 1
+        actf[c] = i
+    for i in range(nc):
+        lamf[i] = 0.0
+    if status == QP_INFEASIBLE:
+        lamf[p] = 1.0
+        for c in range(q):
+            lamf[act[c]] = max(-r[c], 0.0)
+        for i in range(k):
+            zl[i] = lamf[i]
+            zu[i] = lamf[k + i]
+            u[i] = np.nan
+        for j in range(m):
+            y[j] = lamf[2 * k + j]
+        fr, fg = farkas_residual(lb, ub, G, h, y, zl, zu, t1)
+        work[QW_FARKAS_RES] = fr
+        work[QW_FARKAS_GAP] = fg
+        if fr <= tol and fg < -QP_FARKAS_GAP_TOL:
+            work[QW_STATUS] = QP_INFEASIBLE
+            return ERR_NONE
+        return ERR_UNCERTIFIED
+    if status != QP_OPTIMAL:  # the iteration cap
+        for i in range(k):
+            u[i] = zl[i] = zu[i] = np.nan
+        for j in range(m):
+            y[j] = np.nan
+        return ERR_UNCERTIFIED
+    if q > 0:
+        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
+    for c in range(q):
+        lamf[act[c]] = max(uu[c], 0.0)
+    J0 = 0.0
+    for i in range(k):
+        u[i] = x[i]
+        zl[i] = lamf[i]
+        zu[i] = lamf[k + i]
+        s = 0.0
+        for j in range(k):
+            s += H[i, j] * x[j]
+        J0 += x[i] * (0.5 * s + f[i])
+    for j in range(m):
+        y[j] = lamf[2 * k + j]
+    res = kkt_residual(H, f, lb, ub, G, h, u, zl, zu, y, t1)
+    work[QW_KKT] = res
+    work[QW_OBJECTIVE] = J0
+    if res <= tol:
+        work[QW_STATUS] = QP_OPTIMAL
+        return ERR_NONE
+    return ERR_UNCERTIFIED
+
+
+@njit(cache=True, nogil=True)
+def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
+    """:func:`dense_core` after checking the arguments against ``work`` (sizes) and the data.
+
+    Returns ERR_SHAPE_H, ERR_SHAPE_F, ERR_SHAPE_LB, ERR_SHAPE_UB, ERR_SHAPE_G, ERR_SHAPE_RHS (h),
+    ERR_SHAPE_OUT (u, zl, zu, y, active), ERR_INVALID (H, f or G not finite, a bound NaN, ``lb > ub``, an empty box, h NaN or -inf),
+    each with nothing solved, else what :func:`dense_core` returns.
+    """
+    k = int(work[QW_K])
+    m = int(work[QW_M])
+    if H.shape[0] != k or H.shape[1] != k:
+        return ERR_SHAPE_H
+    if f.shape[0] != k:
+        return ERR_SHAPE_F
+    if lb.shape[0] != k:
+        return ERR_SHAPE_LB
+    if ub.shape[0] != k:
+        return ERR_SHAPE_UB
+    if G.shape[0] != m or G.shape[1] != k:
+        return ERR_SHAPE_G
+    if h.shape[0] != m:
+        return ERR_SHAPE_RHS
+    if u.shape[0] != k or zl.shape[0] != k or zu.shape[0] != k or y.shape[0] != m or active.shape[0] != k + m:
+        return ERR_SHAPE_OUT
+    for i in range(k):
+        lo = lb[i]
+        hi = ub[i]
+        if not (math.isfinite(f[i]) and lo <= hi and lo < np.inf and hi > -np.inf):
+            work[QW_WARM] = 0.0
+            return ERR_INVALID
+        for j in range(k):
+            if not math.isfinite(H[i, j]):
+                work[QW_WARM] = 0.0
+                return ERR_INVALID
+    for r in range(m):
+        if not h[r] > -np.inf:  # NaN too
+            work[QW_WARM] = 0.0
+            return ERR_INVALID
+        for j in range(k):
+            if not math.isfinite(G[r, j]):
+                work[QW_WARM] = 0.0
+                return ERR_INVALID
+    return dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work)
+
+
+@njit(cache=True, nogil=True)
+def dense_range(
+    H, f, lb, ub, G, h, warm, use_warm, a0, a1, tol, pd_tol, max_iter,
+    u, zl, zu, y, active, fzl, fzu, fy, objective, kkt, fres, fgap, status, iters, code,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Solve problems ``a0 .. a1 - 1`` of the flat batch into rows ``a0 .. a1 - 1`` of the outputs.
+
+    ``warm`` (nb, k + m) int8 is read when ``use_warm``. Infeasible problems get their certificate in ``fzl``,
+    ``fzu``, ``fy`` and NaN in ``u``, ``zl``, ``zu``, ``y``; the others 0 in ``fzl``, ``fzu``, ``fy``. ``code``:
+    ERR_NONE, ERR_UNCERTIFIED or ERR_NONCONVEX. Returns the FLAG_* bits of what occurred.
+    """
+    k = f.shape[1]
+    m = h.shape[1]
+    work = np.zeros(work_size(k, m))
+    init_work(work, k, m, tol, pd_tol, max_iter)
+    flags = 0
+    for b in range(a0, a1):
+        if use_warm:
+            for i in range(k + m):
+                active[b, i] = warm[b, i]
+            work[QW_WARM] = 1.0
+        c = dense_core(H[b], f[b], lb[b], ub[b], G[b], h[b], u[b], zl[b], zu[b], y[b], active[b], work)
+        code[b] = c
+        st = int(work[QW_STATUS])
+        status[b] = st
+        iters[b] = int(work[QW_ITERS])
+        objective[b] = work[QW_OBJECTIVE]
+        kkt[b] = work[QW_KKT]
+        fres[b] = work[QW_FARKAS_RES]
+        fgap[b] = work[QW_FARKAS_GAP]
+        if c == ERR_NONCONVEX:
+            flags |= FLAG_NONCONVEX
+            for i in range(k):
+                u[b, i] = zl[b, i] = zu[b, i] = np.nan
+            for j in range(m):
+                y[b, j] = np.nan
+        if st == STATUS_FAILED:
+            flags |= FLAG_FAILED
+        if fres[b] == fres[b]:  # infeasibility detected (certified or not): the certificate
+            for i in range(k):
+                fzl[b, i] = zl[b, i]
+                fzu[b, i] = zu[b, i]
+                zl[b, i] = zu[b, i] = np.nan
+            for j in range(m):
+                fy[b, j] = y[b, j]
+                y[b, j] = np.nan
+        else:
+            for i in range(k):
+                fzl[b, i] = fzu[b, i] = 0.0
+            for j in range(m):
+                fy[b, j] = 0.0
+    return flags
