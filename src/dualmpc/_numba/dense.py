@@ -374,7 +374,7 @@ def farkas_residual(lb, ub, G, h, y, zl, zu, tmp):  # pragma: no cover - compile
             r = i - 2 * k
             lam = y[r]
             c = h[r]
-            am = 0.0
+            am = 1.0
             for j in range(k):
                 am = max(am, abs(G[r, j]))
         D += abs(lam) * am

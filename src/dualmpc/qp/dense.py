@@ -206,11 +206,11 @@ def farkas_residual(lb: F64, ub: F64, G: F64, h: F64, yG: F64, zl: F64, zu: F64)
 
     Writing every constraint as ``a_i' u <= c_i`` (see :func:`qp_kkt_residual`), a certificate ``lambda >= 0``
     (``zl``, ``zu``, ``yG``) proves that no ``u`` is feasible when ``sum_i lambda_i a_i = G' yG - zl + zu = 0``
-    and ``sum_i lambda_i c_i = h' yG - lb' zl + ub' zu < 0``. With ``D = sum_i lambda_i max_j |a_ij|`` and
+    and ``sum_i lambda_i c_i = h' yG - lb' zl + ub' zu < 0``. With ``D = sum_i lambda_i max(1, max_j |a_ij|)`` and
     ``E = sum_i lambda_i (1 + |c_i|)`` (multipliers that are 0 contribute nothing, also with an infinite
     ``c_i``; a positive multiplier on an infinite ``c_i`` makes the value +inf):
 
-    * ``res = max(|G' yG - zl + zu|_inf, max(-lambda_i, 0) * max_j|a_ij|) / D`` (+inf when ``D = 0``);
+    * ``res = max(|G' yG - zl + zu|_inf, max(-lambda_i, 0) max(1, max_j|a_ij|)) / D`` (+inf when ``D = 0``);
     * ``gap = sum_i lambda_i c_i / E``.
 
     :func:`solve_qp` reports a problem infeasible only when ``res <= tol`` and ``gap < -QP_FARKAS_GAP_TOL``.
@@ -218,7 +218,7 @@ def farkas_residual(lb: F64, ub: F64, G: F64, h: F64, yG: F64, zl: F64, zu: F64)
     gmax = np.max(np.abs(G), axis=-1, initial=0.0)
     r = np.einsum("...ji,...j->...i", G, yG) - zl + zu
     lam = np.concatenate([np.broadcast_to(zl, r.shape), np.broadcast_to(zu, r.shape), yG], axis=-1)
-    amax = np.concatenate([np.ones_like(r), np.ones_like(r), np.broadcast_to(gmax, yG.shape)], axis=-1)
+    amax = np.concatenate([np.ones_like(r), np.ones_like(r), np.broadcast_to(np.maximum(gmax, 1.0), yG.shape)], -1)
     c = np.concatenate([np.broadcast_to(-lb, r.shape), np.broadcast_to(ub, r.shape), np.broadcast_to(h, yG.shape)], -1)
     with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
         D = np.sum(np.abs(lam) * amax, axis=-1)
