@@ -427,9 +427,9 @@ def test_validation_messages():
         solve_qp(H, f, lb, ub, np.ones((2, 4)), h)
     with pytest.raises(ShapeError, match=r"h: expected shape \(\.\.\., m\) with m = 2"):
         solve_qp(H, f, lb, ub, G, np.ones(3))
-    with pytest.raises(OutOfRangeError, match="h: expected numbers or \\+inf, found NaN"):
+    with pytest.raises(OutOfRangeError, match=r"h: expected numbers or \+inf, found NaN"):
         solve_qp(H, f, lb, ub, G, np.array([1.0, np.nan]))
-    with pytest.raises(OutOfRangeError, match="h: .*found -inf"):
+    with pytest.raises(OutOfRangeError, match=r"h: .*found -inf"):
         solve_qp(H, f, lb, ub, G, np.array([1.0, -np.inf]))
     with pytest.raises(NonFiniteError, match="G: expected finite values"):
         solve_qp(H, f, lb, ub, np.array([[1.0, np.inf, 0.0], [0.0, 0.0, 0.0]]), h)
