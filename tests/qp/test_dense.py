@@ -182,8 +182,9 @@ def _compare(groups, backend):
 
     Degenerate problems (active constraints with zero multipliers, linearly dependent active rows) are where an
     interior-point method converges slowly in ``u`` (like the square root of its complementarity gap): Clarabel
-    reaches about 1e-6 there at its tightest tolerances, so on them the second reference at 1e-8 is the
-    constructed minimiser x* (exact by construction) and Clarabel is held to 1e-6.
+    reaches 1e-7 .. 1e-5 there at its tightest tolerances, so on them the second reference at 1e-8 in ``u`` is the
+    constructed minimiser x* (exact by construction), and Clarabel is held to 1e-8 in the objective (which an
+    interior-point method gets to the accuracy of its gap) and to 1e-4 in ``u``.
     """
     worst = {"daqp": 0.0, "clarabel": 0.0, "x*": 0.0}
     n = 0
@@ -197,9 +198,9 @@ def _compare(groups, backend):
                 x = ref(H[b], f[b], lb[b], ub[b], G[b], h[b])
                 dev = np.max(np.abs(u - x) / (1.0 + np.abs(x)))
                 jx, ju = _objective(H[b], f[b], x), _objective(H[b], f[b], u)
-                lim = 1e-6 if (name == "clarabel" and kind == "degenerate") else 1e-8
+                lim = 1e-4 if (name == "clarabel" and kind == "degenerate") else 1e-8
                 assert dev <= lim, (name, b, dev)
-                assert abs(ju - jx) <= lim * (1.0 + abs(jx)), (name, b, ju, jx)
+                assert abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), (name, b, ju, jx)
                 worst[name] = max(worst[name], dev)
             if xs is not None:
                 dev = np.max(np.abs(u - xs[b]) / (1.0 + np.abs(xs[b])))
@@ -222,8 +223,9 @@ def test_agrees_with_daqp_and_clarabel(backend):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_agrees_with_daqp_and_clarabel_10k(backend):
-    n, _worst = _compare(_batches(2, 250, 40), backend)
+    n, worst = _compare(_batches(2, 250, 40), backend)
     assert n == 10_000
+    print(f"{backend}: {n} problems, largest relative deviations in u: {worst}")
 
 
 def test_degenerate_has_dependent_active_rows():

@@ -72,6 +72,7 @@ from dualmpc._codes import (
 )
 
 _STEP_TOL = 1e-12  # as dualmpc.qp.dense._STEP_TOL
+_MAX_POLISH = 3  # as dualmpc.qp.dense._MAX_POLISH
 
 
 @njit(cache=True, nogil=True)
@@ -275,6 +276,34 @@ def _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4):  # pragma:
                 t4[j] += w * G[r, j]
         t3[c] = -(_ndot(i, k, G, x) - _bval(i, k, lb, ub, h))
     _eqp_step(k, q, J, R, t4, t3, x, uu, True, t1, t2)
+
+
+@njit(cache=True, nogil=True)
+def _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact):  # pragma: no cover - compiled
+    """:func:`_eqp` on the working set, dropping constraints with negative multipliers (last first); returns q."""
+    while q > 0:
+        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
+        neg = False
+        for c in range(q):
+            if not uu[c] >= 0.0:
+                neg = True
+        if not neg:
+            return q
+        for c in range(q - 1, -1, -1):
+            if not uu[c] >= 0.0:
+                isact[act[c]] = 0.0
+                q = _drop(k, q, J, R, uu, act, c)
+    for c in range(k):
+        s = 0.0
+        for i in range(k):
+            s += J[i, c] * f[i]
+        t1[c] = s
+    for i in range(k):
+        s = 0.0
+        for c in range(k):
+            s -= J[i, c] * t1[c]
+        x[i] = s
+    return 0
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -489,38 +518,13 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                 if _norm(d, q, k) > QP_DEP_TOL * _norm(d, 0, k):
                     act[q] = cid
                     q = _add(k, q, J, R, d)
-        while q > 0:
-            _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
-            neg = False
-            for c in range(q - 1, -1, -1):
-                if not uu[c] >= 0.0:
-                    neg = True
-            if not neg:
-                break
-            # drop every negative one, last first (positions below stay valid)
-            neg_pos = np.empty(q, dtype=np.bool_)
-            for c in range(q):
-                neg_pos[c] = not uu[c] >= 0.0
-            for c in range(q - 1, -1, -1):
-                if neg_pos[c]:
-                    q = _drop(k, q, J, R, uu, act, c)
-    if q > 0:
-        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
-    else:
-        for c in range(k):
-            s = 0.0
-            for i in range(k):
-                s += J[i, c] * f[i]
-            t1[c] = s
-        for i in range(k):
-            s = 0.0
-            for c in range(k):
-                s -= J[i, c] * t1[c]
-            x[i] = s
     for c in range(q):
         isact[act[c]] = 1.0
+    q = _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact)
     it = 0
     status = STATUS_FAILED
+    polished = True
+    npolish = 0
     while True:
         # the most violated constraint (relative), not in the working set
         xmax = 0.0
@@ -553,8 +557,14 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                     best = rel
                     p = i
         if p < 0:
-            status = QP_OPTIMAL
-            break
+            if polished or npolish >= _MAX_POLISH:
+                status = QP_OPTIMAL
+                break
+            q = _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact)
+            polished = True
+            npolish += 1
+            continue
+        polished = False
         up = 0.0
         sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
         done = False
@@ -646,8 +656,6 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
         for j in range(m):
             y[j] = np.nan
         return ERR_UNCERTIFIED
-    if q > 0:
-        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
     for c in range(q):
         lamf[act[c]] = max(uu[c], 0.0)
     J0 = 0.0

@@ -17,9 +17,12 @@ constraints in the metric of ``H = L L'``. Linearly dependent constraints (``|J_
 are never added: a violated one either frees its place by dropping a constraint whose multiplier reaches zero, or
 proves infeasibility (no multiplier can decrease), with the Farkas certificate ``lambda_p = 1, lambda_A = -r``.
 The method is finite in exact arithmetic (the dual objective increases strictly at each full step); an iteration
-cap guards against rounding. The final working set is polished: ``U`` and the multipliers are recomputed from the
-factorisation as the solution of the equality-constrained QP on the working set, with one step of iterative
-refinement.
+cap guards against rounding. When no constraint is violated the working set is polished: ``U`` and the
+multipliers are recomputed from the factorisation as the solution of the equality-constrained QP on the working
+set, with one step of iterative refinement; constraints whose recomputed multipliers are negative (rounding noise
+on a nearly dependent working set, where clipping them would spoil stationarity) are dropped and the polish
+repeated, and the search for violated constraints resumes from the polished point (at most three polishes). A warm
+start is polished the same way before the first iteration.
 
 Two implementations of the same decisions: the numpy reference (:func:`solve_qp` with ``backend="numpy"``, one
 problem at a time, the QR recomputed by LAPACK at every change of the working set) and the compiled kernel
@@ -76,6 +79,8 @@ __all__ = [
 
 F64 = NDArray[np.float64]
 
+_MAX_POLISH = 3
+"""At most this many polishes of the working set (each may drop constraints and let others be added)."""
 _STEP_TOL = 1e-12
 """A dual-direction entry ``r_j`` counts as positive when ``r_j > _STEP_TOL * max(1, max|r|)``."""
 
@@ -420,28 +425,39 @@ def _gi_numpy(
             if np.linalg.norm(d[q:]) > QP_DEP_TOL * np.linalg.norm(d):
                 act.append(i)
                 J, R = factor(act)
+
+    def polish(J: F64, R: F64, act: list[int]) -> tuple[F64, F64, F64, F64, list[int]]:
+        """:func:`eqp` on the working set, dropping constraints whose multipliers come out negative."""
         while act:
-            _x, uu = eqp(J, R, act)
+            x, uu = eqp(J, R, act)
             if np.all(uu >= 0.0):
-                break
+                return J, R, x, uu, act
             act = [i for i, ui in zip(act, uu, strict=True) if ui >= 0.0]
             J, R = factor(act)
-    if act:
-        x, u = eqp(J, R, act)
-    else:
-        x = -J @ (J.T @ f)
-        u = np.zeros(0)
+        return J, R, -J @ (J.T @ f), np.zeros(0), act
+
+    J, R, x, u, act = polish(J, R, act)
     it = 0
     status = STATUS_FAILED
     lam_f = None
+    polished = True  # (x, u) come from polish: exact for the working set
+    npolish = 0
     while True:
         s = N @ x - b
         scale = 1.0 + np.abs(b) + nmax * np.max(np.abs(x), initial=0.0)
         cand = use & (s < -QP_VIOL_TOL * scale)
         cand[act] = False
         if not np.any(cand):
-            status = QP_OPTIMAL
-            break
+            if polished or npolish >= _MAX_POLISH:
+                status = QP_OPTIMAL
+                break
+            # recompute (x, u) for the working set, without constraints whose multipliers are rounding noise
+            # below zero (a nearly dependent working set), then look for violated constraints again
+            J, R, x, u, act = polish(J, R, act)
+            polished = True
+            npolish += 1
+            continue
+        polished = False
         rel = np.where(cand, s / np.where(cand, scale, 1.0), np.inf)
         p = int(np.argmin(rel))
         up = 0.0
@@ -489,8 +505,6 @@ def _gi_numpy(
         assert lam_f is not None
         out["farkas"] = lam_f
         return out
-    if act and status == QP_OPTIMAL:
-        x, u = eqp(J, R, act)
     lam = np.zeros(2 * k + m)
     lam[act] = np.maximum(u, 0.0)
     out["x"] = x
