@@ -169,8 +169,7 @@ def _clarabel(H, f, lb, ub, G, h):
         sp.csc_matrix(np.triu(H)), f, sp.csc_matrix(A), b, [clarabel.NonnegativeConeT(A.shape[0])], st
     )
     r = solver.solve()
-    assert str(r.status) in ("Solved", "AlmostSolved"), r.status
-    return np.asarray(r.x)
+    return np.asarray(r.x), str(r.status)
 
 
 def _objective(H, f, u):
@@ -182,31 +181,45 @@ def _compare(groups, backend):
 
     Degenerate problems (active constraints with zero multipliers, linearly dependent active rows) are where an
     interior-point method converges slowly in ``u`` (like the square root of its complementarity gap): Clarabel
-    reaches 1e-7 .. 1e-5 there at its tightest tolerances, so on them the second reference at 1e-8 in ``u`` is the
-    constructed minimiser x* (exact by construction), and Clarabel is held to 1e-8 in the objective (which an
-    interior-point method gets to the accuracy of its gap) and to 1e-4 in ``u``.
+    reaches 1e-7 .. 1e-3 there at its tightest tolerances (or stops at its iteration limit), so on them the second
+    reference at 1e-8 in ``u`` is the constructed minimiser x* (exact by construction), and Clarabel, where it
+    reports success, is held to 1e-8 in the objective only (which an interior-point method gets to the accuracy of
+    its gap).
     """
-    worst = {"daqp": 0.0, "clarabel": 0.0, "x*": 0.0}
+    worst = {"daqp": 0.0, "clarabel": 0.0, "x*": 0.0, "clarabel_degenerate": 0.0}
     n = 0
+    skipped = 0  # degenerate problems Clarabel did not solve to its tolerances (AlmostSolved, MaxIterations)
     for kind, H, f, lb, ub, G, h, xs in groups:
         s = solve_qp(H, f, lb, ub, G, h, backend=backend)
         assert np.all(s.status == C.QP_OPTIMAL)
         assert np.all(s.kkt <= 1e-10)
         for b in range(f.shape[0]):
             u = s.u[b]
-            for name, ref in (("daqp", _daqp), ("clarabel", _clarabel)):
-                x = ref(H[b], f[b], lb[b], ub[b], G[b], h[b])
-                dev = np.max(np.abs(u - x) / (1.0 + np.abs(x)))
-                jx, ju = _objective(H[b], f[b], x), _objective(H[b], f[b], u)
-                lim = 1e-4 if (name == "clarabel" and kind == "degenerate") else 1e-8
-                assert dev <= lim, (name, b, dev)
-                assert abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), (name, b, ju, jx)
-                worst[name] = max(worst[name], dev)
+            ju = _objective(H[b], f[b], u)
+            x = _daqp(H[b], f[b], lb[b], ub[b], G[b], h[b])
+            dev = np.max(np.abs(u - x) / (1.0 + np.abs(x)))
+            jx = _objective(H[b], f[b], x)
+            assert dev <= 1e-8 and abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), ("daqp", b, dev, ju, jx)
+            worst["daqp"] = max(worst["daqp"], dev)
+            x, status = _clarabel(H[b], f[b], lb[b], ub[b], G[b], h[b])
+            jx = _objective(H[b], f[b], x)
+            dev = np.max(np.abs(u - x) / (1.0 + np.abs(x)))
+            if kind == "degenerate":
+                if status == "Solved":
+                    assert abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), ("clarabel", b, ju, jx)
+                    worst["clarabel_degenerate"] = max(worst["clarabel_degenerate"], dev)
+                else:
+                    skipped += 1
+            else:
+                assert status == "Solved", status
+                assert dev <= 1e-8 and abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), ("clarabel", b, dev, ju, jx)
+                worst["clarabel"] = max(worst["clarabel"], dev)
             if xs is not None:
                 dev = np.max(np.abs(u - xs[b]) / (1.0 + np.abs(xs[b])))
                 assert dev <= 1e-8, ("x*", b, dev)
                 worst["x*"] = max(worst["x*"], dev)
             n += 1
+    worst["clarabel_skipped"] = skipped
     return n, worst
 
 
@@ -486,3 +499,16 @@ def test_batch_broadcasting():
     assert s.u.shape == (2, 3, 4) and s.y.shape == (2, 3, 5) and s.status.shape == (2, 3)
     one = solve_qp(H, f[1, 2], -np.ones(4), np.ones(4), G, np.ones(5))
     np.testing.assert_allclose(s.u[1, 2], one.u, rtol=0, atol=1e-14)
+
+
+def test_workspace_docstring_example():
+    import doctest
+
+    finder = doctest.DocTestFinder()
+    runner = doctest.DocTestRunner(optionflags=doctest.NORMALIZE_WHITESPACE)
+    globs = {"np": np, "QPWorkspace": QPWorkspace, "QP_OPTIMAL": C.QP_OPTIMAL}
+    tests = finder.find(QPWorkspace, "QPWorkspace", globs=globs)
+    assert sum(len(t.examples) for t in tests) >= 3
+    for test in tests:
+        runner.run(test)
+    assert runner.summarize(verbose=False).failed == 0
