@@ -15,9 +15,18 @@ STATUS_GLOBAL = 1
 STATUS_GAP = 2
 """Non-convex problem, branch and bound stopped at its node limit: the best point found (a certified KKT point), with
 a lower bound on the global minimum that is further from it than the gap tolerance."""
+STATUS_INFEASIBLE = 3
+"""General-inequality QP (:func:`dualmpc.qp.dense.solve_qp`): no feasible point; a Farkas certificate was found and
+checked (:func:`dualmpc.qp.dense.farkas_residual`). The other status codes are the box solver's."""
 STATUS_FAILED = -1
 """No certified solution (only returned with ``on_failure="flag"``)."""
-STATUS_NAMES = {STATUS_OPTIMAL: "optimal", STATUS_GLOBAL: "global", STATUS_GAP: "gap", STATUS_FAILED: "failed"}
+STATUS_NAMES = {
+    STATUS_OPTIMAL: "optimal",
+    STATUS_GLOBAL: "global",
+    STATUS_GAP: "gap",
+    STATUS_INFEASIBLE: "infeasible",
+    STATUS_FAILED: "failed",
+}
 
 PATH_ACTIVE_SET = 0
 """Convex path: primal-dual active-set iteration."""
@@ -38,23 +47,6 @@ PATH_NAMES = {
 
 # ----------------------------------------------------------------------------------------------------------------------
 # general-inequality QP (dualmpc.qp.dense): solution status and path
-QP_OPTIMAL = 0
-"""Convex QP, KKT conditions certified to ``tol``: the unique minimiser (same value as :data:`STATUS_OPTIMAL`)."""
-QP_GLOBAL = 1
-"""Reserved for the branch-and-bound of non-convex QPs: a global minimiser (same value as :data:`STATUS_GLOBAL`)."""
-QP_GAP = 2
-"""Reserved for the branch-and-bound of non-convex QPs: stopped with a certified optimality gap."""
-QP_INFEASIBLE = 3
-"""No feasible point: a Farkas certificate was found and checked (:func:`dualmpc.qp.dense.farkas_residual`)."""
-QP_STATUS_NAMES = {
-    QP_OPTIMAL: "optimal",
-    QP_GLOBAL: "global",
-    QP_GAP: "gap",
-    QP_INFEASIBLE: "infeasible",
-    STATUS_FAILED: "failed",
-}
-"""Names of the QP status codes (``STATUS_FAILED`` = -1 is shared with the box solver)."""
-
 QP_PATH_DUAL = 0
 """Convex path: the dual active-set method of Goldfarb and Idnani."""
 QP_PATH_NAMES = {QP_PATH_DUAL: "dual_active_set"}

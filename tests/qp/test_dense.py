@@ -191,7 +191,7 @@ def _compare(groups, backend):
     skipped = 0  # degenerate problems Clarabel did not solve to its tolerances (AlmostSolved, MaxIterations)
     for kind, H, f, lb, ub, G, h, xs in groups:
         s = solve_qp(H, f, lb, ub, G, h, backend=backend)
-        assert np.all(s.status == C.QP_OPTIMAL)
+        assert np.all(s.status == C.STATUS_OPTIMAL)
         assert np.all(s.kkt <= 1e-10)
         for b in range(f.shape[0]):
             u = s.u[b]
@@ -326,7 +326,7 @@ def _check_certificate(lb, ub, G, h, y, zl, zu):
 def test_infeasible_problems_are_certified(backend):
     H, f, lb, ub, G, h = _infeasible(_rng(6), 40, 5)
     s = solve_qp(H, f, lb, ub, G, h, backend=backend)
-    assert np.all(s.status == C.QP_INFEASIBLE)
+    assert np.all(s.status == C.STATUS_INFEASIBLE)
     assert s.certified and not np.any(s.optimal)
     assert np.all(np.isnan(s.u))
     for b in range(40):
@@ -341,7 +341,7 @@ def test_feasible_problem_never_infeasible_and_bad_certificate_refused():
     G = np.array([[1.0, 1.0], [-1.0, -1.0]])
     h = np.array([1.0, -1.0])
     s = solve_qp(H, f, np.full(2, -np.inf), np.full(2, np.inf), G, h)
-    assert s.status == C.QP_OPTIMAL
+    assert s.status == C.STATUS_OPTIMAL
     np.testing.assert_allclose(s.u, [2.0, -1.0], atol=1e-12)
     # farkas_residual rejects a non-certificate
     res, gap = farkas_residual(
@@ -359,7 +359,7 @@ def test_workspace_reports_infeasible():
     ws = QPWorkspace(4, 6)
     for b in range(8):
         u = ws.solve(H[b], f[b], lb[b], ub[b], G[b], h[b])
-        assert ws.status == C.QP_INFEASIBLE and np.all(np.isnan(u))
+        assert ws.status == C.STATUS_INFEASIBLE and np.all(np.isnan(u))
         _check_certificate(lb[b], ub[b], G[b], h[b], ws.y, ws.z_lb, ws.z_ub)
 
 
@@ -428,7 +428,7 @@ def test_workspace_errors():
     with pytest.raises(OutOfRangeError, match="lb <= ub"):
         ws.solve(H, f, np.ones(2), -np.ones(2), G, h)
     u = ws.solve(H, f, lb, ub, G, h)  # still usable
-    assert ws.status == C.QP_OPTIMAL and np.all(u == 0)
+    assert ws.status == C.STATUS_OPTIMAL and np.all(u == 0)
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -506,7 +506,7 @@ def test_workspace_docstring_example():
 
     finder = doctest.DocTestFinder()
     runner = doctest.DocTestRunner(optionflags=doctest.NORMALIZE_WHITESPACE)
-    globs = {"np": np, "QPWorkspace": QPWorkspace, "QP_OPTIMAL": C.QP_OPTIMAL}
+    globs = {"np": np, "QPWorkspace": QPWorkspace, "STATUS_OPTIMAL": C.STATUS_OPTIMAL}
     tests = finder.find(QPWorkspace, "QPWorkspace", globs=globs)
     assert sum(len(t.examples) for t in tests) >= 3
     for test in tests:

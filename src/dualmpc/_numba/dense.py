@@ -19,7 +19,7 @@ Entry points, usable from other numba code:
   and ``active`` (k + m,) int8 (the working set as ``QPSolution.active``; read as the warm start when
   ``work[QW_WARM]`` is 1, which the call resets to 0); ``work`` float64 of length :func:`work_size` ``(k, m)``,
   prepared by :func:`init_work` (options ``QW_TOL``, ``QW_PD_TOL``, ``QW_MAX_ITER``, sizes ``QW_K``, ``QW_M``).
-  Results in ``work``: ``QW_STATUS`` (QP_OPTIMAL, QP_INFEASIBLE or STATUS_FAILED), ``QW_ITERS``, ``QW_KKT``,
+  Results in ``work``: ``QW_STATUS`` (STATUS_OPTIMAL, STATUS_INFEASIBLE or STATUS_FAILED), ``QW_ITERS``, ``QW_KKT``,
   ``QW_OBJECTIVE``, ``QW_FARKAS_RES``, ``QW_FARKAS_GAP``, ``QW_LAM_PIVOT``. When infeasible, ``zl``, ``zu``, ``y``
   hold the Farkas certificate and ``u`` is NaN. Returns ERR_NONE, ERR_UNCERTIFIED (status failed) or
   ERR_NONCONVEX (nothing solved). One ``work`` per thread;
@@ -51,8 +51,6 @@ from dualmpc._codes import (
     FLAG_NONCONVEX,
     QP_DEP_TOL,
     QP_FARKAS_GAP_TOL,
-    QP_INFEASIBLE,
-    QP_OPTIMAL,
     QP_VIOL_TOL,
     QW_FARKAS_GAP,
     QW_FARKAS_RES,
@@ -69,6 +67,8 @@ from dualmpc._codes import (
     QW_TOL,
     QW_WARM,
     STATUS_FAILED,
+    STATUS_INFEASIBLE,
+    STATUS_OPTIMAL,
 )
 
 _STEP_TOL = 1e-12  # as dualmpc.qp.dense._STEP_TOL
@@ -558,7 +558,7 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                     p = i
         if p < 0:
             if polished or npolish >= _MAX_POLISH:
-                status = QP_OPTIMAL
+                status = STATUS_OPTIMAL
                 break
             q = _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact)
             polished = True
@@ -616,7 +616,7 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                 q = _drop(k, q, J, R, uu, act, l)
                 sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
         if infeasible:
-            status = QP_INFEASIBLE
+            status = STATUS_INFEASIBLE
             break
         if not done:
             break
@@ -633,7 +633,7 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
         actf[c] = i
     for i in range(nc):
         lamf[i] = 0.0
-    if status == QP_INFEASIBLE:
+    if status == STATUS_INFEASIBLE:
         lamf[p] = 1.0
         for c in range(q):
             lamf[act[c]] = max(-r[c], 0.0)
@@ -647,10 +647,10 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
         work[QW_FARKAS_RES] = fr
         work[QW_FARKAS_GAP] = fg
         if fr <= tol and fg < -QP_FARKAS_GAP_TOL:
-            work[QW_STATUS] = QP_INFEASIBLE
+            work[QW_STATUS] = STATUS_INFEASIBLE
             return ERR_NONE
         return ERR_UNCERTIFIED
-    if status != QP_OPTIMAL:  # the iteration cap
+    if status != STATUS_OPTIMAL:  # the iteration cap
         for i in range(k):
             u[i] = zl[i] = zu[i] = np.nan
         for j in range(m):
@@ -673,7 +673,7 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
     work[QW_KKT] = res
     work[QW_OBJECTIVE] = J0
     if res <= tol:
-        work[QW_STATUS] = QP_OPTIMAL
+        work[QW_STATUS] = STATUS_OPTIMAL
         return ERR_NONE
     return ERR_UNCERTIFIED
 

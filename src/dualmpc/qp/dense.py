@@ -48,13 +48,13 @@ from dualmpc import _validate as v
 from dualmpc._codes import (
     QP_DEP_TOL,
     QP_FARKAS_GAP_TOL,
-    QP_INFEASIBLE,
-    QP_OPTIMAL,
     QP_PATH_DUAL,
     QP_PATH_NAMES,
-    QP_STATUS_NAMES,
     QP_VIOL_TOL,
     STATUS_FAILED,
+    STATUS_INFEASIBLE,
+    STATUS_NAMES,
+    STATUS_OPTIMAL,
 )
 from dualmpc.exceptions import (
     InvalidTypeError,
@@ -65,10 +65,10 @@ from dualmpc.exceptions import (
 )
 
 __all__ = [
-    "QP_INFEASIBLE",
-    "QP_OPTIMAL",
+    "STATUS_INFEASIBLE",
+    "STATUS_OPTIMAL",
     "QP_PATH_NAMES",
-    "QP_STATUS_NAMES",
+    "STATUS_NAMES",
     "STATUS_FAILED",
     "QPSolution",
     "QPWorkspace",
@@ -96,7 +96,7 @@ class QPSolution:
     objective : ndarray, shape (...)
         ``1/2 u' H u + f' u`` at ``u`` (NaN when infeasible).
     status : ndarray of int8, shape (...)
-        :data:`QP_OPTIMAL`, :data:`QP_INFEASIBLE` or :data:`STATUS_FAILED` (:data:`QP_STATUS_NAMES`).
+        :data:`STATUS_OPTIMAL`, :data:`STATUS_INFEASIBLE` or :data:`STATUS_FAILED` (:data:`STATUS_NAMES`).
     path : ndarray of int8, shape (...)
         Which algorithm produced the answer (:data:`QP_PATH_NAMES`).
     z_lb, z_ub : ndarray, shape (..., k)
@@ -143,12 +143,12 @@ class QPSolution:
     @property
     def optimal(self) -> NDArray[np.bool_]:
         """Per problem: whether a certified minimiser was found."""
-        return self.status == QP_OPTIMAL
+        return self.status == STATUS_OPTIMAL
 
     @property
     def infeasible(self) -> NDArray[np.bool_]:
         """Per problem: whether infeasibility was certified."""
-        return self.status == QP_INFEASIBLE
+        return self.status == STATUS_INFEASIBLE
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -449,7 +449,7 @@ def _gi_numpy(
         cand[act] = False
         if not np.any(cand):
             if polished or npolish >= _MAX_POLISH:
-                status = QP_OPTIMAL
+                status = STATUS_OPTIMAL
                 break
             # recompute (x, u) for the working set, without constraints whose multipliers are rounding noise
             # below zero (a nearly dependent working set), then look for violated constraints again
@@ -482,7 +482,7 @@ def _gi_numpy(
                 lam_f = np.zeros(2 * k + m)
                 lam_f[p] = 1.0
                 lam_f[act] = np.maximum(-r, 0.0)
-                status = QP_INFEASIBLE
+                status = STATUS_INFEASIBLE
                 break
             t = min(t1, t2)
             if t2 < np.inf:
@@ -498,10 +498,10 @@ def _gi_numpy(
                 u = np.delete(u, l)
                 sp = float(N[p] @ x - b[p])
             J, R = factor(act)
-        if status == QP_INFEASIBLE or not done:
+        if status == STATUS_INFEASIBLE or not done:
             break
     out: dict[str, Any] = {"iterations": it, "status": status, "act": act}
-    if status == QP_INFEASIBLE:
+    if status == STATUS_INFEASIBLE:
         assert lam_f is not None
         out["farkas"] = lam_f
         return out
@@ -548,15 +548,15 @@ def _solve_numpy(
         o = _gi_numpy(Hf[i], ff[i], lbf[i], ubf[i], Gf[i], hf[i], L, None if warm is None else warm[i], tol, max_iter)
         R["iterations"][i] = o["iterations"]
         R["active"][i] = _active_of(o["act"], k, m)
-        if o["status"] == QP_INFEASIBLE:
+        if o["status"] == STATUS_INFEASIBLE:
             lam = o["farkas"]
             R["farkas_zl"][i], R["farkas_zu"][i], R["farkas_y"][i] = lam[:k], lam[k : 2 * k], lam[2 * k :]
-            R["status"][i] = QP_INFEASIBLE
-        elif o["status"] == QP_OPTIMAL:
+            R["status"][i] = STATUS_INFEASIBLE
+        elif o["status"] == STATUS_OPTIMAL:
             lam = o["lam"]
             R["u"][i] = o["x"]
             R["z_lb"][i], R["z_ub"][i], R["y"][i] = lam[:k], lam[k : 2 * k], lam[2 * k :]
-            R["status"][i] = QP_OPTIMAL
+            R["status"][i] = STATUS_OPTIMAL
         # else: iteration cap, u stays NaN, status failed
     return R
 
@@ -598,7 +598,7 @@ def _certify(
     objective = np.full(nb, np.nan)
     fres = np.full(nb, np.nan)
     fgap = np.full(nb, np.nan)
-    opt = np.flatnonzero(status == QP_OPTIMAL)
+    opt = np.flatnonzero(status == STATUS_OPTIMAL)
     if opt.size:
         u = R["u"][opt]
         kkt[opt] = qp_kkt_residual(
@@ -607,7 +607,7 @@ def _certify(
         objective[opt] = 0.5 * np.einsum("bi,bij,bj->b", u, Hf[opt], u) + np.einsum("bi,bi->b", ff[opt], u)
         bad = opt[~(kkt[opt] <= tol)]
         status[bad] = STATUS_FAILED
-    inf = np.flatnonzero(status == QP_INFEASIBLE)
+    inf = np.flatnonzero(status == STATUS_INFEASIBLE)
     if inf.size:
         res, gap = farkas_residual(
             lbf[inf], ubf[inf], Gf[inf], hf[inf], R["farkas_y"][inf], R["farkas_zl"][inf], R["farkas_zu"][inf]
@@ -684,7 +684,7 @@ def solve_qp(
     Returns
     -------
     QPSolution
-        Infeasible problems are answers, not errors: ``status == QP_INFEASIBLE`` with a checked certificate.
+        Infeasible problems are answers, not errors: ``status == STATUS_INFEASIBLE`` with a checked certificate.
 
     Raises
     ------
@@ -745,7 +745,7 @@ def solve_qp(
             f"{fgap[i]:.3g} after {int(R['iterations'][i])} iterations for problem "
             f"{np.unravel_index(i, batch) if batch else ()}"
         )
-    infeas = status == QP_INFEASIBLE
+    infeas = status == STATUS_INFEASIBLE
     for key in ("u", "z_lb", "z_ub", "y"):
         R[key][infeas] = np.nan
     return QPSolution(
@@ -875,7 +875,7 @@ class QPWorkspace:
     ``H``, ``f``, ``G`` are finite, the bounds not NaN, ``lb <= ub`` without an empty box and ``h`` neither NaN nor
     -inf (``OutOfRangeError`` / ``NonFiniteError`` with the messages of :func:`solve_qp`). Not checked: the symmetry
     of ``H`` (the kernel's Cholesky reads its lower triangle). Infeasible problems return with
-    :attr:`status` ``== QP_INFEASIBLE``; an uncertified answer raises :class:`UncertifiedSolutionError` unless
+    :attr:`status` ``== STATUS_INFEASIBLE``; an uncertified answer raises :class:`UncertifiedSolutionError` unless
     ``on_failure="flag"``. One workspace serves one thread at a time.
 
     Examples
@@ -884,7 +884,7 @@ class QPWorkspace:
     >>> H, f = np.eye(2), np.array([-1.0, -1.0])
     >>> ws.solve(H, f, np.full(2, -np.inf), np.full(2, np.inf), np.array([[1.0, 1.0]]), np.array([1.0]))
     array([0.5, 0.5])
-    >>> ws.status == QP_OPTIMAL, ws.y
+    >>> ws.status == STATUS_OPTIMAL, ws.y
     (True, array([0.5]))
     """
 
@@ -993,7 +993,7 @@ class QPWorkspace:
 
     @property
     def status(self) -> int:
-        """:data:`QP_OPTIMAL`, :data:`QP_INFEASIBLE` or :data:`STATUS_FAILED` (also before the first solve)."""
+        """:data:`STATUS_OPTIMAL`, :data:`STATUS_INFEASIBLE` or :data:`STATUS_FAILED` (also before the first solve)."""
         return int(self._work[C.QW_STATUS])
 
     @property
