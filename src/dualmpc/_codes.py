@@ -93,6 +93,9 @@ BNB_GAP_TOL = 1e-9
 """Branch and bound proves a point globally optimal when ``upper - lower <= BNB_GAP_TOL * max(1, |upper|)``."""
 BNB_NODE_LIMIT = 200_000
 """Default largest number of nodes branch and bound processes per problem before it stops with status gap."""
+BNB_DIRECTIONS_MAX = 3
+"""Branch and bound branches on the concave eigen-directions of ``H`` when it has at most this many negative
+eigenvalues, else on the variables (decision D-GLOBAL-BNB)."""
 BNB_DELTA_REL = 1e-10
 """The smallest eigenvalue of a branch-and-bound relaxation's Hessian, relative to ``max(1, max|H_FF|)``: keeps the
 relaxation strictly convex (its own solver needs that) at a cost of at most ``BNB_DELTA_REL / 8`` times the squared

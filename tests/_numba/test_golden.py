@@ -32,6 +32,17 @@ from tests.helpers import indefinite_box_qps, random_spd, three_state_two_input_
 DIVERGENCE_FLAGS = ("diverged_step", "post_diverged_step")
 """Left out of the digests, which were recorded before they existed; no episode of these studies diverges."""
 
+QP_RECORDS = (
+    "qp_status_dual",
+    "qp_status_dual_eps",
+    "qp_gap_dual",
+    "qp_gap_dual_eps",
+    "qp_nodes_dual",
+    "qp_nodes_dual_eps",
+)
+"""Left out of the digests too (recorded later); these studies' QPs are small enough for the exact paths, so the
+records must say: every QP proved (status optimal or global), gap 0, no branch-and-bound nodes."""
+
 QP_FIELDS = ("u", "objective", "status", "path", "kkt", "lambda_min", "iterations", "active")
 
 GOLDEN = {
@@ -41,6 +52,8 @@ GOLDEN = {
     "study_3x2": "342abe41ca877efbbd2edabd",
     "study_paper_diverged": "none",
     "study_3x2_diverged": "none",
+    "study_paper_qp_records": "exact",
+    "study_3x2_qp_records": "exact",
 }
 
 
@@ -91,10 +104,18 @@ def digests() -> dict[str, str]:
         ("study_3x2", three_state_two_input_config(steps=30, episodes=4)),
     ):
         ds = run_study(cfg, backend="numba")
-        names = sorted(set(ds.data_vars) - set(DIVERGENCE_FLAGS))
+        names = sorted(set(ds.data_vars) - set(DIVERGENCE_FLAGS) - set(QP_RECORDS))
         out[name] = _digest([ds[v].values for v in names] + [ds[c].values for c in sorted(ds.coords)])
         flags = np.concatenate([ds[v].values.ravel() for v in DIVERGENCE_FLAGS])
         out[f"{name}_diverged"] = "none" if np.all(flags == -1) else f"{int(np.sum(flags != -1))} flagged"
+        solved = ds["qp_path_dual"].values >= 0
+        exact = all(
+            np.all(np.isin(ds[f"qp_status_{s}"].values[solved], (dm.STATUS_OPTIMAL, dm.STATUS_GLOBAL)))
+            and np.all(ds[f"qp_gap_{s}"].values[solved] == 0.0)
+            and np.all(ds[f"qp_nodes_{s}"].values[solved] == 0)
+            for s in ("dual", "dual_eps")
+        )
+        out[f"{name}_qp_records"] = "exact" if exact else "not exact"
     return out
 
 

@@ -36,8 +36,18 @@ import math
 import numpy as np
 from numba import njit
 
-from dualmpc._codes import BNB_DELTA_REL, STATUS_FAILED, STATUS_GAP, STATUS_GLOBAL, STATUS_OPTIMAL
+from dualmpc._codes import (
+    BNB_DELTA_REL,
+    BNB_DIRECTIONS_MAX,
+    QW_STATUS,
+    STATUS_FAILED,
+    STATUS_GAP,
+    STATUS_GLOBAL,
+    STATUS_INFEASIBLE,
+    STATUS_OPTIMAL,
+)
 from dualmpc._numba.boxqp import scratch, solve_list
+from dualmpc._numba.dense import dense_core, init_work, work_size
 
 # slots of the float64 info array of bnb_box
 B_UPPER = 0
@@ -582,3 +592,346 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
     info[B_STATUS] = status
     info[B_RELAX_FAILED] = relax_failed
     return status
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# few concave directions: branching on them
+
+
+@njit(cache=True, nogil=True)
+def _grow2(a, n):  # pragma: no cover - compiled
+    b = np.empty((n, a.shape[1]), dtype=a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@njit(cache=True, nogil=True)
+def _grow1(a, n):  # pragma: no cover - compiled
+    b = np.empty(n, dtype=a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@njit(cache=True, nogil=True)
+def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no cover - compiled
+    """The relaxation of a node of :func:`bnb_dir`; returns (bound, code): 0 ok, 1 infeasible, 2 failed."""
+    Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, ya0, yb0, wa, wb = D
+    mr = m + 2 * nc
+    st = STATUS_FAILED
+    const = 0.0
+    # the node's linear term, constant and interval rows.
+    # The active-set solver can fail on a degenerate node (a split plane through a vertex of the box); then the
+    # intervals are widened a little (the secants over wider intervals still bound q from below on them) and
+    # solved again.
+    for attempt in range(3):
+        widen = 0.0 if attempt == 0 else (1e-9 if attempt == 1 else 1e-6)
+        const = 0.0
+        for c in range(nc):
+            pad = widen * (1.0 + yb0[c] - ya0[c])
+            wa[c] = ya[c] - pad
+            wb[c] = yb[c] + pad
+        for j in range(k):
+            s = f[j] - 0.5 * delta * (lb[j] + ub[j])
+            for c in range(nc):
+                s += 0.5 * lam[cidx[c]] * (wa[c] + wb[c]) * V[j, cidx[c]]
+            fp[j] = s
+            const += 0.5 * delta * lb[j] * ub[j]
+        for c in range(nc):
+            const -= 0.5 * lam[cidx[c]] * wa[c] * wb[c]
+            hr[m + 2 * c] = wb[c]
+            hr[m + 2 * c + 1] = -wa[c]
+        dense_core(Hp, fp, lb, ub, Gr, hr, uo, zl, zu, yr, act, work)
+        st = int(work[QW_STATUS])
+        if st == STATUS_INFEASIBLE:
+            return np.inf, 1
+        if st == STATUS_OPTIMAL:
+            break
+    if st != STATUS_OPTIMAL:
+        for j in range(k):
+            v[j] = min(max(0.0, lb[j]), ub[j])
+        for c in range(nc):
+            cgap[c] = yb[c] - ya[c]
+        return -np.inf, 2
+    # the Lagrangian first-order bound at v = uo with the multipliers of the rows (y >= 0)
+    for j in range(k):
+        v[j] = min(max(uo[j], lb[j]), ub[j])
+    bound = const
+    for r in range(mr):
+        yv = max(yr[r], 0.0)
+        s = -hr[r]
+        for j in range(k):
+            s += Gr[r, j] * v[j]
+        bound += yv * s
+    for i in range(k):
+        hv = 0.0
+        for j in range(k):
+            hv += Hp[i, j] * v[j]
+        bound += v[i] * (0.5 * hv + fp[i])
+        g = fp[i] + hv
+        for r in range(mr):
+            g += max(yr[r], 0.0) * Gr[r, i]
+        bound += min(g * (lb[i] - v[i]), g * (ub[i] - v[i]))
+    for c in range(nc):
+        e = cidx[c]
+        y = 0.0
+        for j in range(k):
+            y += V[j, e] * v[j]
+        cgap[c] = max(0.0, 0.5 * lam[e] * (y - ya[c]) * (y - yb[c]))
+    return bound, 0
+
+
+@njit(cache=True, nogil=True)
+def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
+    """Global minimiser of ``1/2 u'Hu + f'u`` over ``lb <= u <= ub``, ``G u <= h`` by branching on the concave
+    eigen-directions of ``H`` (few of them: the search is exponential in their number).
+
+    With ``H = sum_i lam_i v_i v_i'`` and ``C`` the directions with ``lam_i < 0``, a node is a set of intervals
+    ``a_c <= v_c' u <= b_c`` (c in C; at the root the range of ``v_c' u`` over the box). Its relaxation replaces each
+    concave term ``lam_c / 2 (v_c' u)^2`` by its secant over ``[a_c, b_c]`` and keeps the rest, ``delta I`` added
+    (strict convexity) and ``-delta/2 u_j^2`` replaced by secants over the box: a convex QP with the node's
+    intervals as ``2 |C|`` more inequalities, solved by :func:`dualmpc._numba.dense.dense_core`. Its bound is the
+    Lagrangian first-order bound at the solution ``v`` with multipliers ``y``: ``phi(v) + y'(A v - b) + sum_j min
+    over [lb_j, ub_j] of g_j (w_j - v_j)``, ``g`` the gradient of the Lagrangian (valid for any ``v``, ``y >= 0``).
+    A node whose relaxation is certified infeasible (a checked Farkas certificate) is empty and pruned. The
+    direction with the largest secant gap at ``v`` is split, at ``v_c' v`` when that lies inside its interval,
+    else at the middle. The relaxation's minimisers are the incumbent's candidates (feasible points); without
+    ``G`` they are improved by coordinate descent and face polishing as in :func:`bnb_box`.
+
+    Arguments and ``info`` as :func:`bnb_box`, with ``G`` (m, k) and ``h`` (m,) (``m = 0`` for none). Returns the
+    status (STATUS_GLOBAL, STATUS_GAP, STATUS_INFEASIBLE when the root relaxation is, or STATUS_FAILED).
+    """
+    k = f.shape[0]
+    m = h.shape[0]
+    hmax = 1.0
+    for i in range(k):
+        for j in range(k):
+            hmax = max(hmax, abs(H[i, j]))
+    delta = BNB_DELTA_REL * hmax
+    lam, V = np.linalg.eigh(H)
+    nc = 0
+    for i in range(k):
+        if lam[i] < 0.0:
+            nc += 1
+    cidx = np.empty(nc, dtype=np.int64)
+    a = 0
+    for i in range(k):
+        if lam[i] < 0.0:
+            cidx[a] = i
+            a += 1
+    # the relaxation's Hessian (the same at every node) and its rows: G, then +-v_c' u
+    Hp = np.empty((k, k))
+    for i in range(k):
+        for j in range(k):
+            s = 0.0
+            for e in range(k):
+                if lam[e] > 0.0:
+                    s += lam[e] * V[i, e] * V[j, e]
+            Hp[i, j] = s
+        Hp[i, i] += delta
+    mr = m + 2 * nc
+    Gr = np.empty((mr, k))
+    hr = np.empty(mr)
+    for r in range(m):
+        for j in range(k):
+            Gr[r, j] = G[r, j]
+        hr[r] = h[r]
+    for c in range(nc):
+        e = cidx[c]
+        for j in range(k):
+            Gr[m + 2 * c, j] = V[j, e]
+            Gr[m + 2 * c + 1, j] = -V[j, e]
+    work = np.empty(work_size(k, mr))
+    init_work(work, k, mr, tol, pd_tol, max(50, 10 * (k + mr)))
+    fp = np.empty(k)
+    uo = np.empty(k)
+    zl = np.empty(k)
+    zu = np.empty(k)
+    yr = np.empty(mr)
+    act = np.zeros(k + mr, dtype=np.int8)
+    ya = np.empty(nc)
+    yb = np.empty(nc)
+    for c in range(nc):
+        e = cidx[c]
+        s_lo = 0.0
+        s_hi = 0.0
+        for j in range(k):
+            p1 = V[j, e] * lb[j]
+            p2 = V[j, e] * ub[j]
+            s_lo += min(p1, p2)
+            s_hi += max(p1, p2)
+        ya[c] = s_lo
+        yb[c] = s_hi
+    ya0 = ya.copy()
+    yb0 = yb.copy()
+    wa = np.empty(nc)
+    wb = np.empty(nc)
+    v = np.empty(k)
+    cgap = np.empty(nc)
+    w = np.empty(k)
+    gw = np.empty(k)
+    D = (Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, ya0, yb0, wa, wb)
+
+    cap = 256
+    nya = np.empty((cap, nc))
+    nyb = np.empty((cap, nc))
+    nv = np.empty((cap, k))
+    ng = np.empty((cap, nc))
+    nlb = np.empty(cap)
+    keys = np.empty(cap)
+    ids = np.empty(cap, dtype=np.int64)
+    tie = np.empty(cap, dtype=np.int64)
+    free_slots = np.empty(cap, dtype=np.int64)
+    nfree = 0
+    used = 0
+    nheap = 0
+    count = 0
+    nodes = 0
+    failed = 0
+    upper = np.inf
+    lower, code = _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap)
+    if code == 1:
+        info[0] = np.nan
+        info[1] = np.inf
+        info[2] = 0
+        info[3] = STATUS_INFEASIBLE
+        info[4] = 0
+        for j in range(k):
+            u[j] = np.nan
+        return STATUS_INFEASIBLE
+    if code == 2:
+        failed += 1
+    node_lb = lower
+    have = True
+    cya = np.empty(nc)
+    cyb = np.empty(nc)
+    cv = np.empty(k)
+    cg = np.empty(nc)
+    while True:
+        if have and code != 1:
+            if code == 0:
+                for j in range(k):
+                    w[j] = v[j]
+                val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10) if m == 0 else _q(H, f, k, w)
+                if val < upper:
+                    upper = val
+                    for j in range(k):
+                        u[j] = w[j]
+            thr = gap_tol * max(1.0, abs(upper))
+            if node_lb < upper - thr and nc:
+                nodes += 1
+                cb = 0
+                for c in range(1, nc):
+                    if cgap[c] > cgap[cb]:
+                        cb = c
+                e = cidx[cb]
+                ysplit = 0.0
+                for j in range(k):
+                    ysplit += V[j, e] * v[j]
+                width = yb[cb] - ya[cb]
+                if code != 0 or not (ya[cb] + 1e-3 * width < ysplit < yb[cb] - 1e-3 * width):
+                    ysplit = 0.5 * (ya[cb] + yb[cb])
+                for side in range(2):
+                    for c in range(nc):
+                        cya[c] = ya[c]
+                        cyb[c] = yb[c]
+                    if side == 0:
+                        cyb[cb] = ysplit
+                    else:
+                        cya[cb] = ysplit
+                    clb, ccode = _dir_relax(f, lb, ub, D, k, m, nc, delta, cya, cyb, cv, cg)
+                    if ccode == 1:
+                        continue
+                    if ccode == 2:
+                        failed += 1
+                    clb = max(clb, node_lb)
+                    if ccode == 0:
+                        for j in range(k):
+                            w[j] = cv[j]
+                        val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10) if m == 0 else _q(H, f, k, w)
+                        if val < upper:
+                            upper = val
+                            for j in range(k):
+                                u[j] = w[j]
+                    thr = gap_tol * max(1.0, abs(upper))
+                    if clb < upper - thr:
+                        if nfree:
+                            nfree -= 1
+                            slot = free_slots[nfree]
+                        else:
+                            if used == cap:
+                                cap2 = 2 * cap
+                                nya = _grow2(nya, cap2)
+                                nyb = _grow2(nyb, cap2)
+                                nv = _grow2(nv, cap2)
+                                ng = _grow2(ng, cap2)
+                                nlb = _grow1(nlb, cap2)
+                                keys = _grow1(keys, cap2)
+                                ids = _grow1(ids, cap2)
+                                tie = _grow1(tie, cap2)
+                                free_slots = _grow1(free_slots, cap2)
+                                cap = cap2
+                            slot = used
+                            used += 1
+                        for c in range(nc):
+                            nya[slot, c] = cya[c]
+                            nyb[slot, c] = cyb[c]
+                            ng[slot, c] = cg[c]
+                        for j in range(k):
+                            nv[slot, j] = cv[j]
+                        nlb[slot] = clb
+                        count += 1
+                        nheap = _heap_push(keys, ids, tie, nheap, clb, slot, count)
+        have = False
+        if nodes >= node_limit:
+            break
+        thr = gap_tol * max(1.0, abs(upper))
+        if nheap == 0 or not keys[0] < upper - thr:
+            break
+        nheap = _heap_pop(keys, ids, tie, nheap)
+        slot = ids[nheap]
+        node_lb = nlb[slot]
+        for c in range(nc):
+            ya[c] = nya[slot, c]
+            yb[c] = nyb[slot, c]
+            cgap[c] = ng[slot, c]
+        for j in range(k):
+            v[j] = nv[slot, j]
+        free_slots[nfree] = slot
+        nfree += 1
+        code = 0 if np.isfinite(node_lb) else 2
+        have = True
+    if m == 0 and np.isfinite(upper):
+        upper = _polish(H, f, lb, ub, k, u, w, gw, upper)
+    thr = gap_tol * max(1.0, abs(upper))
+    if nheap and keys[0] < upper - thr:
+        lower = keys[0]
+        status = STATUS_GAP
+    else:
+        lower = min(upper, keys[0]) if nheap else upper
+        status = STATUS_GLOBAL
+    if not np.isfinite(upper):
+        status = STATUS_FAILED if nheap or failed else STATUS_INFEASIBLE
+    info[B_UPPER] = upper
+    info[B_LOWER] = lower
+    info[B_NODES] = nodes
+    info[B_STATUS] = status
+    info[B_RELAX_FAILED] = failed
+    return status
+
+
+@njit(cache=True, nogil=True)
+def bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
+    """The branch and bound of a non-convex box QP: :func:`bnb_dir` when ``H`` has at most BNB_DIRECTIONS_MAX
+    negative eigenvalues and no negative diagonal entry (no binary variable: branching on the variables would
+    only bisect), else :func:`bnb_box` (decision D-GLOBAL-BNB)."""
+    lam = np.linalg.eigvalsh(H)
+    neg = 0
+    for i in range(lam.shape[0]):
+        if lam[i] < 0.0:
+            neg += 1
+    binary = False
+    for i in range(lam.shape[0]):
+        binary = binary or H[i, i] < 0.0
+    if neg <= BNB_DIRECTIONS_MAX and not binary:
+        return bnb_dir(H, f, lb, ub, np.zeros((0, f.shape[0])), np.zeros(0), gap_tol, node_limit, pd_tol, tol, u, info)
+    return bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info)

@@ -56,7 +56,7 @@ from dualmpc._codes import (
     STATUS_FAILED,
     STATUS_OPTIMAL,
 )
-from dualmpc._numba.bnb import B_LOWER, B_NODES, N_INFO, bnb_box
+from dualmpc._numba.bnb import B_LOWER, B_NODES, N_INFO, bnb_solve
 from dualmpc._numba.boxqp import _matvec, _residual, qp3, scratch, solve_list
 from dualmpc._numba.condense import apply_f, condense_full, condense_hf, prediction
 from dualmpc._numba.linalg import chol, chol_solve, eig_min_max
@@ -379,7 +379,7 @@ def learn_kernel(
                 gq = 0.0
                 nq_ = 0.0
                 if codes[q] == ERR_TOO_LARGE:
-                    st_ = bnb_box(Hq[q], fq[q], lb[q], ub[q], BNB_GAP_TOL, node_limit, pd_tol, tol, ubb, binfo)
+                    st_ = bnb_solve(Hq[q], fq[q], lb[q], ub[q], BNB_GAP_TOL, node_limit, pd_tol, tol, ubb, binfo)
                     for i in range(k):
                         uq[q, i] = ubb[i]
                         stq[q, i] = -1 if ubb[i] <= lb[q, i] else (1 if ubb[i] >= ub[q, i] else 0)

@@ -629,7 +629,7 @@ def _branch_and_bound(
     ui = np.empty(H.shape[-1])
     for i in idx:
         Hi, fi, li, bi = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (H, f, lb, ub))
-        sta = int(BK.bnb_box(Hi, fi, li, bi, float(gap_tol), int(node_limit), float(pd_tol), float(tol), ui, info))
+        sta = int(BK.bnb_solve(Hi, fi, li, bi, float(gap_tol), int(node_limit), float(pd_tol), float(tol), ui, info))
         u[i] = ui
         r = float(kkt_residual(Hi, fi, li, bi, ui))
         status[i] = sta if (r <= tol and sta != STATUS_FAILED) else STATUS_FAILED
