@@ -435,6 +435,7 @@ def _print_tables(ds: Any) -> None:
         print()
         print(render_comparisons(rows))
     _print_divergence(ds)
+    _print_unproved(ds)
 
 
 def _print_divergence(ds: Any) -> None:
@@ -451,6 +452,27 @@ def _print_divergence(ds: Any) -> None:
             "diverged (study.divergence_bound); they are left out of every statistic above (report.md lists them)",
             file=sys.stderr,
         )
+
+
+def _print_unproved(ds: Any) -> None:
+    """A line on stderr when branch and bound left dual QPs at the node limit (D-GLOBAL-BNB), with the ways out."""
+    from dualmpc.analysis.report import diagnostics
+
+    diag = diagnostics(ds)
+    g = diag.get("global_solves")
+    if g is not None and g["bnb_gap"]:
+        count, largest = f"{g['bnb_gap']} of {g['nonconvex']}", g["largest_gap"]
+    elif g is None and any(val > 0 for val in diag.get("unproved_fraction", {}).values()):
+        count, largest = "some", diag["largest_gap"]
+    else:
+        return
+    print(
+        f"dualmpc: {count} non-convex dual QPs stopped at study.node_limit = {ds.attrs.get('node_limit', '?')} "
+        f"nodes, not proved globally optimal (largest relative gap {largest:.3g}); their inputs are the best points "
+        "found. Raise study.node_limit, shorten cost.N or lower study.alpha, or set study.nonconvex = 'clip' "
+        "(convex QPs); report.md has the counts",
+        file=sys.stderr,
+    )
 
 
 def _print_summary(ds: Any, written: list[Path], timings: dict[str, float] | None = None) -> None:

@@ -73,7 +73,7 @@ def test_schema_references_resolve():
 
 def test_attributes_say_how_the_file_was_made(ds, tmp_path):
     assert ds.attrs["seed"] == 0 and ds.attrs["seed_entropy"] == str(np.random.SeedSequence(0).entropy)
-    assert ds.attrs["dualmpc_version"] == dm.__version__ and ds.attrs["schema_version"] == SCHEMA_VERSION == 2
+    assert ds.attrs["dualmpc_version"] == dm.__version__ and ds.attrs["schema_version"] == SCHEMA_VERSION == 3
     cfg_path = tmp_path / "c.toml"
     cfg_path.write_text(ds.attrs["config_toml"])
     assert load_config(cfg_path) == paper_config().replace(steps=12, episodes=2)

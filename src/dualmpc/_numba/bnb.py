@@ -164,6 +164,13 @@ def _polish(H, f, lb, ub, k, u, w, g, val):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
+def _local(H, f, lb, ub, k, u, w, g):  # pragma: no cover - compiled
+    """Local improvement of an incumbent candidate ``u`` (in place): coordinate descent, then face polishing; returns
+    ``q(u)``."""
+    return _polish(H, f, lb, ub, k, u, w, g, _descend(H, f, lb, ub, k, u, g, 10 * k + 10))
+
+
+@njit(cache=True, nogil=True)
 def _heap_push(keys, ids, tie, n, key, ident, t):  # pragma: no cover - compiled
     i = n
     keys[i] = key
@@ -316,13 +323,13 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - c
             if not lo[i] < hi[i]:
                 gap[i] = 0.0
         return b1, True, d
-    # spectral: the concave eigen-terms lam_i / 2 (V_i' u)^2 replaced by their secants over the range [a_i, b_i] of
-    # V_i' u on the box, delta I added to the rest and its -delta/2 u_j^2 replaced by secants too
+    # spectral: each eigen-term with lam_i < delta written as delta / 2 y_i^2 + (lam_i - delta) / 2 y_i^2 (y_i = V_i' u),
+    # the concave second part replaced by its secant over the range [a_i, b_i] of y_i on the box
     ya = np.empty(nf)
     yb = np.empty(nf)
     const2 = c0
     for i in range(nf):
-        if lam[i] < 0.0:
+        if lam[i] < delta:
             s_lo = 0.0
             s_hi = 0.0
             for a in range(nf):
@@ -333,22 +340,19 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - c
                 s_hi += max(p1, p2)
             ya[i] = s_lo
             yb[i] = s_hi
-            const2 -= 0.5 * lam[i] * s_lo * s_hi
+            const2 -= 0.5 * (lam[i] - delta) * s_lo * s_hi
     for a in range(nf):
         i = fidx[a]
         for c in range(nf):
             s = 0.0
             for e in range(nf):
-                if lam[e] > 0.0:
-                    s += lam[e] * V[a, e] * V[c, e]
+                s += max(lam[e], delta) * V[a, e] * V[c, e]
             Hr[0, i, fidx[c]] = s
-        Hr[0, i, i] += delta
-        s = fF[a] - 0.5 * delta * (lo[i] + hi[i])
+        s = fF[a]
         for e in range(nf):
-            if lam[e] < 0.0:
-                s += 0.5 * lam[e] * (ya[e] + yb[e]) * V[a, e]
+            if lam[e] < delta:
+                s += 0.5 * (lam[e] - delta) * (ya[e] + yb[e]) * V[a, e]
         fr[0, i] = s
-        const2 += 0.5 * delta * lo[i] * hi[i]
     b2, ok2 = _bound(k, lo, hi, const2, pd_tol, tol, R, v2)
     if ok2 and (not ok1 or b2 > b1):
         # the gap of each concave direction at v2, shared among the variables by their part of its range's width
@@ -356,14 +360,14 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - c
             v[i] = v2[i]
             gap[i] = 0.0
         for e in range(nf):
-            if lam[e] < 0.0:
+            if lam[e] < delta:
                 y = 0.0
                 wsum = 0.0
                 for a in range(nf):
                     j = fidx[a]
                     y += V[a, e] * v2[j]
                     wsum += abs(V[a, e]) * (hi[j] - lo[j])
-                ge = 0.5 * lam[e] * (y - ya[e]) * (y - yb[e])
+                ge = 0.5 * (lam[e] - delta) * (y - ya[e]) * (y - yb[e])
                 if ge > 0.0 and wsum > 0.0:
                     for a in range(nf):
                         j = fidx[a]
@@ -427,6 +431,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
     cgap = np.empty(k)
     v2 = np.empty(k)
     w = np.empty(k)
+    w2 = np.empty(k)
     gw = np.empty(k)
     lo = np.empty(k)
     hi = np.empty(k)
@@ -460,7 +465,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                     if rnd == 1 and binary[j]:
                         wj = lb[j] if (wj - lb[j]) <= (ub[j] - wj) else ub[j]
                     w[j] = wj
-                val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10)
+                val = _local(H, f, lb, ub, k, w, w2, gw)
                 if val < upper:
                     upper = val
                     for j in range(k):
@@ -503,7 +508,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                         # the child is branched)
                         for j in range(k):
                             w[j] = cv[j]
-                        val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10)
+                        val = _local(H, f, lb, ub, k, w, w2, gw)
                         if val < upper:
                             upper = val
                             for j in range(k):
@@ -631,13 +636,12 @@ def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no co
             wa[c] = ya[c] - pad
             wb[c] = yb[c] + pad
         for j in range(k):
-            s = f[j] - 0.5 * delta * (lb[j] + ub[j])
+            s = f[j]
             for c in range(nc):
-                s += 0.5 * lam[cidx[c]] * (wa[c] + wb[c]) * V[j, cidx[c]]
+                s += 0.5 * (lam[cidx[c]] - delta) * (wa[c] + wb[c]) * V[j, cidx[c]]
             fp[j] = s
-            const += 0.5 * delta * lb[j] * ub[j]
         for c in range(nc):
-            const -= 0.5 * lam[cidx[c]] * wa[c] * wb[c]
+            const -= 0.5 * (lam[cidx[c]] - delta) * wa[c] * wb[c]
             hr[m + 2 * c] = wb[c]
             hr[m + 2 * c + 1] = -wa[c]
         dense_core(Hp, fp, lb, ub, Gr, hr, uo, zl, zu, yr, act, work)
@@ -676,7 +680,7 @@ def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no co
         y = 0.0
         for j in range(k):
             y += V[j, e] * v[j]
-        cgap[c] = max(0.0, 0.5 * lam[e] * (y - ya[c]) * (y - yb[c]))
+        cgap[c] = max(0.0, 0.5 * (lam[e] - delta) * (y - ya[c]) * (y - yb[c]))
     return bound, 0
 
 
@@ -708,26 +712,25 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             hmax = max(hmax, abs(H[i, j]))
     delta = BNB_DELTA_REL * hmax
     lam, V = np.linalg.eigh(H)
+    # the directions with lam < delta: lam / 2 y^2 = delta / 2 y^2 + (lam - delta) / 2 y^2, the second part concave
     nc = 0
     for i in range(k):
-        if lam[i] < 0.0:
+        if lam[i] < delta:
             nc += 1
     cidx = np.empty(nc, dtype=np.int64)
     a = 0
     for i in range(k):
-        if lam[i] < 0.0:
+        if lam[i] < delta:
             cidx[a] = i
             a += 1
-    # the relaxation's Hessian (the same at every node) and its rows: G, then +-v_c' u
+    # the relaxation's Hessian (the same at every node: eigenvalues max(lam, delta)) and its rows: G, then +-v_c' u
     Hp = np.empty((k, k))
     for i in range(k):
         for j in range(k):
             s = 0.0
             for e in range(k):
-                if lam[e] > 0.0:
-                    s += lam[e] * V[i, e] * V[j, e]
+                s += max(lam[e], delta) * V[i, e] * V[j, e]
             Hp[i, j] = s
-        Hp[i, i] += delta
     mr = m + 2 * nc
     Gr = np.empty((mr, k))
     hr = np.empty(mr)
@@ -768,6 +771,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
     v = np.empty(k)
     cgap = np.empty(nc)
     w = np.empty(k)
+    w2 = np.empty(k)
     gw = np.empty(k)
     D = (Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, ya0, yb0, wa, wb)
 
@@ -811,7 +815,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             if code == 0:
                 for j in range(k):
                     w[j] = v[j]
-                val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10) if m == 0 else _q(H, f, k, w)
+                val = _local(H, f, lb, ub, k, w, w2, gw) if m == 0 else _q(H, f, k, w)
                 if val < upper:
                     upper = val
                     for j in range(k):
@@ -847,7 +851,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                     if ccode == 0:
                         for j in range(k):
                             w[j] = cv[j]
-                        val = _descend(H, f, lb, ub, k, w, gw, 10 * k + 10) if m == 0 else _q(H, f, k, w)
+                        val = _local(H, f, lb, ub, k, w, w2, gw) if m == 0 else _q(H, f, k, w)
                         if val < upper:
                             upper = val
                             for j in range(k):

@@ -312,6 +312,7 @@ def run_study(
         "backend": used,
         "divergence_bound": float(s.divergence_bound),
         "true_model": s.true_model,
+        "node_limit": int(s.node_limit),
     }
 
     check_attrs_writable({**attrs, "form": "summary", "chunk_episodes": chunk}, names={"seed": "study.seed"})

@@ -1,0 +1,193 @@
+"""Branch and bound for non-convex box QPs (decision D-GLOBAL-BNB), against brute force and SCIP.
+
+* up to k = 10: face enumeration (every face's stationary point: the exact global minimum) gives the same minimum
+  to 1e-9, and the proved lower bound is never above it;
+* up to k = 30, on QPs of the paper's dual MPC (``policies.instances.paper_dual_qps``: alpha in [1e-4, 1], Sigma
+  in [0.01 I, I], mixed curvatures): never worse than SCIP where SCIP proves optimality, and the lower bound is
+  at most SCIP's optimum; where SCIP stops at its time limit, never worse than SCIP's best point;
+* the node limit: status gap, both bounds valid (checked against enumeration);
+* both searches (variables: ``bnb_box``; concave directions: ``bnb_dir``) are exercised, the choice is checked.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import dualmpc as dm
+from dualmpc import _codes as C
+from dualmpc.policies.instances import paper_dual_qps
+from tests.helpers import indefinite_box_qps
+
+pytest.importorskip("numba")
+
+
+def _rel(a, b):
+    return (np.asarray(a) - np.asarray(b)) / np.maximum(1.0, np.abs(np.asarray(b)))
+
+
+def _few_directions(rng, nb, k, max_neg=3):
+    """QPs with 1..max_neg negative eigenvalues and a positive diagonal (the concave-direction search), or not."""
+    H = np.empty((nb, k, k))
+    for i in range(nb):
+        while True:
+            Q, _ = np.linalg.qr(rng.standard_normal((k, k)))
+            lam = rng.uniform(0.5, 3.0, k)
+            neg = int(rng.integers(1, min(max_neg, k) + 1))
+            lam[:neg] = -rng.uniform(0.1, 3.0, neg)
+            Hi = (Q * lam) @ Q.T
+            Hi = 0.5 * (Hi + Hi.T)
+            if k == 1 or np.all(np.diag(Hi) > 0) or i % 2:
+                break
+        H[i] = Hi
+    f = 2.0 * rng.standard_normal((nb, k))
+    return H, f, -rng.uniform(0.5, 2.0, (nb, k)), rng.uniform(0.5, 2.0, (nb, k))
+
+
+def _problem_sets(seed, count_per_k, ks):
+    rng = np.random.default_rng(seed)
+    for k in ks:
+        yield f"indefinite k={k}", indefinite_box_qps(rng, count_per_k, k)
+        yield f"few directions k={k}", _few_directions(rng, count_per_k, k)
+        if k >= 2:
+            qps = paper_dual_qps(k, count_per_k, seed=seed + k)
+            yield f"paper k={k}", (qps.H, qps.f, qps.lb, qps.ub)
+
+
+def _check_against_enumeration(H, f, lb, ub, backend):
+    lam = np.linalg.eigvalsh(H)[:, 0]
+    keep = lam < 0.0
+    H, f, lb, ub = H[keep], f[keep], lb[keep], ub[keep]
+    if not len(f):
+        return 0
+    sol = dm.solve_box_qp(H, f, lb, ub, method="bnb", backend=backend)
+    ref = dm.solve_box_qp(H, f, lb, ub, method="enumerate", backend="numpy")
+    assert np.all(sol.path == C.PATH_BNB)
+    assert np.all(sol.status == C.STATUS_GLOBAL), sol.status
+    assert np.all(sol.kkt <= 1e-10)
+    np.testing.assert_array_less(np.abs(_rel(sol.objective, ref.objective)), 1e-9)
+    # the certificate: lower <= the true minimum <= objective, and a gap of at most 1e-9
+    assert np.all(sol.lower_bound <= ref.objective + 1e-12 * np.maximum(1, np.abs(ref.objective)))
+    assert np.all(sol.lower_bound <= sol.objective) and np.all(sol.gap <= 1e-9)
+    return len(f)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_branch_and_bound_equals_enumeration_quick(backend):
+    n = sum(_check_against_enumeration(*qp, backend) for _, qp in _problem_sets(11, 12, (1, 2, 4, 7, 10)))
+    assert n >= 100
+
+
+@pytest.mark.slow
+def test_branch_and_bound_equals_enumeration_up_to_k10():
+    n = sum(_check_against_enumeration(*qp, "numba") for _, qp in _problem_sets(12, 70, range(1, 11)))
+    assert n >= 1500
+
+
+def test_both_searches_are_used_and_chosen_by_the_rule():
+    from dualmpc._numba import bnb as BK
+
+    rng = np.random.default_rng(3)
+    H, f, lb, ub = _few_directions(rng, 6, 6)
+    info = np.empty(BK.N_INFO)
+    for i in range(6):
+        u = np.empty(6)
+        neg = int(np.sum(np.linalg.eigvalsh(H[i]) < 0))
+        direct = neg <= C.BNB_DIRECTIONS_MAX and np.all(np.diag(H[i]) >= 0)
+        st = BK.bnb_solve(H[i], f[i], lb[i], ub[i], 1e-9, 10**5, 1e-12, 1e-10, u, info)
+        u2 = np.empty(6)
+        info2 = np.empty(BK.N_INFO)
+        if direct:
+            BK.bnb_dir(H[i], f[i], lb[i], ub[i], np.zeros((0, 6)), np.zeros(0), 1e-9, 10**5, 1e-12, 1e-10, u2, info2)
+        else:
+            BK.bnb_box(H[i], f[i], lb[i], ub[i], 1e-9, 10**5, 1e-12, 1e-10, u2, info2)
+        assert st == C.STATUS_GLOBAL
+        np.testing.assert_array_equal(u, u2)
+        np.testing.assert_array_equal(info, info2)
+    # the set holds both kinds
+    kinds = {bool(np.sum(np.linalg.eigvalsh(Hi) < 0) <= C.BNB_DIRECTIONS_MAX and np.all(np.diag(Hi) >= 0)) for Hi in H}
+    assert kinds == {True, False}
+
+
+def test_a_study_problem_that_needs_the_direction_search():
+    """One negative eigenvalue, no negative diagonal entry (a dual QP of an N = 20 study): branching on the
+    variables alone took 200,000 nodes and left a 4% gap; the direction search proves it in a few nodes."""
+    rng = np.random.default_rng(20)
+    k = 20
+    Q, _ = np.linalg.qr(rng.standard_normal((k, k)))
+    lam = np.concatenate([[-0.32], rng.uniform(1.2, 4.7, k - 1)])
+    H = (Q * lam) @ Q.T
+    H = 0.5 * (H + H.T)
+    assert np.all(np.diag(H) > 0)
+    f = rng.standard_normal(k)
+    sol = dm.solve_box_qp(H, f, -10 * np.ones(k), 10 * np.ones(k))
+    assert sol.status == C.STATUS_GLOBAL and sol.path == C.PATH_BNB and sol.nodes < 200
+    from tests.qp.reference import scip_global
+
+    ref = scip_global(H, f, -10 * np.ones(k), 10 * np.ones(k), time_limit=30.0)
+    assert _rel(sol.objective, ref.objective) <= 1e-9  # never worse than SCIP's best point
+    if ref.proved_optimal:
+        assert sol.lower_bound <= ref.objective + 1e-9 * max(1.0, abs(ref.objective))
+
+
+def test_node_limit_returns_the_best_point_with_valid_bounds():
+    rng = np.random.default_rng(8)
+    H, f, lb, ub = indefinite_box_qps(rng, 40, 10)
+    ref = dm.solve_box_qp(H, f, lb, ub, method="enumerate", backend="numpy")
+    sol = dm.solve_box_qp(H, f, lb, ub, method="bnb", node_limit=2)
+    gap = sol.status == C.STATUS_GAP
+    assert gap.sum() >= 5  # some problems need more than two nodes
+    assert np.all(np.isin(sol.status, (C.STATUS_GLOBAL, C.STATUS_GAP)))
+    assert np.all(sol.nodes <= 2)
+    tol = 1e-12 * np.maximum(1, np.abs(ref.objective))
+    assert np.all(sol.lower_bound <= ref.objective + tol) and np.all(ref.objective <= sol.objective + tol)
+    assert np.all(sol.gap[gap] > 1e-9) and np.all(sol.kkt <= 1e-10)
+    with pytest.raises(dm.OutOfRangeError, match="node_limit"):
+        dm.solve_box_qp(H, f, lb, ub, node_limit=0)
+
+
+def test_workspace_runs_the_same_search():
+    rng = np.random.default_rng(9)
+    H, f, lb, ub = indefinite_box_qps(rng, 8, 14)
+    batch = dm.solve_box_qp(H, f, lb, ub, backend="numba")
+    ws = dm.BoxQPWorkspace(14)
+    u = np.empty(14)
+    for i in range(8):
+        ws.solve(H[i], f[i], lb[i], ub[i], out=u)
+        np.testing.assert_array_equal(u, batch.u[i])
+        assert ws.path == C.PATH_BNB and ws.status == batch.status[i] and ws.nodes == batch.nodes[i]
+        assert ws.lower_bound == batch.lower_bound[i]
+    with pytest.raises(dm.NonConvexError, match="finite bounds"):
+        ws.solve(H[0], f[0], np.full(14, -np.inf), ub[0], out=u)
+
+
+def _scip_cases(k, count, seed):
+    from tests.qp.reference import scip_global
+
+    qps = paper_dual_qps(k, count, seed=seed)
+    nonconvex = np.flatnonzero(qps.curvature != "convex")
+    sol = dm.solve_box_qp(qps.H[nonconvex], qps.f[nonconvex], qps.lb[nonconvex], qps.ub[nonconvex])
+    proved = 0
+    for j, i in enumerate(nonconvex):
+        ref = scip_global(qps.H[i], qps.f[i], qps.lb[i], qps.ub[i], time_limit=20.0)
+        tol = 1e-9 * max(1.0, abs(ref.objective))
+        # never worse than SCIP's best point, proved or not
+        assert sol.objective[j] <= ref.objective + tol, (k, i, sol.objective[j], ref.objective)
+        if ref.proved_optimal:
+            proved += 1
+            assert sol.lower_bound[j] <= ref.objective + tol
+            if sol.status[j] == C.STATUS_GLOBAL:
+                assert abs(_rel(sol.objective[j], ref.objective)) <= 1e-9
+    return len(nonconvex), proved
+
+
+def test_never_worse_than_scip_quick():
+    n, proved = _scip_cases(14, 6, seed=101)
+    assert n >= 3 and proved >= 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("k", [10, 20, 30])
+def test_never_worse_than_scip_on_the_paper_set(k):
+    n, proved = _scip_cases(k, 12, seed=2026 + k)
+    assert n >= 6 and proved >= 3
