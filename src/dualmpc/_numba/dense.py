@@ -23,6 +23,8 @@ Entry points, usable from other numba code:
   ``QW_OBJECTIVE``, ``QW_FARKAS_RES``, ``QW_FARKAS_GAP``, ``QW_LAM_PIVOT``. When infeasible, ``zl``, ``zu``, ``y``
   hold the Farkas certificate and ``u`` is NaN. Returns ERR_NONE, ERR_UNCERTIFIED (status failed) or
   ERR_NONCONVEX (nothing solved). One ``work`` per thread;
+* :func:`dense_ws` ``(H, f, lb, ub, G, h, buf)``: :func:`dense_single` with outputs and work in one buffer
+  (:class:`dualmpc.qp.dense.QPWorkspace`'s entry point: fewer arguments, less dispatch);
 * :func:`dense_range`: problems ``a0 .. a1 - 1`` of a flat batch (``dualmpc.qp.dense.solve_qp``'s threads).
 """
 
@@ -77,8 +79,8 @@ _MAX_POLISH = 3  # as dualmpc.qp.dense._MAX_POLISH
 
 @njit(cache=True, nogil=True)
 def work_size(k, m):  # pragma: no cover - compiled
-    """Length of the work array: header, L, J, R (k x k each), 10 vectors of k, 2 of 2k + m."""
-    return QW_SCRATCH + 3 * k * k + 10 * k + 2 * (2 * k + m)
+    """Length of the work array: header, L', J', R (k x k each), G' (k x m), 12 vectors of k, 2 of m, 2 of 2k + m."""
+    return QW_SCRATCH + 3 * k * k + k * m + 12 * k + 2 * m + 2 * (2 * k + m)
 
 
 @njit(cache=True, nogil=True)
@@ -100,6 +102,13 @@ def init_work(work, k, m, tol, pd_tol, max_iter):  # pragma: no cover - compiled
 
 
 # ----------------------------------------------------------------------------------------------------------------------
+# Performance notes. fastmath is off (reproducible bits), so LLVM keeps every floating-point sum in its written order
+# and cannot vectorise a dot product: a k-term dot product is a chain of k dependent additions. The loops below are
+# therefore written as axpy's (the outer loop over the summation index, the inner over independent results), which
+# keeps each sum's order -- the same bits as the textbook loops -- while the inner loop has no dependency chain.
+# The basis is stored transposed, ``JT[c, :] = J[:, c]``: the Givens rotations and ``z = J_2 J_2' n`` then run
+# along contiguous rows. ``GT = G'`` (copied once per solve) makes the products ``G x`` contiguous axpy's.
+# ----------------------------------------------------------------------------------------------------------------------
 # constraints
 @njit(cache=True, nogil=True, inline="always")
 def _bval(i, k, lb, ub, h):  # pragma: no cover - compiled
@@ -110,7 +119,7 @@ def _bval(i, k, lb, ub, h):  # pragma: no cover - compiled
     return -h[i - 2 * k]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _ndot(i, k, G, x):  # pragma: no cover - compiled
     """``n_i' x``."""
     if i < k:
@@ -124,15 +133,15 @@ def _ndot(i, k, G, x):  # pragma: no cover - compiled
     return s
 
 
-@njit(cache=True, nogil=True)
-def _jtn(i, k, G, J, d):  # pragma: no cover - compiled
-    """``d = J' n_i``."""
+@njit(cache=True, nogil=True, inline="always")
+def _jtn(i, k, G, JT, d):  # pragma: no cover - compiled
+    """``d = J' n_i`` (a bound's: a row of J, no products)."""
     if i < k:
         for c in range(k):
-            d[c] = J[i, c]
+            d[c] = JT[c, i]
     elif i < 2 * k:
         for c in range(k):
-            d[c] = -J[i - k, c]
+            d[c] = -JT[c, i - k]
     else:
         r = i - 2 * k
         for c in range(k):
@@ -141,10 +150,10 @@ def _jtn(i, k, G, J, d):  # pragma: no cover - compiled
             g = G[r, j]
             if g != 0.0:
                 for c in range(k):
-                    d[c] -= g * J[j, c]
+                    d[c] -= g * JT[c, j]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _norm(d, a, b):  # pragma: no cover - compiled
     s = 0.0
     for i in range(a, b):
@@ -154,17 +163,18 @@ def _norm(d, a, b):  # pragma: no cover - compiled
 
 # ----------------------------------------------------------------------------------------------------------------------
 # the factorisation J = L^{-T} Q, R: additions and drops by Givens rotations
-@njit(cache=True, nogil=True)
-def _rot_cols(J, k, a, b, c, s):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True, inline="always")
+def _rot_cols(JT, k, a, b, c, s):  # pragma: no cover - compiled
+    """Rotate columns a, b of J (rows a, b of JT)."""
     for i in range(k):
-        ja = J[i, a]
-        jb = J[i, b]
-        J[i, a] = c * ja + s * jb
-        J[i, b] = -s * ja + c * jb
+        ja = JT[a, i]
+        jb = JT[b, i]
+        JT[a, i] = c * ja + s * jb
+        JT[b, i] = -s * ja + c * jb
 
 
-@njit(cache=True, nogil=True)
-def _add(k, q, J, R, d):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True, inline="always")
+def _add(k, q, JT, R, d):  # pragma: no cover - compiled
     """Append the constraint with ``d = J' n`` as column q of R (zeroing ``d[q+1:]``); returns q + 1."""
     for j in range(k - 1, q, -1):
         if d[j] == 0.0:
@@ -174,22 +184,22 @@ def _add(k, q, J, R, d):  # pragma: no cover - compiled
         s = d[j] / hyp
         d[j - 1] = hyp
         d[j] = 0.0
-        _rot_cols(J, k, j - 1, j, c, s)
+        _rot_cols(JT, k, j - 1, j, c, s)
     for i in range(q + 1):
         R[i, q] = d[i]
     return q + 1
 
 
-@njit(cache=True, nogil=True)
-def _drop(k, q, J, R, u, act, l):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True, inline="always")
+def _drop(k, q, JT, R, u, act, l):  # pragma: no cover - compiled
     """Remove position l of the working set (its column of R, multiplier and id); returns q - 1."""
-    for c in range(l, q - 1):
-        for i in range(q):
+    for i in range(q):
+        for c in range(l, q - 1):
             R[i, c] = R[i, c + 1]
+        R[i, q - 1] = 0.0
+    for c in range(l, q - 1):
         u[c] = u[c + 1]
         act[c] = act[c + 1]
-    for i in range(q):
-        R[i, q - 1] = 0.0
     for j in range(l, q - 1):
         a = R[j, j]
         b = R[j + 1, j]
@@ -204,11 +214,11 @@ def _drop(k, q, J, R, u, act, l):  # pragma: no cover - compiled
             R[j, col] = c * ra + s * rb
             R[j + 1, col] = -s * ra + c * rb
         R[j + 1, j] = 0.0
-        _rot_cols(J, k, j, j + 1, c, s)
+        _rot_cols(JT, k, j, j + 1, c, s)
     return q - 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _back(R, q, d, r):  # pragma: no cover - compiled
     """``r = R^{-1} d`` (R upper triangular, q x q)."""
     for i in range(q - 1, -1, -1):
@@ -218,7 +228,7 @@ def _back(R, q, d, r):  # pragma: no cover - compiled
         r[i] = s / R[i, i]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _fwd_t(R, q, b, w):  # pragma: no cover - compiled
     """``w = R^{-T} b``."""
     for i in range(q):
@@ -228,22 +238,34 @@ def _fwd_t(R, q, b, w):  # pragma: no cover - compiled
         w[i] = s / R[i, i]
 
 
-@njit(cache=True, nogil=True)
-def _eqp_step(k, q, J, R, g, e, x, uu, add, t1, t2):  # pragma: no cover - compiled
-    """``x (+)= -J_2 J_2' g + J_1 R^{-T} e`` and ``uu (+)= R^{-1}(R^{-T} e + J_1' g)`` (``add``: increments)."""
+@njit(cache=True, nogil=True, inline="always")
+def _jt_times(k, JT, g, t):  # pragma: no cover - compiled
+    """``t = J' g`` (each entry summed over i in order)."""
     for c in range(k):
-        s = 0.0
-        for i in range(k):
-            s += J[i, c] * g[i]
-        t1[c] = s  # J' g
+        t[c] = 0.0
+    for i in range(k):
+        gi = g[i]
+        for c in range(k):
+            t[c] += JT[c, i] * gi
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _eqp_step(k, q, JT, R, g, e, x, uu, add, t1, t2, t5):  # pragma: no cover - compiled
+    """``x (+)= -J_2 J_2' g + J_1 R^{-T} e`` and ``uu (+)= R^{-1}(R^{-T} e + J_1' g)`` (``add``: increments)."""
+    _jt_times(k, JT, g, t1)  # J' g
     _fwd_t(R, q, e, t2)  # w
     for i in range(k):
-        s = 0.0
-        for c in range(q, k):
-            s -= J[i, c] * t1[c]
-        for c in range(q):
-            s += J[i, c] * t2[c]
-        x[i] = x[i] + s if add else s
+        t5[i] = 0.0
+    for c in range(q, k):
+        w = t1[c]
+        for i in range(k):
+            t5[i] -= JT[c, i] * w
+    for c in range(q):
+        w = t2[c]
+        for i in range(k):
+            t5[i] += JT[c, i] * w
+    for i in range(k):
+        x[i] = x[i] + t5[i] if add else t5[i]
     for c in range(q):
         t2[c] += t1[c]
     _back(R, q, t2, t1)
@@ -251,18 +273,19 @@ def _eqp_step(k, q, J, R, g, e, x, uu, add, t1, t2):  # pragma: no cover - compi
         uu[c] = uu[c] + t1[c] if add else t1[c]
 
 
-@njit(cache=True, nogil=True)
-def _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True, inline="always")
+def _eqp(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5):  # pragma: no cover - compiled
     """Minimiser and multipliers of the QP with the working set as equalities, refined once."""
     for c in range(q):
         t3[c] = _bval(act[c], k, lb, ub, h)
-    _eqp_step(k, q, J, R, f, t3, x, uu, False, t1, t2)
+    _eqp_step(k, q, JT, R, f, t3, x, uu, False, t1, t2, t5)
     # residuals: t4 = H x + f - N_A uu, t3 = -(N_A' x - b_A)
     for i in range(k):
-        s = f[i]
-        for j in range(k):
-            s += H[i, j] * x[j]
-        t4[i] = s
+        t4[i] = f[i]
+    for j in range(k):
+        xj = x[j]
+        for i in range(k):
+            t4[i] += H[i, j] * xj
     for c in range(q):
         i = act[c]
         w = uu[c]
@@ -275,14 +298,14 @@ def _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4):  # pragma:
             for j in range(k):
                 t4[j] += w * G[r, j]
         t3[c] = -(_ndot(i, k, G, x) - _bval(i, k, lb, ub, h))
-    _eqp_step(k, q, J, R, t4, t3, x, uu, True, t1, t2)
+    _eqp_step(k, q, JT, R, t4, t3, x, uu, True, t1, t2, t5)
 
 
-@njit(cache=True, nogil=True)
-def _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact):  # pragma: no cover - compiled
+@njit(cache=True, nogil=True, inline="always")
+def _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact):  # pragma: no cover - compiled
     """:func:`_eqp` on the working set, dropping constraints with negative multipliers (last first); returns q."""
     while q > 0:
-        _eqp(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4)
+        _eqp(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5)
         neg = False
         for c in range(q):
             if not uu[c] >= 0.0:
@@ -292,17 +315,15 @@ def _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact): 
         for c in range(q - 1, -1, -1):
             if not uu[c] >= 0.0:
                 isact[act[c]] = 0.0
-                q = _drop(k, q, J, R, uu, act, c)
-    for c in range(k):
-        s = 0.0
-        for i in range(k):
-            s += J[i, c] * f[i]
-        t1[c] = s
+                q = _drop(k, q, JT, R, uu, act, c)
+    # the unconstrained minimiser -J J' f
+    _jt_times(k, JT, f, t1)
     for i in range(k):
-        s = 0.0
-        for c in range(k):
-            s -= J[i, c] * t1[c]
-        x[i] = s
+        x[i] = 0.0
+    for c in range(k):
+        w = t1[c]
+        for i in range(k):
+            x[i] -= JT[c, i] * w
     return 0
 
 
@@ -424,6 +445,77 @@ def farkas_residual(lb, ub, G, h, y, zl, zu, tmp):  # pragma: no cover - compile
     return res, gap
 
 
+@njit(cache=True, nogil=True)
+def _kkt_fast(H, f, lb, ub, G, GT, h, x, zl, zu, y, hx, gx, gmax, t1, t2):  # pragma: no cover - compiled
+    """:func:`kkt_residual` (the same operations in the same order, so the same bits) with ``hx = H x`` and
+    ``gmax`` (row maxima of ``|G|``) given; ``gx``, ``t1``, ``t2``: scratch."""
+    k = f.shape[0]
+    m = h.shape[0]
+    for i in range(k):
+        t2[i] = 0.0
+    for r in range(m):
+        yr = y[r]
+        for i in range(k):
+            t2[i] += G[r, i] * yr  # G' y
+    for r in range(m):
+        gx[r] = 0.0
+    for j in range(k):
+        xj = x[j]
+        for r in range(m):
+            gx[r] += GT[j, r] * xj  # G x
+    fmax = humax = gymax = zlmax = zumax = xmax = 0.0
+    for i in range(k):
+        s = hx[i]
+        g = t2[i]
+        humax = max(humax, abs(s))
+        gymax = max(gymax, abs(g))
+        fmax = max(fmax, abs(f[i]))
+        zlmax = max(zlmax, abs(zl[i]))
+        zumax = max(zumax, abs(zu[i]))
+        xmax = max(xmax, abs(x[i]))
+        t1[i] = s + f[i] - zl[i] + zu[i] + g
+    sigma = 1.0 + fmax + humax + gymax + zlmax + zumax
+    res = 0.0
+    for i in range(k):
+        t = abs(t1[i]) / sigma
+        if not t <= res:
+            res = t  # NaN kept
+        if res != res:
+            return np.nan
+    for i in range(2 * k + m):
+        if i < k:
+            lam = zl[i]
+            c = -lb[i]
+            slack = x[i] - lb[i]
+            am = 1.0
+        elif i < 2 * k:
+            lam = zu[i - k]
+            c = ub[i - k]
+            slack = ub[i - k] - x[i - k]
+            am = 1.0
+        else:
+            r = i - 2 * k
+            lam = y[r]
+            c = h[r]
+            am = gmax[r]
+            slack = c - gx[r]
+        lr = abs(lam) / sigma
+        t = max(-lam, 0.0) / sigma
+        if lam != lam:
+            return np.nan
+        if math.isinf(c):
+            t = max(t, lr)
+        else:
+            scale = 1.0 + abs(c) + am * xmax
+            if slack != slack:
+                return np.nan
+            t = max(t, max(-slack, 0.0) / scale)
+            t = max(t, min(lr, abs(slack) / scale))
+        if t > res:
+            res = t
+    return res
+
+
 # ----------------------------------------------------------------------------------------------------------------------
 # the solver
 @njit(cache=True, nogil=True)
@@ -438,31 +530,37 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
     work[QW_WARM] = 0.0
     kk = k * k
     o = QW_SCRATCH
-    L = work[o : o + kk].reshape((k, k))
-    J = work[o + kk : o + 2 * kk].reshape((k, k))
+    LT = work[o : o + kk].reshape((k, k))  # L' (upper triangular)
+    JT = work[o + kk : o + 2 * kk].reshape((k, k))  # J' (row c: column c of J)
     R = work[o + 2 * kk : o + 3 * kk].reshape((k, k))
     o += 3 * kk
+    GT = work[o : o + k * m].reshape((k, m))
+    o += k * m
     x = work[o : o + k]
     d = work[o + k : o + 2 * k]
     z = work[o + 2 * k : o + 3 * k]
     r = work[o + 3 * k : o + 4 * k]
     uu = work[o + 4 * k : o + 5 * k]
-    actf = work[o + 5 * k : o + 6 * k]  # ids of the working set (as floats)
+    act = work[o + 5 * k : o + 6 * k].view(np.int64)  # ids of the working set
     t1 = work[o + 6 * k : o + 7 * k]
     t2 = work[o + 7 * k : o + 8 * k]
     t3 = work[o + 8 * k : o + 9 * k]
     t4 = work[o + 9 * k : o + 10 * k]
-    o += 10 * k
+    t5 = work[o + 10 * k : o + 11 * k]
+    t6 = work[o + 11 * k : o + 12 * k]
+    o += 12 * k
+    gmax = work[o : o + m]
+    gx = work[o + m : o + 2 * m]
+    o += 2 * m
     isact = work[o : o + nc]
     lamf = work[o + nc : o + 2 * nc]
-    act = np.empty(k, dtype=np.int64)  # small; numba allocates it on the heap (~50 ns)
     work[QW_STATUS] = STATUS_FAILED
     work[QW_ITERS] = 0.0
     work[QW_KKT] = np.nan
     work[QW_OBJECTIVE] = np.nan
     work[QW_FARKAS_RES] = np.nan
     work[QW_FARKAS_GAP] = np.nan
-    # Cholesky H = L L' with the pivot test of the convexity decision
+    # Cholesky H = L L' with the pivot test of the convexity decision (L' stored; column j of L from its rows)
     hmax = 0.0
     for i in range(k):
         for j in range(k):
@@ -470,35 +568,50 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
     thr = work[QW_PD_TOL] * max(1.0, hmax)
     pmin = np.inf
     for j in range(k):
-        s = H[j, j]
+        for i in range(j, k):
+            t1[i] = H[i, j]
         for c in range(j):
-            s -= L[j, c] * L[j, c]
+            ljc = LT[c, j]
+            for i in range(j, k):
+                t1[i] -= LT[c, i] * ljc
+        s = t1[j]
         pmin = min(pmin, s)
         if not s > thr:
             work[QW_LAM_PIVOT] = s / max(1.0, hmax)
             return ERR_NONCONVEX
         ljj = math.sqrt(s)
-        L[j, j] = ljj
+        LT[j, j] = ljj
         for i in range(j + 1, k):
-            s = H[i, j]
-            for c in range(j):
-                s -= L[i, c] * L[j, c]
-            L[i, j] = s / ljj
+            LT[j, i] = t1[i] / ljj
         for i in range(j):
-            L[i, j] = 0.0
+            LT[j, i] = 0.0
     work[QW_LAM_PIVOT] = pmin / max(1.0, hmax)
-    # J = L^{-T} (upper triangular): L' J = I, column by column
-    for c in range(k):
-        for i in range(k - 1, -1, -1):
-            s = 1.0 if i == c else 0.0
-            for j in range(i + 1, k):
-                s -= L[j, i] * J[j, c]
-            J[i, c] = s / L[i, i]
+    # J = L^{-T} (upper triangular): L' J = I, row by row from the last (row i of J is column i of JT)
+    for i in range(k - 1, -1, -1):
+        for c in range(i, k):
+            t1[c] = 0.0
+        t1[i] = 1.0
+        for j in range(i + 1, k):
+            lji = LT[i, j]
+            for c in range(i, k):
+                t1[c] -= lji * JT[c, j]
+        lii = LT[i, i]
+        for c in range(i):
+            JT[c, i] = 0.0
+        for c in range(i, k):
+            JT[c, i] = t1[c] / lii
     for i in range(k):
         for j in range(k):
             R[i, j] = 0.0
     for i in range(nc):
         isact[i] = 0.0
+    for rr in range(m):
+        am = 0.0
+        for j in range(k):
+            g = G[rr, j]
+            GT[j, rr] = g
+            am = max(am, abs(g))
+        gmax[rr] = am
     q = 0
     if warm:
         for pas in range(3):  # lower bounds, upper bounds, rows: the order of the reference
@@ -514,42 +627,53 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                     cid = 2 * k + i
                 if not want or not math.isfinite(_bval(cid, k, lb, ub, h)) or q >= k:
                     continue
-                _jtn(cid, k, G, J, d)
+                _jtn(cid, k, G, JT, d)
                 if _norm(d, q, k) > QP_DEP_TOL * _norm(d, 0, k):
                     act[q] = cid
-                    q = _add(k, q, J, R, d)
+                    q = _add(k, q, JT, R, d)
     for c in range(q):
         isact[act[c]] = 1.0
-    q = _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact)
+    q = _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact)
     it = 0
     status = STATUS_FAILED
     polished = True
     npolish = 0
+    p = -1
     while True:
         # the most violated constraint (relative), not in the working set
         xmax = 0.0
         for i in range(k):
             xmax = max(xmax, abs(x[i]))
+        for rr in range(m):
+            gx[rr] = 0.0
+        for j in range(k):
+            xj = x[j]
+            for rr in range(m):
+                gx[rr] += GT[j, rr] * xj  # G x, each sum in the order of n_i' x
         p = -1
         best = np.inf
         for i in range(nc):
             if isact[i] != 0.0:
                 continue
-            bi = _bval(i, k, lb, ub, h)
-            if not math.isfinite(bi):
-                continue
-            if i < 2 * k:
+            if i < k:
+                bi = lb[i]
+                if not math.isfinite(bi):
+                    continue
                 am = 1.0
-                si = _ndot(i, k, G, x) - bi
+                si = x[i] - bi
+            elif i < 2 * k:
+                bi = -ub[i - k]
+                if not math.isfinite(bi):
+                    continue
+                am = 1.0
+                si = -x[i - k] - bi
             else:
                 rr = i - 2 * k
-                s = 0.0
-                am = 0.0
-                for j in range(k):
-                    g = G[rr, j]
-                    s -= g * x[j]
-                    am = max(am, abs(g))
-                si = s - bi
+                bi = -h[rr]
+                if not math.isfinite(bi):
+                    continue
+                am = gmax[rr]
+                si = h[rr] - gx[rr]  # (-G x) - (-h), the same bits
             scale = 1.0 + abs(bi) + am * xmax
             if si < -QP_VIOL_TOL * scale:
                 rel = si / scale
@@ -560,7 +684,7 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
             if polished or npolish >= _MAX_POLISH:
                 status = STATUS_OPTIMAL
                 break
-            q = _polish(H, f, lb, ub, G, h, k, q, J, R, act, x, uu, t1, t2, t3, t4, isact)
+            q = _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact)
             polished = True
             npolish += 1
             continue
@@ -573,12 +697,13 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
             if it >= max_iter:
                 break
             it += 1
-            _jtn(p, k, G, J, d)
+            _jtn(p, k, G, JT, d)
             for i in range(k):
-                s = 0.0
-                for c in range(q, k):
-                    s += J[i, c] * d[c]
-                z[i] = s
+                z[i] = 0.0
+            for c in range(q, k):
+                w = d[c]
+                for i in range(k):
+                    z[i] += JT[c, i] * w
             _back(R, q, d, r)
             rm = 0.0
             for c in range(q):
@@ -608,12 +733,11 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
                 act[q] = p
                 uu[q] = up
                 isact[p] = 1.0
-                _jtn(p, k, G, J, d)
-                q = _add(k, q, J, R, d)
+                q = _add(k, q, JT, R, d)  # d = J' n_p still (J unchanged since)
                 done = True
             else:
                 isact[act[l]] = 0.0
-                q = _drop(k, q, J, R, uu, act, l)
+                q = _drop(k, q, JT, R, uu, act, l)
                 sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
         if infeasible:
             status = STATUS_INFEASIBLE
@@ -630,7 +754,6 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
             active[i] = -1
         else:
             active[i - k] = 1
-        actf[c] = i
     for i in range(nc):
         lamf[i] = 0.0
     if status == STATUS_INFEASIBLE:
@@ -658,18 +781,21 @@ def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no co
         return ERR_UNCERTIFIED
     for c in range(q):
         lamf[act[c]] = max(uu[c], 0.0)
+    for i in range(k):
+        t6[i] = 0.0
+    for j in range(k):
+        xj = x[j]
+        for i in range(k):
+            t6[i] += H[i, j] * xj  # H x
     J0 = 0.0
     for i in range(k):
         u[i] = x[i]
         zl[i] = lamf[i]
         zu[i] = lamf[k + i]
-        s = 0.0
-        for j in range(k):
-            s += H[i, j] * x[j]
-        J0 += x[i] * (0.5 * s + f[i])
+        J0 += x[i] * (0.5 * t6[i] + f[i])
     for j in range(m):
         y[j] = lamf[2 * k + j]
-    res = kkt_residual(H, f, lb, ub, G, h, u, zl, zu, y, t1)
+    res = _kkt_fast(H, f, lb, ub, G, GT, h, u, zl, zu, y, t6, gx, gmax, t1, t2)
     work[QW_KKT] = res
     work[QW_OBJECTIVE] = J0
     if res <= tol:
@@ -721,6 +847,31 @@ def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no 
                 work[QW_WARM] = 0.0
                 return ERR_INVALID
     return dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work)
+
+
+@njit(cache=True, nogil=True)
+def ws_size(k, m):  # pragma: no cover - compiled
+    """Length of the buffer of :func:`dense_ws`: the work array, then u, zl, zu, y and the int8 working set."""
+    return work_size(k, m) + 3 * k + m + (k + m + 7) // 8
+
+
+@njit(cache=True, nogil=True)
+def dense_ws(H, f, lb, ub, G, h, buf):  # pragma: no cover - compiled
+    """:func:`dense_single` with its outputs and work array in one buffer (:func:`ws_size`).
+
+    The work array comes first (prepared by :func:`init_work`), then u, zl, zu, y and the int8 working set: one
+    array argument instead of six, which is what numba's dispatch costs (~0.1 us per array) for
+    :class:`dualmpc.qp.dense.QPWorkspace`.
+    """
+    k = int(buf[QW_K])
+    m = int(buf[QW_M])
+    n = work_size(k, m)
+    u = buf[n : n + k]
+    zl = buf[n + k : n + 2 * k]
+    zu = buf[n + 2 * k : n + 3 * k]
+    y = buf[n + 3 * k : n + 3 * k + m]
+    active = buf[n + 3 * k + m :].view(np.int8)[: k + m]
+    return dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, buf[:n])
 
 
 @njit(cache=True, nogil=True)

@@ -828,21 +828,21 @@ def _solve_numba(
 # one problem per call
 
 _SINGLE_SIGNATURE = (
-    "(float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], float64[::1], float64[::1], "
-    "float64[::1], float64[::1], float64[::1], int8[::1], float64[::1])"
+    "(float64[:, ::1], float64[::1], float64[::1], float64[::1], float64[:, ::1], float64[::1], float64[::1])"
 )
 _SINGLE_KERNEL: list[Any] = []
 
 
 def _single_kernel() -> Any:
-    """:func:`dualmpc._numba.dense.dense_single` for C-contiguous float64 arrays, compiled (or loaded) once.
+    """:func:`dualmpc._numba.dense.dense_ws` for C-contiguous float64 arrays, compiled (or loaded) once.
 
+    ``dense_ws`` is :func:`~dualmpc._numba.dense.dense_single` with the outputs and the work array in one buffer.
     Further signatures are then disabled, so numba's dispatch is the type check of :meth:`QPWorkspace.solve`.
     """
     if not _SINGLE_KERNEL:
         from dualmpc._numba import dense as DK
 
-        fn = DK.dense_single
+        fn = DK.dense_ws
         fn.compile(_SINGLE_SIGNATURE)
         fn.disable_compile()
         _SINGLE_KERNEL.append(fn)
@@ -888,7 +888,7 @@ class QPWorkspace:
     (True, array([0.5]))
     """
 
-    __slots__ = ("_active", "_k", "_kernel", "_m", "_on_failure", "_tol", "_u", "_work", "_y", "_zl", "_zu")
+    __slots__ = ("_active", "_buf", "_k", "_kernel", "_m", "_on_failure", "_tol", "_u", "_work", "_y", "_zl", "_zu")
 
     def __init__(
         self,
@@ -913,13 +913,17 @@ class QPWorkspace:
         self._k, self._m = k, m
         self._tol = tol
         self._on_failure = on_failure
-        self._work = np.zeros(DK.work_size(k, m))
+        # one buffer (dense_ws): the work array, then u, z_lb, z_ub, y and the int8 working set, as views
+        n = DK.work_size(k, m)
+        self._buf = np.zeros(DK.ws_size(k, m))
+        self._work = self._buf[:n]
         DK.init_work(self._work, k, m, tol, pd_tol, mi)
-        self._u = np.full(k, np.nan)
-        self._zl = np.full(k, np.nan)
-        self._zu = np.full(k, np.nan)
-        self._y = np.full(m, np.nan)
-        self._active = np.zeros(k + m, dtype=np.int8)
+        self._u = self._buf[n : n + k]
+        self._zl = self._buf[n + k : n + 2 * k]
+        self._zu = self._buf[n + 2 * k : n + 3 * k]
+        self._y = self._buf[n + 3 * k : n + 3 * k + m]
+        self._buf[n : n + 3 * k + m] = np.nan
+        self._active = self._buf[n + 3 * k + m :].view(np.int8)[: k + m]
 
     def solve(self, H: F64, f: F64, lb: F64, ub: F64, G: F64, h: F64, *, warm_start: ArrayLike | None = None) -> F64:
         """Solve one QP; return the minimiser (the workspace's array :attr:`u`, NaN when infeasible).
@@ -956,9 +960,8 @@ class QPWorkspace:
                 ws = _warm_active(warm_start, (), self._k, self._m, True)[0]
                 self._active[:] = ws
             self._work[C.QW_WARM] = 1.0
-        args = (H, f, lb, ub, G, h, self._u, self._zl, self._zu, self._y, self._active, self._work)
         try:
-            code = self._kernel(*args)
+            code = self._kernel(H, f, lb, ub, G, h, self._buf)
         except TypeError:
             code = self._solve_converted(H, f, lb, ub, G, h)
         if code:
@@ -1046,7 +1049,7 @@ class QPWorkspace:
         except Exception:
             self._work[C.QW_WARM] = 0.0
             raise
-        return int(self._kernel(*conv, self._u, self._zl, self._zu, self._y, self._active, self._work))
+        return int(self._kernel(*conv, self._buf))
 
     def _raise(self, code: int, *arrays: Any) -> None:
         k, m = self._k, self._m
