@@ -1,0 +1,327 @@
+"""Benchmark: the general-inequality QP solver (``dualmpc.qp.dense``) against DAQP, proxsuite and Clarabel.
+
+Convex part (``--part convex``): random feasible strictly convex problems ``min 1/2 U'HU + f'U, lb <= U <= ub,
+G U <= h`` (the generator of ``tests/qp/test_dense.py``: ``H = M M'/k + c I`` with ``c`` in [0.1, 1], ``f``
+normal times a scale in [0.5, 5], box half-widths in [0.2, 2] with a tenth of the bounds infinite, ``G`` standard
+normal, ``h`` in [0.1, 1], so ``U = 0`` is feasible), seeded with ``numpy.random.SeedSequence(seed,
+spawn_key=(k, m))``, at the sizes of ``--sizes`` (default k = 12 with 24 rows and k = 40 with 120). Timed, every
+method on the same problems and in the same process, the methods interleaved within each repetition (median of
+``--repeat``, the garbage collector off while timing):
+
+* ``DAQP``: ``daqp.solve`` one problem at a time in a Python loop (``primal_tol = 1e-10``, as the tests use it);
+* ``workspace``: ``dualmpc.qp.dense.QPWorkspace(k, m).solve`` one problem at a time (built before timing);
+* ``batch``: ``solve_qp(H, f, lb, ub, G, h, backend="numba", threads=T)`` on the whole set, ``T`` = the usable
+  cores (``--threads``);
+* ``proxsuite``: ``proxsuite.proxqp.dense.QP`` (box constraints given as such), built, initialised and solved
+  one problem at a time (``eps_abs = 1e-9``), when importable;
+* ``Clarabel``: one problem at a time on the first ``--clarabel-n`` problems (an interior-point method; its
+  setup dominates), when importable.
+
+Printed per size and method: microseconds per problem, throughput relative to DAQP (> 1: faster than DAQP) and
+the largest deviation ``max |U - U_workspace| / (1 + |U_workspace|)`` over the problems, so that the timings compare
+equal answers. The project's targets at k = 12, m = 24: ``workspace`` no slower than DAQP (ratio >= 1) and
+``batch`` >= 5 x DAQP.
+
+Non-convex part (``--part nonconvex``): branch and bound against SCIP, to be added (see :func:`nonconvex_part`).
+
+Usage::
+
+    python bench/qp.py                         # convex part, both sizes (about a minute)
+    python bench/qp.py --quick                 # smoke run
+    python bench/qp.py --sizes 12:24 --repeat 9 --markdown
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import gc
+import os
+import platform
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+
+# isort: split
+import _cache  # noqa: F401  (numba's cache folder keyed on the compiled sources, before numba is imported)
+
+# isort: split
+import numba
+import numpy as np
+
+from dualmpc.qp.dense import QPWorkspace, solve_qp
+
+TARGET_SINGLE = 1.0  # workspace / DAQP throughput at k = 12, m = 24
+TARGET_BATCH = 5.0  # batch / DAQP throughput at k = 12, m = 24
+Problems = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# machine
+def _usable_cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _pkg(name: str) -> str:
+    try:
+        return version(name)
+    except PackageNotFoundError:
+        return "not installed"
+
+
+def machine_lines(threads: int) -> list[str]:
+    cpu = platform.processor() or "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True)
+        commit += " (uncommitted changes)" if dirty.stdout.strip() else ""
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    u = platform.uname()
+    return [
+        f"date    : {datetime.datetime.now().astimezone():%Y-%m-%d %H:%M %Z}, commit {commit}",
+        f"machine : {u.system} {u.release} {u.machine}, CPU {cpu!r}",
+        f"cores   : os.cpu_count() = {os.cpu_count()}, usable = {_usable_cores()}, load average (1/5/15 min) = {load}",
+        f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}, daqp {_pkg('daqp')}, "
+        f"proxsuite {_pkg('proxsuite')}, clarabel {_pkg('clarabel')}; batch threads = {threads}",
+    ]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# problems
+def random_problems(seed: int, n: int, k: int, m: int) -> Problems:
+    """Feasible (``U = 0``) random strictly convex problems, as ``tests/qp/test_dense.py::_random``."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(k, m)))
+    M = rng.standard_normal((n, k, k))
+    H = M @ np.swapaxes(M, -1, -2) / k + 10 ** rng.uniform(-1, 0, (n, 1, 1)) * np.eye(k)
+    H = 0.5 * (H + np.swapaxes(H, -1, -2))
+    f = rng.standard_normal((n, k)) * rng.uniform(0.5, 5.0, (n, 1))
+    lb = -rng.uniform(0.2, 2.0, (n, k))
+    ub = rng.uniform(0.2, 2.0, (n, k))
+    lb = np.where(rng.random((n, k)) < 0.1, -np.inf, lb)
+    ub = np.where(rng.random((n, k)) < 0.1, np.inf, ub)
+    G = rng.standard_normal((n, m, k))
+    h = rng.uniform(0.1, 1.0, (n, m))
+    return tuple(np.ascontiguousarray(a) for a in (H, f, lb, ub, G, h))  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# methods: each maps the problem set to the minimisers of its first `count` problems
+Method = Callable[[Problems], np.ndarray]
+
+
+def daqp_method(P: Problems) -> np.ndarray:
+    import daqp
+
+    H, f, lb, ub, G, h = P
+    n, k = f.shape
+    m = h.shape[1]
+    bu = np.minimum(np.concatenate([ub, h], axis=1), 1e30)
+    bl = np.maximum(np.concatenate([lb, np.full((n, m), -np.inf)], axis=1), -1e30)
+    sense = np.zeros(k + m, np.int32)
+    U = np.empty((n, k))
+    for b in range(n):
+        x, _fval, exitflag, _info = daqp.solve(H[b], f[b], G[b], bu[b], bl[b], sense, primal_tol=1e-10)
+        if exitflag != 1:
+            raise RuntimeError(f"DAQP: exit flag {exitflag} on problem {b}")
+        U[b] = x
+    return U
+
+
+def workspace_method(k: int, m: int) -> Method:
+    ws = QPWorkspace(k, m)
+
+    def run(P: Problems) -> np.ndarray:
+        H, f, lb, ub, G, h = P
+        U = np.empty(f.shape)
+        solve = ws.solve
+        for b in range(f.shape[0]):
+            U[b] = solve(H[b], f[b], lb[b], ub[b], G[b], h[b])
+        return U
+
+    return run
+
+
+def batch_method(threads: int) -> Method:
+    def run(P: Problems) -> np.ndarray:
+        return solve_qp(*P, backend="numba", threads=threads).u
+
+    return run
+
+
+def proxsuite_method(P: Problems) -> np.ndarray:
+    from proxsuite import proxqp
+
+    H, f, lb, ub, G, h = P
+    n, k = f.shape
+    m = h.shape[1]
+    lbb = np.maximum(lb, -1e20)
+    ubb = np.minimum(ub, 1e20)
+    lin = np.full(m, -1e20)
+    U = np.empty((n, k))
+    for b in range(n):
+        qp = proxqp.dense.QP(k, 0, m, True)
+        qp.settings.eps_abs = 1e-9
+        qp.settings.eps_rel = 0.0
+        qp.settings.verbose = False
+        qp.init(H[b], f[b], None, None, G[b], lin, h[b], lbb[b], ubb[b])
+        qp.solve()
+        if qp.results.info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
+            raise RuntimeError(f"proxsuite: status {qp.results.info.status} on problem {b}")
+        U[b] = qp.results.x
+    return U
+
+
+def clarabel_method(count: int) -> Method:
+    def run(P: Problems) -> np.ndarray:
+        import clarabel
+        import scipy.sparse as sp
+
+        H, f, lb, ub, G, h = P
+        k = f.shape[1]
+        eye = np.eye(k)
+        st = clarabel.DefaultSettings()
+        st.verbose = False
+        st.tol_gap_abs = st.tol_gap_rel = st.tol_feas = 1e-12
+        U = np.empty((count, k))
+        for b in range(count):
+            fl, fu = np.isfinite(lb[b]), np.isfinite(ub[b])
+            A = np.concatenate([G[b], -eye[fl], eye[fu]])
+            rhs = np.concatenate([h[b], -lb[b][fl], ub[b][fu]])
+            solver = clarabel.DefaultSolver(
+                sp.csc_matrix(np.triu(H[b])), f[b], sp.csc_matrix(A), rhs, [clarabel.NonnegativeConeT(A.shape[0])], st
+            )
+            U[b] = solver.solve().x
+        return U
+
+    return run
+
+
+def _importable(name: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(name) is not None
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the convex part
+def convex_part(args: argparse.Namespace) -> list[str]:
+    """Time every method on every size; returns the table's Markdown lines (also printed as text)."""
+    threads = args.threads or _usable_cores()
+    md = [
+        "| k | m | method | us / problem | throughput / DAQP | max deviation in U |",
+        "|---:|---:|---|---:|---:|---:|",
+    ]
+    print(f"{'k':>3} {'m':>4} {'method':<24} {'us/problem':>11} {'x DAQP':>8} {'max dev U':>10}")
+    verdicts = []
+    for k, m in args.sizes:
+        n = args.n if k <= 20 else max(1, args.n // 4)
+        P = random_problems(args.seed, n, k, m)
+        methods: dict[str, tuple[Method, int]] = {
+            "DAQP (one at a time)": (daqp_method, n),
+            "workspace (one at a time)": (workspace_method(k, m), n),
+            f"batch ({threads} threads)": (batch_method(threads), n),
+        }
+        if _importable("proxsuite"):
+            methods["proxsuite (one at a time)"] = (proxsuite_method, n)
+        if _importable("clarabel") and args.clarabel_n > 0:
+            cn = min(n, args.clarabel_n)
+            methods[f"Clarabel (first {cn})"] = (clarabel_method(cn), cn)
+        U = {name: fn(P) for name, (fn, _c) in methods.items()}  # warm-up (compilation), answers
+        ref = U["workspace (one at a time)"]
+        dev = {
+            name: float(np.max(np.abs(u - ref[: u.shape[0]]) / (1.0 + np.abs(ref[: u.shape[0]]))))
+            for name, u in U.items()
+        }
+        times: dict[str, list[float]] = {name: [] for name in methods}
+        gc.disable()
+        try:
+            for _ in range(args.repeat):
+                for name, (fn, count) in methods.items():
+                    t0 = time.perf_counter()
+                    fn(P)
+                    times[name].append((time.perf_counter() - t0) / count * 1e6)
+        finally:
+            gc.enable()
+        med = {name: float(np.median(t)) for name, t in times.items()}
+        base = med["DAQP (one at a time)"]
+        for name in methods:
+            ratio = base / med[name]
+            print(f"{k:>3} {m:>4} {name:<24} {med[name]:>11.2f} {ratio:>8.2f} {dev[name]:>10.1e}", flush=True)
+            md.append(f"| {k} | {m} | {name} | {med[name]:.2f} | {ratio:.2f} | {dev[name]:.1e} |")
+        if (k, m) == (12, 24):
+            rs = base / med["workspace (one at a time)"]
+            rb = base / med[f"batch ({threads} threads)"]
+            verdicts.append(
+                f"targets at k = 12, m = 24: workspace {rs:.2f} x DAQP (target >= {TARGET_SINGLE:g}: "
+                f"{'met' if rs >= TARGET_SINGLE else 'NOT met'}), batch {rb:.2f} x DAQP (target >= "
+                f"{TARGET_BATCH:g}: {'met' if rb >= TARGET_BATCH else 'NOT met'})"
+            )
+    print(f"(median of {args.repeat} interleaved repetitions; {args.n} problems per size, a quarter for k > 20)")
+    for line in verdicts:
+        print(line)
+    return md
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the non-convex part
+def nonconvex_part(args: argparse.Namespace) -> list[str]:
+    """NON-CONVEX PART: branch and bound against SCIP -- to be written (by the branch-and-bound work).
+
+    Expected to time ``dualmpc``'s branch and bound (its nodes call ``dualmpc._numba.dense.dense_core``) against
+    SCIP on non-convex problems of the same sizes, print its table like :func:`convex_part` and return the
+    Markdown lines.
+    """
+    print("non-convex part (branch and bound vs SCIP): not implemented yet")
+    return []
+
+
+def _size(text: str) -> tuple[int, int]:
+    k, _, m = text.partition(":")
+    return int(k), int(m)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--part", choices=("convex", "nonconvex", "all"), default="convex")
+    ap.add_argument("--sizes", type=_size, nargs="+", default=[(12, 24), (40, 120)], help="k:m pairs")
+    ap.add_argument("--n", type=int, default=2000, help="problems per size (a quarter for k > 20)")
+    ap.add_argument("--repeat", type=int, default=7, help="interleaved repetitions (the median counts)")
+    ap.add_argument("--threads", type=int, default=0, help="threads of the batch (0: the usable cores)")
+    ap.add_argument("--clarabel-n", type=int, default=200, help="problems Clarabel solves (0: skip it)")
+    ap.add_argument("--seed", type=int, default=2025)
+    ap.add_argument("--quick", action="store_true", help="300 problems, 3 repetitions")
+    ap.add_argument("--markdown", action="store_true", help="also print the tables as Markdown")
+    args = ap.parse_args()
+    if args.quick:
+        args.n, args.repeat, args.clarabel_n = 300, 3, min(args.clarabel_n, 50)
+    for line in machine_lines(args.threads or _usable_cores()):
+        print(line)
+    md: list[str] = []
+    if args.part in ("convex", "all"):
+        md += convex_part(args)
+    if args.part in ("nonconvex", "all"):
+        md += nonconvex_part(args)
+    if args.markdown:
+        print()
+        print("\n".join(md))
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
