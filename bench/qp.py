@@ -13,7 +13,8 @@ method on the same problems and in the same process, the methods interleaved wit
 * ``batch``: ``solve_qp(H, f, lb, ub, G, h, backend="numba", threads=T)`` on the whole set, ``T`` = the usable
   cores (``--threads``);
 * ``proxsuite``: ``proxsuite.proxqp.dense.QP`` (box constraints given as such), built, initialised and solved
-  one problem at a time (``eps_abs = 1e-9``), when importable;
+  one problem at a time (``eps_abs = 1e-9``), when importable; problems it does not report solved (it calls
+  a few of these feasible problems primal infeasible) are counted and left out of its deviation;
 * ``Clarabel``: one problem at a time on the first ``--clarabel-n`` problems (an interior-point method; its
   setup dominates), when importable.
 
@@ -181,9 +182,8 @@ def proxsuite_method(P: Problems) -> np.ndarray:
         qp.settings.verbose = False
         qp.init(H[b], f[b], None, None, G[b], lin, h[b], lbb[b], ubb[b])
         qp.solve()
-        if qp.results.info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
-            raise RuntimeError(f"proxsuite: status {qp.results.info.status} on problem {b}")
-        U[b] = qp.results.x
+        solved = qp.results.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED
+        U[b] = qp.results.x if solved else np.nan  # not solved: counted, left out of the deviation
     return U
 
 
@@ -229,6 +229,7 @@ def convex_part(args: argparse.Namespace) -> list[str]:
     ]
     print(f"{'k':>3} {'m':>4} {'method':<24} {'us/problem':>11} {'x DAQP':>8} {'max dev U':>10}")
     verdicts = []
+    notes: list[str] = []
     for k, m in args.sizes:
         n = args.n if k <= 20 else max(1, args.n // 4)
         P = random_problems(args.seed, n, k, m)
@@ -244,10 +245,13 @@ def convex_part(args: argparse.Namespace) -> list[str]:
             methods[f"Clarabel (first {cn})"] = (clarabel_method(cn), cn)
         U = {name: fn(P) for name, (fn, _c) in methods.items()}  # warm-up (compilation), answers
         ref = U["workspace (one at a time)"]
-        dev = {
-            name: float(np.max(np.abs(u - ref[: u.shape[0]]) / (1.0 + np.abs(ref[: u.shape[0]]))))
-            for name, u in U.items()
-        }
+        dev = {}
+        for name, u in U.items():
+            r = ref[: u.shape[0]]
+            bad = np.any(np.isnan(u), axis=1)
+            dev[name] = float(np.max(np.abs(u[~bad] - r[~bad]) / (1.0 + np.abs(r[~bad])), initial=0.0))
+            if np.any(bad):
+                notes.append(f"k = {k}, m = {m}: {name} did not solve {int(bad.sum())} of {u.shape[0]} problems")
         times: dict[str, list[float]] = {name: [] for name in methods}
         gc.disable()
         try:
@@ -273,7 +277,7 @@ def convex_part(args: argparse.Namespace) -> list[str]:
                 f"{TARGET_BATCH:g}: {'met' if rb >= TARGET_BATCH else 'NOT met'})"
             )
     print(f"(median of {args.repeat} interleaved repetitions; {args.n} problems per size, a quarter for k > 20)")
-    for line in verdicts:
+    for line in notes + verdicts:
         print(line)
     return md
 
