@@ -23,7 +23,8 @@ the largest deviation ``max |U - U_workspace| / (1 + |U_workspace|)`` over the p
 equal answers. The project's targets at k = 12, m = 24: ``workspace`` no slower than DAQP (ratio >= 1) and
 ``batch`` >= 5 x DAQP.
 
-Non-convex part (``--part nonconvex``): branch and bound against SCIP, to be added (see :func:`nonconvex_part`).
+Non-convex part (``--part nonconvex``): branch and bound against SCIP on the paper's dual QPs at k = 10, 20, 30
+(see :func:`nonconvex_part`; needs pyscipopt, the tests' extra).
 
 Usage::
 
@@ -285,14 +286,61 @@ def convex_part(args: argparse.Namespace) -> list[str]:
 # ----------------------------------------------------------------------------------------------------------------------
 # the non-convex part
 def nonconvex_part(args: argparse.Namespace) -> list[str]:
-    """NON-CONVEX PART: branch and bound against SCIP -- to be written (by the branch-and-bound work).
+    """Branch and bound (``solve_box_qp(method="bnb")``) against SCIP on the paper's non-convex dual QPs.
 
-    Expected to time ``dualmpc``'s branch and bound (its nodes call ``dualmpc._numba.dense.dense_core``) against
-    SCIP on non-convex problems of the same sizes, print its table like :func:`convex_part` and return the
-    Markdown lines.
+    The problems are ``dualmpc.policies.instances.paper_dual_qps(k, --nc-n, seed=--seed)`` at each ``--nc-sizes``
+    (alpha log-uniform in [1e-4, 1], Sigma in [0.01 I, I], mixed curvatures), the non-convex ones kept. Each is
+    solved once by each solver, one at a time (the branch and bound compiled beforehand on another problem; SCIP
+    through ``tests/qp/reference.scip_global``, one thread, gap 1e-9, time limit ``--scip-time``). Printed per
+    size: the median time, the share proved globally optimal within 1 s, the ratio of SCIP's time to ours where
+    both prove optimality (median and smallest), whether our point is ever worse than SCIP's best point and
+    whether our lower bound is ever above an optimum SCIP proved (both must be 0).
     """
-    print("non-convex part (branch and bound vs SCIP): not implemented yet")
-    return []
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the repository root: SCIP's wrapper in tests/
+    from tests.qp.reference import scip_global
+
+    from dualmpc.policies.instances import paper_dual_qps
+    from dualmpc.qp.box import STATUS_GLOBAL, solve_box_qp
+
+    qps0 = paper_dual_qps(12, 1, seed=args.seed)
+    solve_box_qp(qps0.H, qps0.f, qps0.lb, qps0.ub, method="bnb")  # compile (or load) the search
+    print(f"\nnon-convex part: branch and bound vs SCIP {_pkg('pyscipopt')} (time limit {args.scip_time:g} s)")
+    head = (
+        "|  k | problems | ours median s | ours proved <= 1 s | SCIP median s | SCIP proved <= 1 s | SCIP proved | "
+        "SCIP / ours (median, min) | ours worse | bound above opt |"
+    )
+    rows = [head, "|" + "---|" * 10]
+    for k in args.nc_sizes:
+        qps = paper_dual_qps(k, args.nc_n, seed=args.seed)
+        keep = np.flatnonzero(qps.curvature != "convex")
+        ours_t, ours_ok, scip_t, scip_ok, ratios = [], [], [], [], []
+        worse = above = 0
+        for i in keep:
+            H, f, lb, ub = qps[i]
+            t0 = time.perf_counter()
+            sol = solve_box_qp(H, f, lb, ub, method="bnb")
+            t_ours = time.perf_counter() - t0
+            ref = scip_global(H, f, lb, ub, time_limit=args.scip_time)
+            proved = bool(sol.status == STATUS_GLOBAL)
+            ours_t.append(t_ours)
+            ours_ok.append(proved and t_ours <= 1.0)
+            scip_t.append(ref.seconds)
+            scip_ok.append(ref.proved_optimal)
+            tol = 1e-9 * max(1.0, abs(ref.objective))
+            worse += int(float(sol.objective) > ref.objective + tol)
+            if ref.proved_optimal:
+                above += int(float(sol.lower_bound) > ref.objective + tol)
+                if proved:
+                    ratios.append(ref.seconds / t_ours)
+        n = len(keep)
+        sc = np.asarray(scip_ok)
+        ratio = f"{np.median(ratios):.0f}x, {np.min(ratios):.1f}x" if ratios else "-"
+        rows.append(
+            f"| {k:2d} | {n} | {np.median(ours_t):.4f} | {np.mean(ours_ok):.0%} | {np.median(scip_t):.3f} | "
+            f"{np.mean(sc & (np.asarray(scip_t) <= 1.0)):.0%} | {np.mean(sc):.0%} | {ratio} | {worse} | {above} |"
+        )
+        print(rows[-1], flush=True)
+    return ["", "Non-convex (paper-derived dual QPs):", "", *rows]
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -309,6 +357,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="threads of the batch (0: the usable cores)")
     ap.add_argument("--clarabel-n", type=int, default=200, help="problems Clarabel solves (0: skip it)")
     ap.add_argument("--seed", type=int, default=2025)
+    ap.add_argument("--nc-sizes", type=int, nargs="+", default=[10, 20, 30], help="non-convex part: k values")
+    ap.add_argument("--nc-n", type=int, default=20, help="non-convex part: paper instances drawn per k")
+    ap.add_argument("--scip-time", type=float, default=10.0, help="non-convex part: SCIP's time limit (s)")
     ap.add_argument("--quick", action="store_true", help="300 problems, 3 repetitions")
     ap.add_argument("--markdown", action="store_true", help="also print the tables as Markdown")
     args = ap.parse_args()

@@ -164,10 +164,13 @@ def _polish(H, f, lb, ub, k, u, w, g, val):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _local(H, f, lb, ub, k, u, w, g):  # pragma: no cover - compiled
-    """Local improvement of an incumbent candidate ``u`` (in place): coordinate descent, then face polishing; returns
-    ``q(u)``."""
-    return _polish(H, f, lb, ub, k, u, w, g, _descend(H, f, lb, ub, k, u, g, 10 * k + 10))
+def _local(H, f, lb, ub, k, u, w, g, upper):  # pragma: no cover - compiled
+    """Local improvement of an incumbent candidate ``u`` (in place): coordinate descent, then, when that beats
+    ``upper`` (the incumbent's value), face polishing; returns ``q(u)``."""
+    val = _descend(H, f, lb, ub, k, u, g, 10 * k + 10)
+    if val < upper:
+        val = _polish(H, f, lb, ub, k, u, w, g, val)
+    return val
 
 
 @njit(cache=True, nogil=True)
@@ -341,9 +344,13 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - c
             ya[i] = s_lo
             yb[i] = s_hi
             const2 -= 0.5 * (lam[i] - delta) * s_lo * s_hi
+    flat = lam[nf - 1] < delta  # every free eigenvalue below delta: the relaxation's Hessian is delta I
     for a in range(nf):
         i = fidx[a]
         for c in range(nf):
+            if flat:
+                Hr[0, i, fidx[c]] = delta if a == c else 0.0
+                continue
             s = 0.0
             for e in range(nf):
                 s += max(lam[e], delta) * V[a, e] * V[c, e]
@@ -353,7 +360,18 @@ def _relax(H, f, lo, hi, k, pd_tol, tol, R, v, gap, v2):  # pragma: no cover - c
             if lam[e] < delta:
                 s += 0.5 * (lam[e] - delta) * (ya[e] + yb[e]) * V[a, e]
         fr[0, i] = s
-    b2, ok2 = _bound(k, lo, hi, const2, pd_tol, tol, R, v2)
+    if flat:  # a separable relaxation: its minimiser in closed form
+        b2 = const2
+        for i in range(k):
+            if lo[i] < hi[i]:
+                v2[i] = min(max(-fr[0, i] / delta, lo[i]), hi[i])
+                g = delta * v2[i] + fr[0, i]
+                b2 += v2[i] * (0.5 * delta * v2[i] + fr[0, i]) + min(g * (lo[i] - v2[i]), g * (hi[i] - v2[i]))
+            else:
+                v2[i] = lo[i]
+        ok2 = True
+    else:
+        b2, ok2 = _bound(k, lo, hi, const2, pd_tol, tol, R, v2)
     if ok2 and (not ok1 or b2 > b1):
         # the gap of each concave direction at v2, shared among the variables by their part of its range's width
         for i in range(k):
@@ -465,7 +483,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                     if rnd == 1 and binary[j]:
                         wj = lb[j] if (wj - lb[j]) <= (ub[j] - wj) else ub[j]
                     w[j] = wj
-                val = _local(H, f, lb, ub, k, w, w2, gw)
+                val = _local(H, f, lb, ub, k, w, w2, gw, upper)
                 if val < upper:
                     upper = val
                     for j in range(k):
@@ -508,7 +526,7 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                         # the child is branched)
                         for j in range(k):
                             w[j] = cv[j]
-                        val = _local(H, f, lb, ub, k, w, w2, gw)
+                        val = _local(H, f, lb, ub, k, w, w2, gw, upper)
                         if val < upper:
                             upper = val
                             for j in range(k):
@@ -712,7 +730,16 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             hmax = max(hmax, abs(H[i, j]))
     delta = BNB_DELTA_REL * hmax
     lam, V = np.linalg.eigh(H)
-    # the directions with lam < delta: lam / 2 y^2 = delta / 2 y^2 + (lam - delta) / 2 y^2, the second part concave
+    # the directions with lam < delta: lam / 2 y^2 = dc / 2 y^2 + (lam - dc) / 2 y^2, the second part concave (its
+    # secant is what branching tightens), dc the smallest eigenvalue at or above delta (delta if none): the
+    # relaxation's Hessian is then no worse conditioned than H's convex part, which the active-set solver needs
+    dc = np.inf
+    for i in range(k):
+        if lam[i] >= delta:
+            dc = min(dc, lam[i])
+    if not np.isfinite(dc):
+        dc = delta
+    delta = dc
     nc = 0
     for i in range(k):
         if lam[i] < delta:
@@ -815,7 +842,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             if code == 0:
                 for j in range(k):
                     w[j] = v[j]
-                val = _local(H, f, lb, ub, k, w, w2, gw) if m == 0 else _q(H, f, k, w)
+                val = _local(H, f, lb, ub, k, w, w2, gw, upper) if m == 0 else _q(H, f, k, w)
                 if val < upper:
                     upper = val
                     for j in range(k):
@@ -851,7 +878,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                     if ccode == 0:
                         for j in range(k):
                             w[j] = cv[j]
-                        val = _local(H, f, lb, ub, k, w, w2, gw) if m == 0 else _q(H, f, k, w)
+                        val = _local(H, f, lb, ub, k, w, w2, gw, upper) if m == 0 else _q(H, f, k, w)
                         if val < upper:
                             upper = val
                             for j in range(k):
