@@ -636,30 +636,35 @@ def _grow1(a, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no cover - compiled
-    """The relaxation of a node of :func:`bnb_dir`; returns (bound, code): 0 ok, 1 infeasible, 2 failed."""
-    Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, ya0, yb0, wa, wb = D
+def _dir_relax(f, lb, ub, D, k, m, nc, ns, ya, yb, v, cgap):  # pragma: no cover - compiled
+    """The relaxation of a node of :func:`bnb_dir`; returns (bound, code): 0 ok, 1 infeasible, 2 failed.
+
+    ``ns`` secant directions ``cidx[:ns]``, the first ``nc`` of them (the concave ones) with interval rows.
+    """
+    Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, shift, ya0, yb0, wa, wb = D
     mr = m + 2 * nc
     st = STATUS_FAILED
     const = 0.0
-    # the node's linear term, constant and interval rows.
-    # The active-set solver can fail on a degenerate node (a split plane through a vertex of the box); then the
-    # intervals are widened a little (the secants over wider intervals still bound q from below on them) and
-    # solved again.
+    # the node's linear term, constant and interval rows. The active-set solver can fail on a degenerate node (a
+    # split plane through a vertex of the box); then the intervals are widened a little (the secants over wider
+    # intervals still bound q from below on them) and solved again.
     for attempt in range(3):
         widen = 0.0 if attempt == 0 else (1e-9 if attempt == 1 else 1e-6)
         const = 0.0
-        for c in range(nc):
-            pad = widen * (1.0 + yb0[c] - ya0[c])
+        for c in range(ns):
+            pad = widen * (1.0 + yb0[c] - ya0[c]) if c < nc else 0.0
             wa[c] = ya[c] - pad
             wb[c] = yb[c] + pad
         for j in range(k):
             s = f[j]
-            for c in range(nc):
-                s += 0.5 * (lam[cidx[c]] - delta) * (wa[c] + wb[c]) * V[j, cidx[c]]
+            for c in range(ns):
+                e = cidx[c]
+                s += 0.5 * (lam[e] - shift[e]) * (wa[c] + wb[c]) * V[j, e]
             fp[j] = s
+        for c in range(ns):
+            e = cidx[c]
+            const -= 0.5 * (lam[e] - shift[e]) * wa[c] * wb[c]
         for c in range(nc):
-            const -= 0.5 * (lam[cidx[c]] - delta) * wa[c] * wb[c]
             hr[m + 2 * c] = wb[c]
             hr[m + 2 * c + 1] = -wa[c]
         dense_core(Hp, fp, lb, ub, Gr, hr, uo, zl, zu, yr, act, work)
@@ -671,7 +676,7 @@ def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no co
     if st != STATUS_OPTIMAL:
         for j in range(k):
             v[j] = min(max(0.0, lb[j]), ub[j])
-        for c in range(nc):
+        for c in range(ns):
             cgap[c] = yb[c] - ya[c]
         return -np.inf, 2
     # the Lagrangian first-order bound at v = uo with the multipliers of the rows (y >= 0)
@@ -693,12 +698,12 @@ def _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap):  # pragma: no co
         for r in range(mr):
             g += max(yr[r], 0.0) * Gr[r, i]
         bound += min(g * (lb[i] - v[i]), g * (ub[i] - v[i]))
-    for c in range(nc):
+    for c in range(ns):
         e = cidx[c]
         y = 0.0
         for j in range(k):
             y += V[j, e] * v[j]
-        cgap[c] = max(0.0, 0.5 * (lam[e] - delta) * (y - ya[c]) * (y - yb[c]))
+        cgap[c] = max(0.0, 0.5 * (lam[e] - shift[e]) * (y - ya[c]) * (y - yb[c]))
     return bound, 0
 
 
@@ -739,16 +744,29 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             dc = min(dc, lam[i])
     if not np.isfinite(dc):
         dc = delta
-    delta = dc
+    # directions: the concave ones (lam < 0) first, branched on, with rows and the shift dc; then the flat ones
+    # (0 <= lam < delta), with the shift delta and their secant over the box's range (implied by the box: no rows,
+    # no branching; they cost at most (delta - lam) / 8 times their range's width squared in the bound)
     nc = 0
+    nflat = 0
     for i in range(k):
-        if lam[i] < delta:
+        if lam[i] < 0.0:
             nc += 1
-    cidx = np.empty(nc, dtype=np.int64)
+        elif lam[i] < delta:
+            nflat += 1
+    cidx = np.empty(nc + nflat, dtype=np.int64)
+    shift = np.empty(k)
     a = 0
     for i in range(k):
-        if lam[i] < delta:
+        shift[i] = lam[i]
+        if lam[i] < 0.0:
             cidx[a] = i
+            shift[i] = dc
+            a += 1
+    for i in range(k):
+        if 0.0 <= lam[i] < delta:
+            cidx[a] = i
+            shift[i] = delta
             a += 1
     # the relaxation's Hessian (the same at every node: eigenvalues max(lam, delta)) and its rows: G, then +-v_c' u
     Hp = np.empty((k, k))
@@ -756,7 +774,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
         for j in range(k):
             s = 0.0
             for e in range(k):
-                s += max(lam[e], delta) * V[i, e] * V[j, e]
+                s += shift[e] * V[i, e] * V[j, e]
             Hp[i, j] = s
     mr = m + 2 * nc
     Gr = np.empty((mr, k))
@@ -778,9 +796,10 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
     zu = np.empty(k)
     yr = np.empty(mr)
     act = np.zeros(k + mr, dtype=np.int8)
-    ya = np.empty(nc)
-    yb = np.empty(nc)
-    for c in range(nc):
+    ns = nc + nflat
+    ya = np.empty(ns)
+    yb = np.empty(ns)
+    for c in range(ns):
         e = cidx[c]
         s_lo = 0.0
         s_hi = 0.0
@@ -793,20 +812,20 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
         yb[c] = s_hi
     ya0 = ya.copy()
     yb0 = yb.copy()
-    wa = np.empty(nc)
-    wb = np.empty(nc)
+    wa = np.empty(ns)
+    wb = np.empty(ns)
     v = np.empty(k)
-    cgap = np.empty(nc)
+    cgap = np.empty(ns)
     w = np.empty(k)
     w2 = np.empty(k)
     gw = np.empty(k)
-    D = (Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, ya0, yb0, wa, wb)
+    D = (Hp, Gr, hr, fp, uo, zl, zu, yr, act, work, lam, V, cidx, shift, ya0, yb0, wa, wb)
 
     cap = 256
-    nya = np.empty((cap, nc))
-    nyb = np.empty((cap, nc))
+    nya = np.empty((cap, ns))
+    nyb = np.empty((cap, ns))
     nv = np.empty((cap, k))
-    ng = np.empty((cap, nc))
+    ng = np.empty((cap, ns))
     nlb = np.empty(cap)
     keys = np.empty(cap)
     ids = np.empty(cap, dtype=np.int64)
@@ -819,7 +838,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
     nodes = 0
     failed = 0
     upper = np.inf
-    lower, code = _dir_relax(f, lb, ub, D, k, m, nc, delta, ya, yb, v, cgap)
+    lower, code = _dir_relax(f, lb, ub, D, k, m, nc, ns, ya, yb, v, cgap)
     if code == 1:
         info[0] = np.nan
         info[1] = np.inf
@@ -833,10 +852,10 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
         failed += 1
     node_lb = lower
     have = True
-    cya = np.empty(nc)
-    cyb = np.empty(nc)
+    cya = np.empty(ns)
+    cyb = np.empty(ns)
     cv = np.empty(k)
-    cg = np.empty(nc)
+    cg = np.empty(ns)
     while True:
         if have and code != 1:
             if code == 0:
@@ -862,14 +881,14 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                 if code != 0 or not (ya[cb] + 1e-3 * width < ysplit < yb[cb] - 1e-3 * width):
                     ysplit = 0.5 * (ya[cb] + yb[cb])
                 for side in range(2):
-                    for c in range(nc):
+                    for c in range(ns):
                         cya[c] = ya[c]
                         cyb[c] = yb[c]
                     if side == 0:
                         cyb[cb] = ysplit
                     else:
                         cya[cb] = ysplit
-                    clb, ccode = _dir_relax(f, lb, ub, D, k, m, nc, delta, cya, cyb, cv, cg)
+                    clb, ccode = _dir_relax(f, lb, ub, D, k, m, nc, ns, cya, cyb, cv, cg)
                     if ccode == 1:
                         continue
                     if ccode == 2:
@@ -903,7 +922,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                                 cap = cap2
                             slot = used
                             used += 1
-                        for c in range(nc):
+                        for c in range(ns):
                             nya[slot, c] = cya[c]
                             nyb[slot, c] = cyb[c]
                             ng[slot, c] = cg[c]
@@ -921,7 +940,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
         nheap = _heap_pop(keys, ids, tie, nheap)
         slot = ids[nheap]
         node_lb = nlb[slot]
-        for c in range(nc):
+        for c in range(ns):
             ya[c] = nya[slot, c]
             yb[c] = nyb[slot, c]
             cgap[c] = ng[slot, c]
@@ -954,12 +973,37 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
 def bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
     """The branch and bound of a non-convex box QP: :func:`bnb_dir` when ``H`` has at most BNB_DIRECTIONS_MAX
     negative eigenvalues and no negative diagonal entry (no binary variable: branching on the variables would
-    only bisect), else :func:`bnb_box` (decision D-GLOBAL-BNB)."""
+    only bisect), else :func:`bnb_box` (decision D-GLOBAL-BNB).
+
+    ``H`` without a negative eigenvalue (positive semidefinite, sent here because it failed the convexity test's
+    threshold: ill-conditioned) is solved on the box solver's convex path without the threshold: a minimiser that
+    passes the KKT certificate is global by convexity (status global, no nodes). Only if that fails does the
+    search run."""
+    k = f.shape[0]
     lam = np.linalg.eigvalsh(H)
     neg = 0
     for i in range(lam.shape[0]):
         if lam[i] < 0.0:
             neg += 1
+    if neg == 0:
+        Hb = H.copy().reshape((1, k, k))
+        fb, lb1, ub1 = f.copy().reshape((1, k)), lb.copy().reshape((1, k)), ub.copy().reshape((1, k))
+        ub_, obj, sta = np.zeros((1, k)), np.zeros(1), np.zeros(1, dtype=np.int8)
+        pa, code, act = np.zeros(1, dtype=np.int8), np.zeros(1, dtype=np.int8), np.zeros((1, k), dtype=np.int8)
+        kk, lm, its = np.zeros(1), np.zeros(1), np.zeros(1, dtype=np.int32)
+        solve_list(
+            Hb, fb, lb1, ub1, act, False, np.zeros(1, dtype=np.int64), 1, scratch(k), 0.0, tol, max(10, 2 * k), 0,
+            False, True, False, False, ub_, obj, sta, pa, kk, lm, its, code, act,
+        )  # fmt: skip
+        if code[0] == 0 and sta[0] != STATUS_FAILED:
+            for j in range(k):
+                u[j] = ub_[0, j]
+            info[B_UPPER] = obj[0]
+            info[B_LOWER] = obj[0]
+            info[B_NODES] = 0
+            info[B_STATUS] = STATUS_GLOBAL
+            info[B_RELAX_FAILED] = 0
+            return STATUS_GLOBAL
     binary = False
     for i in range(lam.shape[0]):
         binary = binary or H[i, i] < 0.0
