@@ -49,7 +49,7 @@ PATH_NAMES = {
 # general-inequality QP (dualmpc.qp.dense): solution status and path
 QP_PATH_DUAL = 0
 """Convex path: the dual active-set method of Goldfarb and Idnani."""
-QP_PATH_NAMES = {QP_PATH_DUAL: "dual_active_set"}
+QP_PATH_NAMES = {QP_PATH_DUAL: "dual_active_set", PATH_BNB: "bnb"}
 """Names of the QP path codes."""
 
 QP_DEP_TOL = 1e-10

@@ -194,3 +194,78 @@ def test_never_worse_than_scip_quick():
 def test_never_worse_than_scip_on_the_paper_set(k):
     n, proved = _scip_cases(k, 16, seed=2026 + k)
     assert n >= 6 and proved >= 3
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# solve_qp: non-convex problems with general inequalities
+
+
+def _nonconvex_with_rows(rng, n):
+    out = []
+    while len(out) < n:
+        k = int(rng.integers(2, 9))
+        m = int(rng.integers(1, 2 * k))
+        M = rng.standard_normal((k, k))
+        H = 0.5 * (M + M.T) + rng.uniform(-1.0, 1.0) * np.eye(k)
+        if np.linalg.eigvalsh(H)[0] >= 0:
+            continue
+        G = rng.standard_normal((m, k))
+        out.append(
+            (
+                H,
+                rng.standard_normal(k),
+                -rng.uniform(0.5, 2.0, k),
+                rng.uniform(0.5, 2.0, k),
+                G,
+                rng.uniform(0.1, 1.0, m),
+            )
+        )
+    return out
+
+
+@pytest.mark.parametrize("count", [12, pytest.param(60, marks=pytest.mark.slow)])
+def test_solve_qp_nonconvex_with_rows_matches_scip(count):
+    from tests.qp.reference import scip_global
+
+    for H, f, lb, ub, G, h in _nonconvex_with_rows(np.random.default_rng(31 + count), count):
+        sol = dm.qp.dense.solve_qp(H, f, lb, ub, G, h)
+        assert sol.status == C.STATUS_GLOBAL and sol.path == C.PATH_BNB and sol.kkt <= 1e-10
+        u = sol.u
+        assert np.all(G @ u <= h + 1e-12) and np.all(lb <= u) and np.all(u <= ub)  # our point is feasible
+        assert sol.lower_bound <= sol.objective and sol.gap <= 1e-9
+        ref = scip_global(H, f, lb, ub, G, h, time_limit=20.0)
+        assert ref.proved_optimal
+        # SCIP's point may violate a row by its feasibility tolerance (1e-8), which lowers its objective by a few
+        # 1e-8: agreement to 1e-7, and our proved bound at most that far above SCIP's value
+        scale = max(1.0, abs(ref.objective))
+        assert abs(sol.objective - ref.objective) <= 1e-7 * scale
+        assert sol.lower_bound <= ref.objective + 1e-7 * scale
+
+
+def test_solve_qp_nonconvex_box_only_is_the_box_solvers_search():
+    rng = np.random.default_rng(41)
+    H, f, lb, ub = indefinite_box_qps(rng, 10, 14)
+    box = dm.solve_box_qp(H, f, lb, ub)
+    gen = dm.qp.dense.solve_qp(H, f, lb, ub)
+    np.testing.assert_array_equal(gen.u, box.u)
+    np.testing.assert_allclose(gen.lower_bound, box.lower_bound, rtol=1e-14)
+    np.testing.assert_array_equal(gen.nodes, box.nodes)
+    assert np.all(gen.path == C.PATH_BNB) and np.all(gen.kkt <= 1e-10)
+
+
+def test_solve_qp_nonconvex_infeasible_has_a_checked_certificate_and_the_options_are_enforced():
+    H = -np.eye(3)
+    f = np.zeros(3)
+    lb, ub = -np.ones(3), np.ones(3)
+    G = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+    h = np.array([0.1, -0.5])  # u_0 <= 0.1 and u_0 >= 0.5
+    sol = dm.qp.dense.solve_qp(H, f, lb, ub, G, h)
+    assert sol.status == C.STATUS_INFEASIBLE and np.all(np.isnan(sol.u))
+    y, zl, zu = sol.farkas_y, sol.farkas_zl, sol.farkas_zu
+    assert np.all(y >= 0) and np.all(zl >= 0) and np.all(zu >= 0)
+    np.testing.assert_allclose(G.T @ y - zl + zu, 0.0, atol=1e-12)
+    assert h @ y - lb @ zl + ub @ zu < -1e-6
+    with pytest.raises(dm.NonConvexError, match="lambda_min"):
+        dm.qp.dense.solve_qp(H, f, lb, ub, G, np.array([0.5, 0.5]), nonconvex="raise")
+    with pytest.raises(dm.NonConvexError, match=r"lb, ub: expected finite bounds"):
+        dm.qp.dense.solve_qp(H, f, np.full(3, -np.inf), ub, G, np.array([0.5, 0.5]))

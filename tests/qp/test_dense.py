@@ -466,12 +466,16 @@ def test_validation_messages():
         solve_qp(H, f, lb, ub, G, h, warm_start=np.zeros(3))
     with pytest.raises(OutOfRangeError, match="warm_start: expected entries 0 or 1 for the rows of G"):
         solve_qp(H, f, lb, ub, G, h, warm_start=[0, 0, 0, 0, -1])
-    with pytest.raises(OutOfRangeError, match="nonconvex: expected 'raise'"):
-        solve_qp(H, f, lb, ub, G, h, nonconvex="global")  # type: ignore[arg-type]
+    with pytest.raises(OutOfRangeError, match="nonconvex: expected 'global' or 'raise'"):
+        solve_qp(H, f, lb, ub, G, h, nonconvex="local")  # type: ignore[arg-type]
+    with pytest.raises(OutOfRangeError, match="node_limit"):
+        solve_qp(H, f, lb, ub, G, h, node_limit=0)
+    with pytest.raises(OutOfRangeError, match="gap_tol"):
+        solve_qp(H, f, lb, ub, G, h, gap_tol=-1.0)
     with pytest.raises(OutOfRangeError, match="on_failure"):
         solve_qp(H, f, lb, ub, G, h, on_failure="ignore")  # type: ignore[arg-type]
     with pytest.raises(NonConvexError, match=r"H: expected a positive definite .* lambda_min = -2"):
-        solve_qp(np.diag([1.0, -2.0, 1.0]), f, lb, ub, G, h)
+        solve_qp(np.diag([1.0, -2.0, 1.0]), f, lb, ub, G, h, nonconvex="raise")
     # +inf in h leaves the row out; m = 0 is fine
     s = solve_qp(H, -5 * np.ones(3), lb, ub, G, np.array([np.inf, 0.5]))
     assert s.certified and np.all(np.isfinite(s.u))

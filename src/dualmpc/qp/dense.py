@@ -117,6 +117,11 @@ class QPSolution:
         Infeasible problems: the certificate's multipliers (>= 0) of the lower and upper bounds; 0 otherwise.
     farkas_res, farkas_gap : ndarray, shape (...)
         Infeasible problems: the certificate's relative residual and value (:func:`farkas_residual`); NaN otherwise.
+    lower_bound : ndarray, shape (...)
+        A proved lower bound on the minimum: ``objective`` for a convex problem, the branch and bound's bound for
+        a non-convex one (``nonconvex="global"``; path ``bnb``); NaN when infeasible or failed.
+    nodes : ndarray of int64, shape (...)
+        Branch-and-bound nodes (0 for convex problems).
     """
 
     u: F64
@@ -134,6 +139,13 @@ class QPSolution:
     farkas_zu: F64
     farkas_res: F64
     farkas_gap: F64
+    lower_bound: F64
+    nodes: NDArray[np.int64]
+
+    @property
+    def gap(self) -> F64:
+        """Relative gap ``(objective - lower_bound) / max(1, |objective|)`` (0 for convex problems)."""
+        return np.asarray((self.objective - self.lower_bound) / np.maximum(1.0, np.abs(self.objective)))
 
     @property
     def certified(self) -> bool:
@@ -634,22 +646,24 @@ def solve_qp(
     tol: float = 1e-10,
     pd_tol: float = 1e-12,
     max_iter: int | None = None,
-    nonconvex: Literal["raise"] = "raise",
+    nonconvex: Literal["global", "raise"] = "global",
     on_failure: Literal["raise", "flag"] = "raise",
     validate: bool = True,
     backend: Literal["auto", "numba", "numpy"] = "auto",
     threads: int | None = None,
+    gap_tol: float = C.BNB_GAP_TOL,
+    node_limit: int = C.BNB_NODE_LIMIT,
 ) -> QPSolution:
-    """Solve a batch of convex QPs ``min 1/2 U'HU + f'U  s.t.  lb <= U <= ub,  G U <= h``.
+    """Solve a batch of QPs ``min 1/2 U'HU + f'U  s.t.  lb <= U <= ub,  G U <= h``.
 
     Parameters
     ----------
     H : array_like, shape (..., k, k)
-        Symmetric positive definite Hessians.
+        Symmetric Hessians (positive definite: the convex path; else see ``nonconvex``).
     f : array_like, shape (..., k)
         Linear terms.
     lb, ub : array_like, shape (..., k)
-        Bounds, ``lb <= ub``; entries may be ``-inf`` / ``+inf`` (no bound).
+        Bounds, ``lb <= ub``; entries may be ``-inf`` / ``+inf`` (no bound) on convex problems.
     G : array_like, shape (..., m, k), optional
         Rows of the general inequalities (``m`` may be 0); None: none (then ``h`` must be None).
     h : array_like, shape (..., m), optional
@@ -667,9 +681,15 @@ def solve_qp(
     max_iter : int, optional
         Iteration cap of the dual active-set method (default ``3 (2k + m) + 50``); a problem that reaches it
         is failed.
-    nonconvex : {"raise"}
-        A problem whose ``H`` is not positive definite raises :class:`NonConvexError` (naming ``lambda_min``).
-        Reserved for a global (branch-and-bound) path.
+    nonconvex : {"global", "raise"}
+        A problem whose ``H`` is not positive definite: its global minimiser by branch and bound (default;
+        decision D-GLOBAL-BNB: finite bounds needed; feasibility is decided first on the convex path, so an
+        infeasible one gets its checked certificate; without ``G`` the search of :func:`~dualmpc.qp.box.solve_box_qp`,
+        with ``G`` the one on the concave eigen-directions), or raise :class:`NonConvexError` naming
+        ``lambda_min``.
+    gap_tol, node_limit : float, int
+        Branch and bound: proved when ``objective - lower_bound <= gap_tol * max(1, |objective|)`` (status
+        global); after ``node_limit`` nodes, the best point with status gap and its lower bound.
     on_failure : {"raise", "flag"}
         Raise :class:`UncertifiedSolutionError` if any answer fails its certificate (default), or return it
         with ``status == STATUS_FAILED``.
@@ -691,15 +711,16 @@ def solve_qp(
     ShapeError, NonFiniteError, NotSymmetricError, OutOfRangeError, InvalidTypeError
         Invalid arguments (the message names the argument, the expectation and the finding).
     NonConvexError
-        ``H`` not positive definite.
+        ``H`` not positive definite with ``nonconvex="raise"``, or with an infinite bound.
     UncertifiedSolutionError
         An answer failed its certificate and ``on_failure="raise"``.
     """
     if on_failure not in ("raise", "flag"):
         raise OutOfRangeError(f"on_failure: expected 'raise' or 'flag', found {on_failure!r}")
-    # the single place of the non-convex dispatch: a global path (dualmpc.qp.bnb.solve_global) will be called here
-    if nonconvex != "raise":
-        raise OutOfRangeError(f"nonconvex: expected 'raise', found {nonconvex!r}")
+    if nonconvex not in ("global", "raise"):
+        raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {nonconvex!r}")
+    node_limit = v.integer("node_limit", node_limit, low=1)
+    gap_tol = v.scalar("gap_tol", gap_tol, low=0.0)
     if threads is not None:
         threads = v.integer("threads", threads, low=1)
     if max_iter is not None:
@@ -728,14 +749,34 @@ def solve_qp(
 
     from dualmpc._runtime import resolve_backend
 
-    if resolve_backend(backend, work=nb, small=500) == "numba" and nb:
-        R = _solve_numba(Hf, ff, lbf, ubf, Gf, hf, warm, tol, pd_tol, mi, batch, threads)
+    # the non-convex problems (nonconvex="global"): feasibility on the convex path, then branch and bound
+    glob = np.zeros(nb, dtype=bool)
+    if nonconvex == "global":
+        glob = np.array([_chol_pd(Hf[i], pd_tol) is None for i in range(nb)], dtype=bool)
+    conv = np.flatnonzero(~glob)
+    sub = (Hf[conv], ff[conv], lbf[conv], ubf[conv], Gf[conv], hf[conv], None if warm is None else warm[conv])
+    if resolve_backend(backend, work=nb, small=500) == "numba" and conv.size:
+        Rc = _solve_numba(*sub, tol, pd_tol, mi, batch, threads)
     else:
-        R = _solve_numpy(Hf, ff, lbf, ubf, Gf, hf, warm, tol, pd_tol, mi, batch)
-    if "computed" in R:  # the compiled kernel certified its answers itself (the same definitions)
-        objective, kkt, fres, fgap = R["computed"]
+        Rc = _solve_numpy(*sub, tol, pd_tol, mi, batch)
+    if "computed" in Rc:  # the compiled kernel certified its answers itself (the same definitions)
+        computed = Rc["computed"]
     else:
-        objective, kkt, fres, fgap = _certify(R, Hf, ff, lbf, ubf, Gf, hf, tol)
+        computed = _certify(Rc, *sub[:6], tol)
+    R = _empty_results(nb, k, m)
+    for key in R:
+        R[key][conv] = Rc[key]
+    objective, kkt, fres, fgap = (np.full(nb, np.nan) for _ in range(4))
+    for arr, part in zip((objective, kkt, fres, fgap), computed, strict=True):
+        arr[conv] = part
+    path = np.full(nb, QP_PATH_DUAL, dtype=np.int8)
+    lower = objective.copy()
+    nodes = np.zeros(nb, dtype=np.int64)
+    if glob.any():
+        _solve_global(
+            Hf, ff, lbf, ubf, Gf, hf, np.flatnonzero(glob), R, objective, kkt, fres, fgap, path, lower, nodes,
+            tol=tol, pd_tol=pd_tol, max_iter=mi, gap_tol=gap_tol, node_limit=node_limit,
+        )  # fmt: skip
     status = R["status"]
     if on_failure == "raise" and np.any(status == STATUS_FAILED):
         i = int(np.flatnonzero(status == STATUS_FAILED)[0])
@@ -752,7 +793,7 @@ def solve_qp(
         u=R["u"].reshape(*batch, k),
         objective=objective.reshape(batch),
         status=status.reshape(batch),
-        path=np.full(batch, QP_PATH_DUAL, dtype=np.int8),
+        path=path.reshape(batch),
         z_lb=R["z_lb"].reshape(*batch, k),
         z_ub=R["z_ub"].reshape(*batch, k),
         y=R["y"].reshape(*batch, m),
@@ -764,7 +805,134 @@ def solve_qp(
         farkas_zu=R["farkas_zu"].reshape(*batch, k),
         farkas_res=fres.reshape(batch),
         farkas_gap=fgap.reshape(batch),
+        lower_bound=np.where(status == STATUS_FAILED, np.nan, np.minimum(lower, objective)).reshape(batch),
+        nodes=nodes.reshape(batch),
     )
+
+
+def _face_polish(H: F64, f: F64, A: F64, c: F64, u: F64) -> F64:
+    """Primal active-set steps of ``q`` from a feasible ``u``, on the face of the constraints active at it.
+
+    ``A u <= c`` (rows with ``c = inf`` ignored); each step moves toward the face's minimiser as far as feasibility
+    allows, until the minimiser is reached or the face's reduced Hessian is not positive definite. Never raises
+    ``q`` or leaves the feasible set.
+    """
+    from scipy.linalg import null_space
+
+    finite = np.isfinite(c)
+    A, c = A[finite], c[finite]
+    q0 = float(0.5 * u @ H @ u + f @ u)
+    for _ in range(2 * A.shape[0] + 2):
+        slack = c - A @ u
+        scale = 1.0 + np.abs(c) + np.max(np.abs(A), axis=1) * max(1.0, float(np.max(np.abs(u))))
+        act = slack <= 1e-9 * scale
+        N = null_space(A[act]) if act.any() else np.eye(u.size)
+        if N.shape[1] == 0:
+            break
+        Hn = N.T @ H @ N
+        if np.linalg.eigvalsh(Hn)[0] <= 0.0:
+            break
+        d = N @ np.linalg.solve(Hn, -(N.T @ (H @ u + f)))
+        Ad = A @ d
+        block = ~act & (Ad > 0.0)
+        t = min(1.0, float(np.min(np.maximum(slack[block], 0.0) / Ad[block]))) if block.any() else 1.0
+        w = u + t * d
+        qw = float(0.5 * w @ H @ w + f @ w)
+        if not (qw <= q0 and np.all(A @ w <= c + 1e-12 * scale)):
+            break
+        u, q0 = w, qw
+        if t >= 1.0:
+            break
+    return u
+
+
+def _solve_global(
+    Hf: F64,
+    ff: F64,
+    lbf: F64,
+    ubf: F64,
+    Gf: F64,
+    hf: F64,
+    idx: NDArray[np.intp],
+    R: dict[str, Any],
+    objective: F64,
+    kkt: F64,
+    fres: F64,
+    fgap: F64,
+    path: NDArray[np.int8],
+    lower: F64,
+    nodes: NDArray[np.int64],
+    *,
+    tol: float,
+    pd_tol: float,
+    max_iter: int,
+    gap_tol: float,
+    node_limit: int,
+) -> None:
+    """The non-convex problems ``idx`` of a flat batch by branch and bound (decision D-GLOBAL-BNB), in place.
+
+    Feasibility first: the convex QP ``min 1/2 |U|^2`` over the same constraints; an infeasible problem keeps
+    that solve's checked Farkas certificate. Then :func:`dualmpc._numba.bnb.bnb_solve` (no rows) or
+    :func:`dualmpc._numba.bnb.bnb_dir` (rows; those with ``h = +inf`` left out). The point is certified as a KKT
+    point with multipliers fitted by non-negative least squares on the constraints active at it (the status is
+    failed if that residual exceeds ``tol``), and the gap certifies global optimality.
+    """
+    from scipy.optimize import nnls
+
+    from dualmpc._numba import bnb as BK
+
+    k = ff.shape[1]
+    m = hf.shape[1]
+    for i in idx:
+        H, f, lb, ub, G, h = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (Hf, ff, lbf, ubf, Gf, hf))
+        if not (np.all(np.isfinite(lb)) and np.all(np.isfinite(ub))):
+            raise NonConvexError(
+                f"lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf in "
+                f"problem {int(i)} (lambda_min(H) = {float(np.linalg.eigvalsh(H)[0]):.6g})"
+            )
+        one = (np.eye(k)[None], np.zeros((1, k)), lb[None], ub[None], G[None], h[None])
+        feas = _solve_numpy(*one, None, tol, pd_tol, max_iter, ())
+        _, _, fr, fg = _certify(feas, *one, tol)
+        path[i] = C.PATH_BNB
+        if feas["status"][0] == STATUS_INFEASIBLE:
+            R["status"][i] = STATUS_INFEASIBLE
+            for key in ("farkas_y", "farkas_zl", "farkas_zu"):
+                R[key][i] = feas[key][0]
+            fres[i], fgap[i] = fr[0], fg[0]
+            continue
+        if feas["status"][0] != STATUS_OPTIMAL:
+            R["status"][i] = STATUS_FAILED
+            continue
+        keep = np.isfinite(h)
+        u = np.empty(k)
+        info = np.empty(BK.N_INFO)
+        if keep.any():
+            Gk, hk = np.ascontiguousarray(G[keep]), np.ascontiguousarray(h[keep])
+            sta = int(BK.bnb_dir(H, f, lb, ub, Gk, hk, gap_tol, node_limit, pd_tol, tol, u, info))
+        else:
+            sta = int(BK.bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info))
+        nodes[i] = int(info[BK.B_NODES])
+        if sta not in (C.STATUS_GLOBAL, C.STATUS_GAP) or not np.all(np.isfinite(u)):
+            R["status"][i] = STATUS_FAILED
+            continue
+        A = np.vstack([-np.eye(k), np.eye(k), G])
+        c = np.concatenate([-lb, ub, h])
+        if keep.any():  # the search's point is a relaxation's minimiser: polish it on its face
+            u = _face_polish(H, f, A, c, u)
+        # multipliers at u: NNLS on the active constraints a'u = c (-e_j for lb, +e_j for ub, rows of G)
+        g = H @ u + f
+        scale = 1.0 + np.abs(np.where(np.isfinite(c), c, 0.0)) + np.max(np.abs(A), axis=1) * np.max(np.abs(u))
+        act = np.isfinite(c) & (c - A @ u <= 1e-9 * scale)
+        lam = np.zeros(2 * k + m)
+        if act.any():
+            lam[act] = nnls(A[act].T, -g)[0]
+        zl, zu, y = lam[:k], lam[k : 2 * k], lam[2 * k :]
+        r = float(qp_kkt_residual(H, f, lb, ub, G, h, u, zl, zu, y))
+        R["u"][i], R["z_lb"][i], R["z_ub"][i], R["y"][i] = u, zl, zu, y
+        kkt[i] = r
+        objective[i] = float(0.5 * u @ H @ u + f @ u)
+        lower[i] = float(info[BK.B_LOWER])
+        R["status"][i] = sta if r <= tol else STATUS_FAILED
 
 
 def _solve_numba(
