@@ -17,6 +17,7 @@ import pytest
 import dualmpc as dm
 from dualmpc import _codes as C
 from dualmpc.policies.instances import paper_dual_qps
+from dualmpc.qp.dense import solve_qp
 from tests.helpers import indefinite_box_qps
 
 pytest.importorskip("numba")
@@ -228,7 +229,7 @@ def test_solve_qp_nonconvex_with_rows_matches_scip(count):
     from tests.qp.reference import scip_global
 
     for H, f, lb, ub, G, h in _nonconvex_with_rows(np.random.default_rng(31 + count), count):
-        sol = dm.qp.dense.solve_qp(H, f, lb, ub, G, h)
+        sol = solve_qp(H, f, lb, ub, G, h)
         assert sol.status == C.STATUS_GLOBAL and sol.path == C.PATH_BNB and sol.kkt <= 1e-10
         u = sol.u
         assert np.all(G @ u <= h + 1e-12) and np.all(lb <= u) and np.all(u <= ub)  # our point is feasible
@@ -246,7 +247,7 @@ def test_solve_qp_nonconvex_box_only_is_the_box_solvers_search():
     rng = np.random.default_rng(41)
     H, f, lb, ub = indefinite_box_qps(rng, 10, 14)
     box = dm.solve_box_qp(H, f, lb, ub)
-    gen = dm.qp.dense.solve_qp(H, f, lb, ub)
+    gen = solve_qp(H, f, lb, ub)
     np.testing.assert_array_equal(gen.u, box.u)
     np.testing.assert_allclose(gen.lower_bound, box.lower_bound, rtol=1e-14)
     np.testing.assert_array_equal(gen.nodes, box.nodes)
@@ -259,13 +260,32 @@ def test_solve_qp_nonconvex_infeasible_has_a_checked_certificate_and_the_options
     lb, ub = -np.ones(3), np.ones(3)
     G = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
     h = np.array([0.1, -0.5])  # u_0 <= 0.1 and u_0 >= 0.5
-    sol = dm.qp.dense.solve_qp(H, f, lb, ub, G, h)
+    sol = solve_qp(H, f, lb, ub, G, h)
     assert sol.status == C.STATUS_INFEASIBLE and np.all(np.isnan(sol.u))
     y, zl, zu = sol.farkas_y, sol.farkas_zl, sol.farkas_zu
     assert np.all(y >= 0) and np.all(zl >= 0) and np.all(zu >= 0)
     np.testing.assert_allclose(G.T @ y - zl + zu, 0.0, atol=1e-12)
     assert h @ y - lb @ zl + ub @ zu < -1e-6
     with pytest.raises(dm.NonConvexError, match="lambda_min"):
-        dm.qp.dense.solve_qp(H, f, lb, ub, G, np.array([0.5, 0.5]), nonconvex="raise")
+        solve_qp(H, f, lb, ub, G, np.array([0.5, 0.5]), nonconvex="raise")
     with pytest.raises(dm.NonConvexError, match=r"lb, ub: expected finite bounds"):
-        dm.qp.dense.solve_qp(H, f, np.full(3, -np.inf), ub, G, np.array([0.5, 0.5]))
+        solve_qp(H, f, np.full(3, -np.inf), ub, G, np.array([0.5, 0.5]))
+
+
+def test_an_ill_conditioned_convex_problem_is_solved_without_nodes():
+    """A CE QP of the paper's study at N = 20 with nonconvex = 'clip' (tests/data; an unstable model estimate):
+    positive semidefinite, max|H| = 2.2e12 and lambda_min = 2.0, so it fails the convexity threshold
+    pd_tol * max|H|. The search solves it on the convex path without the threshold (a minimiser global by
+    convexity, no nodes) instead of branching on its nearly flat directions (200,000 nodes and 157 s before)."""
+    from pathlib import Path
+
+    d = np.load(Path(__file__).resolve().parents[1] / "data" / "ill_conditioned_ce_qp_n20.npz")
+    H, f, lb, ub = d["H"], d["f"], d["lb"], d["ub"]
+    lam = np.linalg.eigvalsh(H)
+    assert 0 < lam[0] < 1e-12 * np.max(np.abs(lam))  # convex, and fails the threshold
+    for backend in ("numpy", "numba"):
+        sol = dm.solve_box_qp(H, f, lb, ub, backend=backend)
+        assert sol.path == C.PATH_BNB and sol.status == C.STATUS_GLOBAL and sol.nodes == 0 and sol.kkt <= 1e-10
+        ref = dm.solve_box_qp(H, f, lb, ub, pd_tol=0.0, backend="numpy")  # the convex path, no threshold
+        # at a condition number of 1e12 the minimiser is determined to about 1e-4 only; the minimum to rounding
+        assert ref.kkt <= 1e-10 and abs(_rel(sol.objective, ref.objective)) <= 1e-12

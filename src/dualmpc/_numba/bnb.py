@@ -839,6 +839,9 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
     failed = 0
     upper = np.inf
     lower, code = _dir_relax(f, lb, ub, D, k, m, nc, ns, ya, yb, v, cgap)
+    if code == 1 and m == 0:  # a box is never empty: the relaxation's solver failed
+        code = 2
+        lower = -np.inf
     if code == 1:
         info[0] = np.nan
         info[1] = np.inf

@@ -23,6 +23,7 @@ from numba import njit
 
 from dualmpc._codes import (
     BNB_GAP_TOL,
+    BNB_NODE_LIMIT,
     CERTIFY_TOL,
     ERR_BELIEF,
     ERR_NONCONVEX,
@@ -374,8 +375,9 @@ def learn_kernel(
                     Hq, fq, lb, ub, stq, True, todo_lam, n_lam, S, pd_tol, tol, max_iter, max_enum, True,
                     nonconvex_code == 1, False, True, uq, objs, stas, pas, kkts, lams, its, codes, stq,
                 )  # fmt: skip
-            for q in range(1, 3):
-                # a non-convex dual QP above the enumeration size: branch and bound, its gap and nodes recorded
+            for q in range(nq):
+                # a non-convex QP above the enumeration size (the dual ones; the others only when ill-conditioned
+                # enough to fail the convexity test): branch and bound, the dual ones' gap and nodes recorded
                 gq = 0.0
                 nq_ = 0.0
                 if codes[q] == ERR_TOO_LARGE:
@@ -394,9 +396,10 @@ def learn_kernel(
                     codes[q] = ERR_NONE
                     gq = max(0.0, (Jq - min(binfo[B_LOWER], Jq)) / max(1.0, abs(Jq)))
                     nq_ = binfo[B_NODES]
-                scal[I_STAT_DU if q == 1 else I_STAT_DE, pr, t] = stas[q]
-                scal[I_GAP_DU if q == 1 else I_GAP_DE, pr, t] = gq
-                scal[I_NODES_DU if q == 1 else I_NODES_DE, pr, t] = nq_
+                if q == 1 or q == 2:
+                    scal[I_STAT_DU if q == 1 else I_STAT_DE, pr, t] = stas[q]
+                    scal[I_GAP_DU if q == 1 else I_GAP_DE, pr, t] = gq
+                    scal[I_NODES_DU if q == 1 else I_NODES_DE, pr, t] = nq_
             # their residuals and errors, in the order CE, dual, dual at (1 + eps) Sigma, oracle, Thompson
             kmax = kkts[0]
             if stas[0] == STATUS_FAILED:
@@ -659,6 +662,7 @@ def post_kernel(
         f = f2[0]
         u2 = np.empty((1, k))
         u = u2[0]
+        hub, binfo = np.empty(k), np.empty(N_INFO)  # of the branch and bound (an ill-conditioned QP)
         st = np.zeros((1, k), dtype=np.int8)
         x = np.empty(n)
         xn = np.empty(n)
@@ -694,8 +698,18 @@ def post_kernel(
                     H3, f2, lb, ub, st, True, todo, 1, S, PD_TOL, CERTIFY_TOL, max(10, 2 * k), MAX_ENUM_SIZE, False,
                     False, False, True, u2, obj, sta, pa, kkt, lam, its, code, st,
                 )  # fmt: skip
+                if code[0] == ERR_TOO_LARGE:  # too ill-conditioned for the convexity test: as solve_box_qp does
+                    sta[0] = bnb_solve(
+                        H3[0], f2[0], lb[0], ub[0], BNB_GAP_TOL, BNB_NODE_LIMIT, PD_TOL, CERTIFY_TOL, u, binfo
+                    )
+                    _matvec(H3, 0, k, u, hub)
+                    if not _residual(f2, lb, ub, 0, k, u, hub) <= CERTIFY_TOL:
+                        sta[0] = STATUS_FAILED
+                    for i in range(k):
+                        st[0, i] = -1 if u[i] <= lb[0, i] else (1 if u[i] >= ub[0, i] else 0)
+                    code[0] = ERR_NONE
                 if sta[0] == STATUS_FAILED:
-                    err[pr] = ERR_UNCERTIFIED if code[0] == ERR_NONE else ERR_TOO_LARGE
+                    err[pr] = ERR_UNCERTIFIED
             stg = 0.0
             for i in range(n):
                 for j in range(n):

@@ -109,9 +109,11 @@ def _raise_kernel_error(err: NDArray[np.int8], spec: LearningSpec, xs: F64) -> N
             f"alpha: expected alpha below the largest value that keeps the dual QP convex (nonconvex='raise'), "
             f"found alpha = {spec.alpha:g} with a non-convex dual QP; use nonconvex='global' (exact) or 'clip'"
         )
-    if C.ERR_TOO_LARGE in codes:
+    if C.ERR_TOO_LARGE in codes:  # only a QP the compiled kernel could not hand to branch and bound
         raise ProblemTooLargeError(
-            f"N * m: expected at most 12 decision variables for the exact non-convex path, found {spec.cost.N * spec.cost.m}"
+            f"cost.N: expected a horizon whose non-convex dual QPs the compiled kernel can solve, found N = "
+            f"{spec.cost.N} (N * m = {spec.cost.N * spec.cost.m} inputs) with study.alpha = {spec.alpha:g}; run it "
+            "with backend='numpy', shorten cost.N, lower study.alpha or set study.nonconvex = 'clip'"
         )
     if C.ERR_BELIEF in codes:
         raise UncertifiedSolutionError(
