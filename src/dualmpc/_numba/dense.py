@@ -102,57 +102,22 @@ def init_work(work, k, m, tol, pd_tol, max_iter):  # pragma: no cover - compiled
 
 
 # ----------------------------------------------------------------------------------------------------------------------
-# Performance notes. fastmath is off (reproducible bits), so LLVM keeps every floating-point sum in its written order
-# and cannot vectorise a dot product: a k-term dot product is a chain of k dependent additions. The loops below are
-# therefore written as axpy's (the outer loop over the summation index, the inner over independent results), which
-# keeps each sum's order -- the same bits as the textbook loops -- while the inner loop has no dependency chain.
-# The basis is stored transposed, ``JT[c, :] = J[:, c]``: the Givens rotations and ``z = J_2 J_2' n`` then run
-# along contiguous rows. ``GT = G'`` (copied once per solve) makes the products ``G x`` contiguous axpy's.
+# Performance notes. The solver is one function, :func:`_solve_block`, that loops over problems ``a0 .. a1 - 1`` of
+# batch arrays and indexes them directly (``H[b, i, j]``): in numba every array argument of a call (inlined or not)
+# costs an atomic reference-count increment and decrement, contended when two threads share the batch arrays, so
+# nothing inside the loop over problems passes them to a function. The scratch (L', J', R, G', vectors) is one
+# float64 array ``work`` addressed by offsets (no views, which cost the same counting); the helpers below take only
+# ``work`` (per thread, so its counting is uncontended) and serve the paths that run once or twice per problem (the
+# warm start, the equality-constrained refinement, drops of the refinement); the iteration itself is written out.
+#
+# fastmath is off (reproducible bits), so LLVM keeps every floating-point sum in its written order and cannot
+# vectorise a dot product: a k-term dot product is a chain of k dependent additions. The loops are therefore written
+# as axpy's (the outer loop over the summation index, the inner over independent results), which keeps each sum's
+# order while the inner loop has no dependency chain. The basis is stored transposed, ``JT[c, :] = J[:, c]``: the
+# Givens rotations and ``z = J_2 J_2' n`` then run along contiguous rows. ``GT = G'`` (copied once per solve) makes
+# the products ``G x`` contiguous axpy's. The slack of the constraint chosen as violated is the one the search
+# computed (the same bits as recomputing it), and the certificate reuses the search's ``G x`` of the final point.
 # ----------------------------------------------------------------------------------------------------------------------
-# constraints
-@njit(cache=True, nogil=True, inline="always")
-def _bval(i, k, lb, ub, h):  # pragma: no cover - compiled
-    if i < k:
-        return lb[i]
-    if i < 2 * k:
-        return -ub[i - k]
-    return -h[i - 2 * k]
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _ndot(i, k, G, x):  # pragma: no cover - compiled
-    """``n_i' x``."""
-    if i < k:
-        return x[i]
-    if i < 2 * k:
-        return -x[i - k]
-    r = i - 2 * k
-    s = 0.0
-    for j in range(k):
-        s -= G[r, j] * x[j]
-    return s
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _jtn(i, k, G, JT, d):  # pragma: no cover - compiled
-    """``d = J' n_i`` (a bound's: a row of J, no products)."""
-    if i < k:
-        for c in range(k):
-            d[c] = JT[c, i]
-    elif i < 2 * k:
-        for c in range(k):
-            d[c] = -JT[c, i - k]
-    else:
-        r = i - 2 * k
-        for c in range(k):
-            d[c] = 0.0
-        for j in range(k):
-            g = G[r, j]
-            if g != 0.0:
-                for c in range(k):
-                    d[c] -= g * JT[c, j]
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _norm(d, a, b):  # pragma: no cover - compiled
     s = 0.0
@@ -273,58 +238,603 @@ def _eqp_step(k, q, JT, R, g, e, x, uu, add, t1, t2, t5):  # pragma: no cover - 
         uu[c] = uu[c] + t1[c] if add else t1[c]
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _eqp(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5):  # pragma: no cover - compiled
-    """Minimiser and multipliers of the QP with the working set as equalities, refined once."""
-    for c in range(q):
-        t3[c] = _bval(act[c], k, lb, ub, h)
-    _eqp_step(k, q, JT, R, f, t3, x, uu, False, t1, t2, t5)
-    # residuals: t4 = H x + f - N_A uu, t3 = -(N_A' x - b_A)
-    for i in range(k):
-        t4[i] = f[i]
-    for j in range(k):
-        xj = x[j]
-        for i in range(k):
-            t4[i] += H[i, j] * xj
-    for c in range(q):
-        i = act[c]
-        w = uu[c]
-        if i < k:
-            t4[i] -= w
-        elif i < 2 * k:
-            t4[i - k] += w
+# ----------------------------------------------------------------------------------------------------------------------
+# the solver
+@njit(cache=True, nogil=True)
+def _solve_block(
+    H, f, lb, ub, G, h, warm, use_warm, a0, a1, u, zl, zu, y, active,
+    fzl, fzu, fy, objective, kkt, fres, fgap, status, iters, code, work, batch,
+):  # fmt: skip  # pragma: no cover - compiled
+    """Solve problems ``a0 .. a1 - 1`` of batch arrays (``H`` (nb, k, k), ``f`` (nb, k), ...) with one ``work``.
+
+    Each problem as :func:`dense_core` describes it (outputs in rows of ``u``, ``zl``, ``zu``, ``y``, ``active``,
+    the scalars in ``work``). ``use_warm``: copy ``warm[b]`` into ``active[b]`` and start from it, else the flag
+    ``work[QW_WARM]``. ``batch``: also store the results into ``fzl`` ... ``code`` as :func:`dense_range`
+    describes and return the FLAG_* bits; else (one problem, the other outputs unused) return its code.
+    """
+    k = f.shape[1]
+    m = h.shape[1]
+    nc = 2 * k + m
+    tol = work[QW_TOL]
+    pd_tol = work[QW_PD_TOL]
+    max_iter = int(work[QW_MAX_ITER])
+    kk = k * k
+    o = QW_SCRATCH  # the views of work, made once per block (each view costs reference counting)
+    LT = work[o : o + kk].reshape((k, k))  # L' (upper triangular)
+    JT = work[o + kk : o + 2 * kk].reshape((k, k))  # J' (row c: column c of J)
+    R = work[o + 2 * kk : o + 3 * kk].reshape((k, k))
+    o += 3 * kk
+    GT = work[o : o + k * m].reshape((k, m))
+    o += k * m
+    x = work[o : o + k]
+    d = work[o + k : o + 2 * k]
+    z = work[o + 2 * k : o + 3 * k]
+    r = work[o + 3 * k : o + 4 * k]
+    uu = work[o + 4 * k : o + 5 * k]
+    act = work[o + 5 * k : o + 6 * k]  # ids of the working set (as floats)
+    t1 = work[o + 6 * k : o + 7 * k]
+    t2 = work[o + 7 * k : o + 8 * k]
+    t3 = work[o + 8 * k : o + 9 * k]
+    t4 = work[o + 9 * k : o + 10 * k]
+    t5 = work[o + 10 * k : o + 11 * k]
+    t6 = work[o + 11 * k : o + 12 * k]  # f (the helpers' g), then H x
+    o += 12 * k
+    gmax = work[o : o + m]  # row maxima of |G|
+    gx = work[o + m : o + 2 * m]  # G x
+    isact = work[o + 2 * m : o + 2 * m + nc]  # 1.0: in the working set
+    flags = 0
+    ret = ERR_NONE
+    for b in range(a0, a1):
+        if use_warm:
+            for i in range(k + m):
+                active[b, i] = warm[b, i]
+            is_warm = True
         else:
-            r = i - 2 * k
-            for j in range(k):
-                t4[j] += w * G[r, j]
-        t3[c] = -(_ndot(i, k, G, x) - _bval(i, k, lb, ub, h))
-    _eqp_step(k, q, JT, R, t4, t3, x, uu, True, t1, t2, t5)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact):  # pragma: no cover - compiled
-    """:func:`_eqp` on the working set, dropping constraints with negative multipliers (last first); returns q."""
-    while q > 0:
-        _eqp(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5)
-        neg = False
-        for c in range(q):
-            if not uu[c] >= 0.0:
-                neg = True
-        if not neg:
-            return q
-        for c in range(q - 1, -1, -1):
-            if not uu[c] >= 0.0:
-                isact[act[c]] = 0.0
-                q = _drop(k, q, JT, R, uu, act, c)
-    # the unconstrained minimiser -J J' f
-    _jt_times(k, JT, f, t1)
-    for i in range(k):
-        x[i] = 0.0
-    for c in range(k):
-        w = t1[c]
+            is_warm = work[QW_WARM] != 0.0
+        work[QW_WARM] = 0.0
+        work[QW_STATUS] = STATUS_FAILED
+        work[QW_ITERS] = 0.0
+        work[QW_KKT] = np.nan
+        work[QW_OBJECTIVE] = np.nan
+        work[QW_FARKAS_RES] = np.nan
+        work[QW_FARKAS_GAP] = np.nan
+        # Cholesky H = L L' with the pivot test of the convexity decision (L' stored; column j of L from its rows;
+        # the lower triangle of L' is never read)
+        hmax = 0.0
         for i in range(k):
-            x[i] -= JT[c, i] * w
-    return 0
+            for j in range(k):
+                hmax = max(hmax, abs(H[b, i, j]))
+        thr = pd_tol * max(1.0, hmax)
+        pmin = np.inf
+        convex = True
+        for j in range(k):
+            for i in range(j, k):
+                t1[i] = H[b, i, j]
+            for c in range(j):
+                ljc = LT[c, j]
+                for i in range(j, k):
+                    t1[i] -= LT[c, i] * ljc
+            s = t1[j]
+            pmin = min(pmin, s)
+            if not s > thr:
+                work[QW_LAM_PIVOT] = s / max(1.0, hmax)
+                convex = False
+                break
+            ljj = math.sqrt(s)
+            LT[j, j] = ljj
+            for i in range(j + 1, k):
+                LT[j, i] = t1[i] / ljj
+        if not convex:
+            c_b = ERR_NONCONVEX
+        else:
+            work[QW_LAM_PIVOT] = pmin / max(1.0, hmax)
+            # J = L^{-T} (upper triangular): L' J = I, row by row from the last (row i of J is column i of JT)
+            for i in range(k - 1, -1, -1):
+                for c in range(i, k):
+                    t1[c] = 0.0
+                t1[i] = 1.0
+                for j in range(i + 1, k):
+                    lji = LT[i, j]
+                    for c in range(i, k):
+                        t1[c] -= lji * JT[c, j]
+                lii = LT[i, i]
+                for c in range(i):
+                    JT[c, i] = 0.0
+                for c in range(i, k):
+                    JT[c, i] = t1[c] / lii
+            for i in range(k):
+                for j in range(k):
+                    R[i, j] = 0.0
+            for i in range(nc):
+                isact[i] = 0.0
+            for rr in range(m):
+                am = 0.0
+                for j in range(k):
+                    g = G[b, rr, j]
+                    GT[j, rr] = g
+                    am = max(am, abs(g))
+                gmax[rr] = am
+            for i in range(k):
+                t6[i] = f[b, i]
+            q = 0
+            if is_warm:
+                for pas in range(3):  # lower bounds, upper bounds, rows: the order of the reference
+                    for i in range(k if pas < 2 else m):
+                        if pas == 0:
+                            want = active[b, i] < 0
+                            cid = i
+                            bi = lb[b, i]
+                        elif pas == 1:
+                            want = active[b, i] > 0
+                            cid = k + i
+                            bi = -ub[b, i]
+                        else:
+                            want = active[b, k + i] != 0
+                            cid = 2 * k + i
+                            bi = -h[b, i]
+                        if not want or not math.isfinite(bi) or q >= k:
+                            continue
+                        # d = J' n_cid
+                        if cid < k:
+                            for c in range(k):
+                                d[c] = JT[c, cid]
+                        elif cid < 2 * k:
+                            for c in range(k):
+                                d[c] = -JT[c, cid - k]
+                        else:
+                            for c in range(k):
+                                d[c] = 0.0
+                            for j in range(k):
+                                g = G[b, i, j]
+                                if g != 0.0:
+                                    for c in range(k):
+                                        d[c] -= g * JT[c, j]
+                        if _norm(d, q, k) > QP_DEP_TOL * _norm(d, 0, k):
+                            act[q] = cid
+                            q = _add(k, q, JT, R, d)
+            for c in range(q):
+                isact[int(act[c])] = 1.0
+            it = 0
+            st = STATUS_FAILED
+            polished = False
+            do_polish = True  # the first: the working set's equality QP (not counted in npolish)
+            npolish = 0
+            p = -1
+            while True:
+                if do_polish:
+                    # the minimiser of the working set as equalities, refined once; drop negative multipliers
+                    # (last first) and repeat; none left: the unconstrained minimiser -J J' f
+                    do_polish = False
+                    polished = True
+                    while q > 0:
+                        for c in range(q):
+                            i = int(act[c])
+                            if i < k:
+                                t3[c] = lb[b, i]
+                            elif i < 2 * k:
+                                t3[c] = -ub[b, i - k]
+                            else:
+                                t3[c] = -h[b, i - 2 * k]
+                        _eqp_step(k, q, JT, R, t6, t3, x, uu, False, t1, t2, t5)
+                        # residuals: t4 = H x + f - N_A uu, t3 = -(N_A' x - b_A)
+                        for i in range(k):
+                            t4[i] = f[b, i]
+                        for j in range(k):
+                            xj = x[j]
+                            for i in range(k):
+                                t4[i] += H[b, i, j] * xj
+                        for c in range(q):
+                            i = int(act[c])
+                            w = uu[c]
+                            if i < k:
+                                t4[i] -= w
+                                nx = x[i]
+                                bv = lb[b, i]
+                            elif i < 2 * k:
+                                t4[i - k] += w
+                                nx = -x[i - k]
+                                bv = -ub[b, i - k]
+                            else:
+                                rw = i - 2 * k
+                                nx = 0.0
+                                for j in range(k):
+                                    g = G[b, rw, j]
+                                    t4[j] += w * g
+                                    nx -= g * x[j]
+                                bv = -h[b, rw]
+                            t3[c] = -(nx - bv)
+                        _eqp_step(k, q, JT, R, t4, t3, x, uu, True, t1, t2, t5)
+                        neg = False
+                        for c in range(q):
+                            if not uu[c] >= 0.0:
+                                neg = True
+                        if not neg:
+                            break
+                        for c in range(q - 1, -1, -1):
+                            if not uu[c] >= 0.0:
+                                isact[int(act[c])] = 0.0
+                                q = _drop(k, q, JT, R, uu, act, c)
+                    if q == 0:
+                        for c in range(k):
+                            t1[c] = 0.0
+                        for i in range(k):
+                            fi = f[b, i]
+                            for c in range(k):
+                                t1[c] += JT[c, i] * fi
+                        for i in range(k):
+                            x[i] = 0.0
+                        for c in range(k):
+                            w = t1[c]
+                            for i in range(k):
+                                x[i] -= JT[c, i] * w
+                # the most violated constraint (relative), not in the working set
+                xmax = 0.0
+                for i in range(k):
+                    xmax = max(xmax, abs(x[i]))
+                for rr in range(m):
+                    gx[rr] = 0.0
+                for j in range(k):
+                    xj = x[j]
+                    for rr in range(m):
+                        gx[rr] += GT[j, rr] * xj  # G x, each sum in the order of n_i' x
+                p = -1
+                best = np.inf
+                sp = 0.0
+                for i in range(nc):
+                    if isact[i] != 0.0:
+                        continue
+                    if i < k:
+                        bi = lb[b, i]
+                        if not math.isfinite(bi):
+                            continue
+                        am = 1.0
+                        si = x[i] - bi
+                    elif i < 2 * k:
+                        bi = -ub[b, i - k]
+                        if not math.isfinite(bi):
+                            continue
+                        am = 1.0
+                        si = -x[i - k] - bi
+                    else:
+                        rr = i - 2 * k
+                        bi = -h[b, rr]
+                        if not math.isfinite(bi):
+                            continue
+                        am = gmax[rr]
+                        si = h[b, rr] - gx[rr]  # (-G x) - (-h), the same bits
+                    scale = 1.0 + abs(bi) + am * xmax
+                    if si < -QP_VIOL_TOL * scale:
+                        rel = si / scale
+                        if rel < best:
+                            best = rel
+                            p = i
+                            sp = si  # n_p' x - b_p
+                if p < 0:
+                    if polished or npolish >= _MAX_POLISH:
+                        st = STATUS_OPTIMAL
+                        break
+                    do_polish = True
+                    npolish += 1
+                    continue
+                polished = False
+                up = 0.0
+                done = False
+                infeasible = False
+                pr = p - 2 * k  # the row of p (when p >= 2k)
+                while not done:
+                    if it >= max_iter:
+                        break
+                    it += 1
+                    # d = J' n_p (a bound's: a row of J, no products)
+                    if p < k:
+                        for c in range(k):
+                            d[c] = JT[c, p]
+                    elif p < 2 * k:
+                        for c in range(k):
+                            d[c] = -JT[c, p - k]
+                    else:
+                        for c in range(k):
+                            d[c] = 0.0
+                        for j in range(k):
+                            g = G[b, pr, j]
+                            if g != 0.0:
+                                for c in range(k):
+                                    d[c] -= g * JT[c, j]
+                    # r = R^{-1} d_1 and the step length of the multipliers
+                    for i in range(q - 1, -1, -1):
+                        s = d[i]
+                        for j in range(i + 1, q):
+                            s -= R[i, j] * r[j]
+                        r[i] = s / R[i, i]
+                    rm = 0.0
+                    for c in range(q):
+                        rm = max(rm, abs(r[c]))
+                    rthr = _STEP_TOL * max(1.0, rm)
+                    tp = np.inf
+                    l = -1
+                    for c in range(q):
+                        rv = r[c]
+                        if rv > rthr and uu[c] / rv < tp:
+                            tp = uu[c] / rv
+                            l = c
+                    s2 = 0.0
+                    for i in range(q, k):
+                        s2 += d[i] * d[i]
+                    s1 = 0.0
+                    for i in range(k):
+                        s1 += d[i] * d[i]
+                    dep = math.sqrt(s2) <= QP_DEP_TOL * math.sqrt(s1)
+                    tf = np.inf
+                    if not dep:
+                        # z = J_2 d_2, the primal step, and its step length
+                        for i in range(k):
+                            z[i] = 0.0
+                        for c in range(q, k):
+                            w = d[c]
+                            for i in range(k):
+                                z[i] += JT[c, i] * w
+                        if p < k:
+                            nz = z[p]
+                        elif p < 2 * k:
+                            nz = -z[p - k]
+                        else:
+                            nz = 0.0
+                            for j in range(k):
+                                nz -= G[b, pr, j] * z[j]
+                        tf = -sp / nz
+                    if tp == np.inf and tf == np.inf:
+                        infeasible = True
+                        break
+                    t = min(tp, tf)
+                    if tf < np.inf:
+                        for i in range(k):
+                            x[i] += t * z[i]
+                    for c in range(q):
+                        uu[c] -= t * r[c]
+                    up += t
+                    if tf <= tp:
+                        # add p: rotate d_2 onto its first entry (d = J' n_p still: J unchanged since)
+                        act[q] = p
+                        uu[q] = up
+                        isact[p] = 1.0
+                        for j in range(k - 1, q, -1):
+                            dj = d[j]
+                            if dj == 0.0:
+                                continue
+                            dp = d[j - 1]
+                            hyp = math.hypot(dp, dj)
+                            cs = dp / hyp
+                            sn = dj / hyp
+                            d[j - 1] = hyp
+                            d[j] = 0.0
+                            for i in range(k):
+                                ja = JT[j - 1, i]
+                                jb = JT[j, i]
+                                JT[j - 1, i] = cs * ja + sn * jb
+                                JT[j, i] = -sn * ja + cs * jb
+                        for i in range(q + 1):
+                            R[i, q] = d[i]
+                        q += 1
+                        done = True
+                    else:
+                        # drop position l: shift R's columns, multipliers and ids left, restore the triangle
+                        isact[int(act[l])] = 0.0
+                        for i in range(q):
+                            for c in range(l, q - 1):
+                                R[i, c] = R[i, c + 1]
+                            R[i, q - 1] = 0.0
+                        for c in range(l, q - 1):
+                            uu[c] = uu[c + 1]
+                            act[c] = act[c + 1]
+                        for j in range(l, q - 1):
+                            x1 = R[j, j]
+                            x2 = R[j + 1, j]
+                            if x2 == 0.0:
+                                continue
+                            hyp = math.hypot(x1, x2)
+                            cs = x1 / hyp
+                            sn = x2 / hyp
+                            for col in range(j, q - 1):
+                                x1 = R[j, col]
+                                x2 = R[j + 1, col]
+                                R[j, col] = cs * x1 + sn * x2
+                                R[j + 1, col] = -sn * x1 + cs * x2
+                            R[j + 1, j] = 0.0
+                            for i in range(k):
+                                ja = JT[j, i]
+                                jb = JT[j + 1, i]
+                                JT[j, i] = cs * ja + sn * jb
+                                JT[j + 1, i] = -sn * ja + cs * jb
+                        q -= 1
+                        if p < k:
+                            sp = x[p] - lb[b, p]
+                        elif p < 2 * k:
+                            sp = -x[p - k] - (-ub[b, p - k])
+                        else:
+                            s = 0.0
+                            for j in range(k):
+                                s -= G[b, pr, j] * x[j]
+                            sp = s - (-h[b, pr])
+                if infeasible:
+                    st = STATUS_INFEASIBLE
+                    break
+                if not done:
+                    break
+            work[QW_ITERS] = it
+            # outputs: the working set, multipliers or certificate
+            for i in range(k + m):
+                active[b, i] = 0
+            for c in range(q):
+                i = int(act[c])
+                if i < k:
+                    active[b, i] = -1
+                else:
+                    active[b, i - k] = 1
+            for i in range(k):
+                zl[b, i] = 0.0
+                zu[b, i] = 0.0
+            for j in range(m):
+                y[b, j] = 0.0
+            if st == STATUS_INFEASIBLE:
+                for c in range(q + 1):
+                    i = p if c == q else int(act[c])
+                    lam = 1.0 if c == q else max(-r[c], 0.0)
+                    if i < k:
+                        zl[b, i] = lam
+                    elif i < 2 * k:
+                        zu[b, i - k] = lam
+                    else:
+                        y[b, i - 2 * k] = lam
+                for i in range(k):
+                    u[b, i] = np.nan
+                fr, fg = farkas_residual(lb[b], ub[b], G[b], h[b], y[b], zl[b], zu[b], t1)
+                work[QW_FARKAS_RES] = fr
+                work[QW_FARKAS_GAP] = fg
+                if fr <= tol and fg < -QP_FARKAS_GAP_TOL:
+                    work[QW_STATUS] = STATUS_INFEASIBLE
+                    c_b = ERR_NONE
+                else:
+                    c_b = ERR_UNCERTIFIED
+            elif st != STATUS_OPTIMAL:  # the iteration cap
+                for i in range(k):
+                    u[b, i] = zl[b, i] = zu[b, i] = np.nan
+                for j in range(m):
+                    y[b, j] = np.nan
+                c_b = ERR_UNCERTIFIED
+            else:
+                for c in range(q):
+                    i = int(act[c])
+                    lam = max(uu[c], 0.0)
+                    if i < k:
+                        zl[b, i] = lam
+                    elif i < 2 * k:
+                        zu[b, i - k] = lam
+                    else:
+                        y[b, i - 2 * k] = lam
+                for i in range(k):
+                    t6[i] = 0.0
+                for j in range(k):
+                    xj = x[j]
+                    for i in range(k):
+                        t6[i] += H[b, i, j] * xj  # H x
+                J0 = 0.0
+                for i in range(k):
+                    xi = x[i]
+                    u[b, i] = xi
+                    J0 += xi * (0.5 * t6[i] + f[b, i])
+                # the relative KKT residual (kkt_residual's operations in its order, so its bits), with H x and
+                # G x (the search's, of this x) at hand
+                for i in range(k):
+                    t2[i] = 0.0
+                for rr in range(m):
+                    yr = y[b, rr]
+                    for i in range(k):
+                        t2[i] += G[b, rr, i] * yr  # G' y
+                fmax = humax = gymax = zlmax = zumax = 0.0
+                for i in range(k):
+                    s = t6[i]
+                    g = t2[i]
+                    humax = max(humax, abs(s))
+                    gymax = max(gymax, abs(g))
+                    fmax = max(fmax, abs(f[b, i]))
+                    zlmax = max(zlmax, abs(zl[b, i]))
+                    zumax = max(zumax, abs(zu[b, i]))
+                    t1[i] = s + f[b, i] - zl[b, i] + zu[b, i] + g
+                sigma = 1.0 + fmax + humax + gymax + zlmax + zumax
+                res = 0.0
+                for i in range(k):
+                    t = abs(t1[i]) / sigma
+                    if not t <= res:
+                        res = t  # NaN kept
+                    if res != res:
+                        break
+                if res == res:
+                    for i in range(nc):
+                        if i < k:
+                            lam = zl[b, i]
+                            cc = -lb[b, i]
+                            slack = x[i] - lb[b, i]
+                            am = 1.0
+                        elif i < 2 * k:
+                            lam = zu[b, i - k]
+                            cc = ub[b, i - k]
+                            slack = ub[b, i - k] - x[i - k]
+                            am = 1.0
+                        else:
+                            rr = i - 2 * k
+                            lam = y[b, rr]
+                            cc = h[b, rr]
+                            am = gmax[rr]
+                            slack = cc - gx[rr]
+                        lr = abs(lam) / sigma
+                        t = max(-lam, 0.0) / sigma
+                        if lam != lam:
+                            res = np.nan
+                            break
+                        if math.isinf(cc):
+                            t = max(t, lr)
+                        else:
+                            scale = 1.0 + abs(cc) + am * xmax
+                            if slack != slack:
+                                res = np.nan
+                                break
+                            t = max(t, max(-slack, 0.0) / scale)
+                            t = max(t, min(lr, abs(slack) / scale))
+                        if t > res:
+                            res = t
+                work[QW_KKT] = res
+                work[QW_OBJECTIVE] = J0
+                if res <= tol:
+                    work[QW_STATUS] = STATUS_OPTIMAL
+                    c_b = ERR_NONE
+                else:
+                    c_b = ERR_UNCERTIFIED
+        ret = c_b
+        if batch:
+            code[b] = c_b
+            sb = int(work[QW_STATUS])
+            status[b] = sb
+            iters[b] = int(work[QW_ITERS])
+            objective[b] = work[QW_OBJECTIVE]
+            kkt[b] = work[QW_KKT]
+            fres[b] = work[QW_FARKAS_RES]
+            fgap[b] = work[QW_FARKAS_GAP]
+            if c_b == ERR_NONCONVEX:
+                flags |= FLAG_NONCONVEX
+                for i in range(k):
+                    u[b, i] = zl[b, i] = zu[b, i] = np.nan
+                for j in range(m):
+                    y[b, j] = np.nan
+            if sb == STATUS_FAILED:
+                flags |= FLAG_FAILED
+            if fres[b] == fres[b]:  # infeasibility detected (certified or not): the certificate
+                for i in range(k):
+                    fzl[b, i] = zl[b, i]
+                    fzu[b, i] = zu[b, i]
+                    zl[b, i] = zu[b, i] = np.nan
+                for j in range(m):
+                    fy[b, j] = y[b, j]
+                    y[b, j] = np.nan
+            else:
+                for i in range(k):
+                    fzl[b, i] = fzu[b, i] = 0.0
+                for j in range(m):
+                    fy[b, j] = 0.0
+    return flags if batch else ret
+
+
+@njit(cache=True, nogil=True)
+def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
+    """Solve one QP (nothing checked); see the module notes for the arguments and results."""
+    k = f.shape[0]
+    m = h.shape[0]
+    a2 = active.reshape((1, k + m))
+    u2 = u.reshape((1, k))
+    return _solve_block(
+        H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), G.reshape((1, m, k)),
+        h.reshape((1, m)), a2, False, 0, 1, u2, zl.reshape((1, k)), zu.reshape((1, k)),
+        y.reshape((1, m)), a2, u2, u2, u2, work, work, work, work, active, active, active, work, False,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -446,365 +956,6 @@ def farkas_residual(lb, ub, G, h, y, zl, zu, tmp):  # pragma: no cover - compile
 
 
 @njit(cache=True, nogil=True)
-def _kkt_fast(H, f, lb, ub, G, GT, h, x, zl, zu, y, hx, gx, gmax, t1, t2):  # pragma: no cover - compiled
-    """:func:`kkt_residual` (the same operations in the same order, so the same bits) with ``hx = H x`` and
-    ``gmax`` (row maxima of ``|G|``) given; ``gx``, ``t1``, ``t2``: scratch."""
-    k = f.shape[0]
-    m = h.shape[0]
-    for i in range(k):
-        t2[i] = 0.0
-    for r in range(m):
-        yr = y[r]
-        for i in range(k):
-            t2[i] += G[r, i] * yr  # G' y
-    for r in range(m):
-        gx[r] = 0.0
-    for j in range(k):
-        xj = x[j]
-        for r in range(m):
-            gx[r] += GT[j, r] * xj  # G x
-    fmax = humax = gymax = zlmax = zumax = xmax = 0.0
-    for i in range(k):
-        s = hx[i]
-        g = t2[i]
-        humax = max(humax, abs(s))
-        gymax = max(gymax, abs(g))
-        fmax = max(fmax, abs(f[i]))
-        zlmax = max(zlmax, abs(zl[i]))
-        zumax = max(zumax, abs(zu[i]))
-        xmax = max(xmax, abs(x[i]))
-        t1[i] = s + f[i] - zl[i] + zu[i] + g
-    sigma = 1.0 + fmax + humax + gymax + zlmax + zumax
-    res = 0.0
-    for i in range(k):
-        t = abs(t1[i]) / sigma
-        if not t <= res:
-            res = t  # NaN kept
-        if res != res:
-            return np.nan
-    for i in range(2 * k + m):
-        if i < k:
-            lam = zl[i]
-            c = -lb[i]
-            slack = x[i] - lb[i]
-            am = 1.0
-        elif i < 2 * k:
-            lam = zu[i - k]
-            c = ub[i - k]
-            slack = ub[i - k] - x[i - k]
-            am = 1.0
-        else:
-            r = i - 2 * k
-            lam = y[r]
-            c = h[r]
-            am = gmax[r]
-            slack = c - gx[r]
-        lr = abs(lam) / sigma
-        t = max(-lam, 0.0) / sigma
-        if lam != lam:
-            return np.nan
-        if math.isinf(c):
-            t = max(t, lr)
-        else:
-            scale = 1.0 + abs(c) + am * xmax
-            if slack != slack:
-                return np.nan
-            t = max(t, max(-slack, 0.0) / scale)
-            t = max(t, min(lr, abs(slack) / scale))
-        if t > res:
-            res = t
-    return res
-
-
-# ----------------------------------------------------------------------------------------------------------------------
-# the solver
-@njit(cache=True, nogil=True)
-def dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
-    """Solve one QP (nothing checked); see the module notes for the arguments and results."""
-    k = f.shape[0]
-    m = h.shape[0]
-    nc = 2 * k + m
-    tol = work[QW_TOL]
-    max_iter = int(work[QW_MAX_ITER])
-    warm = work[QW_WARM] != 0.0
-    work[QW_WARM] = 0.0
-    kk = k * k
-    o = QW_SCRATCH
-    LT = work[o : o + kk].reshape((k, k))  # L' (upper triangular)
-    JT = work[o + kk : o + 2 * kk].reshape((k, k))  # J' (row c: column c of J)
-    R = work[o + 2 * kk : o + 3 * kk].reshape((k, k))
-    o += 3 * kk
-    GT = work[o : o + k * m].reshape((k, m))
-    o += k * m
-    x = work[o : o + k]
-    d = work[o + k : o + 2 * k]
-    z = work[o + 2 * k : o + 3 * k]
-    r = work[o + 3 * k : o + 4 * k]
-    uu = work[o + 4 * k : o + 5 * k]
-    act = work[o + 5 * k : o + 6 * k].view(np.int64)  # ids of the working set
-    t1 = work[o + 6 * k : o + 7 * k]
-    t2 = work[o + 7 * k : o + 8 * k]
-    t3 = work[o + 8 * k : o + 9 * k]
-    t4 = work[o + 9 * k : o + 10 * k]
-    t5 = work[o + 10 * k : o + 11 * k]
-    t6 = work[o + 11 * k : o + 12 * k]
-    o += 12 * k
-    gmax = work[o : o + m]
-    gx = work[o + m : o + 2 * m]
-    o += 2 * m
-    isact = work[o : o + nc]
-    lamf = work[o + nc : o + 2 * nc]
-    work[QW_STATUS] = STATUS_FAILED
-    work[QW_ITERS] = 0.0
-    work[QW_KKT] = np.nan
-    work[QW_OBJECTIVE] = np.nan
-    work[QW_FARKAS_RES] = np.nan
-    work[QW_FARKAS_GAP] = np.nan
-    # Cholesky H = L L' with the pivot test of the convexity decision (L' stored; column j of L from its rows)
-    hmax = 0.0
-    for i in range(k):
-        for j in range(k):
-            hmax = max(hmax, abs(H[i, j]))
-    thr = work[QW_PD_TOL] * max(1.0, hmax)
-    pmin = np.inf
-    for j in range(k):
-        for i in range(j, k):
-            t1[i] = H[i, j]
-        for c in range(j):
-            ljc = LT[c, j]
-            for i in range(j, k):
-                t1[i] -= LT[c, i] * ljc
-        s = t1[j]
-        pmin = min(pmin, s)
-        if not s > thr:
-            work[QW_LAM_PIVOT] = s / max(1.0, hmax)
-            return ERR_NONCONVEX
-        ljj = math.sqrt(s)
-        LT[j, j] = ljj
-        for i in range(j + 1, k):
-            LT[j, i] = t1[i] / ljj
-        for i in range(j):
-            LT[j, i] = 0.0
-    work[QW_LAM_PIVOT] = pmin / max(1.0, hmax)
-    # J = L^{-T} (upper triangular): L' J = I, row by row from the last (row i of J is column i of JT)
-    for i in range(k - 1, -1, -1):
-        for c in range(i, k):
-            t1[c] = 0.0
-        t1[i] = 1.0
-        for j in range(i + 1, k):
-            lji = LT[i, j]
-            for c in range(i, k):
-                t1[c] -= lji * JT[c, j]
-        lii = LT[i, i]
-        for c in range(i):
-            JT[c, i] = 0.0
-        for c in range(i, k):
-            JT[c, i] = t1[c] / lii
-    for i in range(k):
-        for j in range(k):
-            R[i, j] = 0.0
-    for i in range(nc):
-        isact[i] = 0.0
-    for rr in range(m):
-        am = 0.0
-        for j in range(k):
-            g = G[rr, j]
-            GT[j, rr] = g
-            am = max(am, abs(g))
-        gmax[rr] = am
-    q = 0
-    if warm:
-        for pas in range(3):  # lower bounds, upper bounds, rows: the order of the reference
-            for i in range(k if pas < 2 else m):
-                if pas == 0:
-                    want = active[i] < 0
-                    cid = i
-                elif pas == 1:
-                    want = active[i] > 0
-                    cid = k + i
-                else:
-                    want = active[k + i] != 0
-                    cid = 2 * k + i
-                if not want or not math.isfinite(_bval(cid, k, lb, ub, h)) or q >= k:
-                    continue
-                _jtn(cid, k, G, JT, d)
-                if _norm(d, q, k) > QP_DEP_TOL * _norm(d, 0, k):
-                    act[q] = cid
-                    q = _add(k, q, JT, R, d)
-    for c in range(q):
-        isact[act[c]] = 1.0
-    q = _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact)
-    it = 0
-    status = STATUS_FAILED
-    polished = True
-    npolish = 0
-    p = -1
-    while True:
-        # the most violated constraint (relative), not in the working set
-        xmax = 0.0
-        for i in range(k):
-            xmax = max(xmax, abs(x[i]))
-        for rr in range(m):
-            gx[rr] = 0.0
-        for j in range(k):
-            xj = x[j]
-            for rr in range(m):
-                gx[rr] += GT[j, rr] * xj  # G x, each sum in the order of n_i' x
-        p = -1
-        best = np.inf
-        for i in range(nc):
-            if isact[i] != 0.0:
-                continue
-            if i < k:
-                bi = lb[i]
-                if not math.isfinite(bi):
-                    continue
-                am = 1.0
-                si = x[i] - bi
-            elif i < 2 * k:
-                bi = -ub[i - k]
-                if not math.isfinite(bi):
-                    continue
-                am = 1.0
-                si = -x[i - k] - bi
-            else:
-                rr = i - 2 * k
-                bi = -h[rr]
-                if not math.isfinite(bi):
-                    continue
-                am = gmax[rr]
-                si = h[rr] - gx[rr]  # (-G x) - (-h), the same bits
-            scale = 1.0 + abs(bi) + am * xmax
-            if si < -QP_VIOL_TOL * scale:
-                rel = si / scale
-                if rel < best:
-                    best = rel
-                    p = i
-        if p < 0:
-            if polished or npolish >= _MAX_POLISH:
-                status = STATUS_OPTIMAL
-                break
-            q = _polish(H, f, lb, ub, G, h, k, q, JT, R, act, x, uu, t1, t2, t3, t4, t5, isact)
-            polished = True
-            npolish += 1
-            continue
-        polished = False
-        up = 0.0
-        sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
-        done = False
-        infeasible = False
-        while not done:
-            if it >= max_iter:
-                break
-            it += 1
-            _jtn(p, k, G, JT, d)
-            for i in range(k):
-                z[i] = 0.0
-            for c in range(q, k):
-                w = d[c]
-                for i in range(k):
-                    z[i] += JT[c, i] * w
-            _back(R, q, d, r)
-            rm = 0.0
-            for c in range(q):
-                rm = max(rm, abs(r[c]))
-            rthr = _STEP_TOL * max(1.0, rm)
-            tp = np.inf
-            l = -1
-            for c in range(q):
-                if r[c] > rthr and uu[c] / r[c] < tp:
-                    tp = uu[c] / r[c]
-                    l = c
-            dep = _norm(d, q, k) <= QP_DEP_TOL * _norm(d, 0, k)
-            tf = np.inf
-            if not dep:
-                tf = -sp / _ndot(p, k, G, z)
-            if tp == np.inf and tf == np.inf:
-                infeasible = True
-                break
-            t = min(tp, tf)
-            if tf < np.inf:
-                for i in range(k):
-                    x[i] += t * z[i]
-            for c in range(q):
-                uu[c] -= t * r[c]
-            up += t
-            if tf <= tp:
-                act[q] = p
-                uu[q] = up
-                isact[p] = 1.0
-                q = _add(k, q, JT, R, d)  # d = J' n_p still (J unchanged since)
-                done = True
-            else:
-                isact[act[l]] = 0.0
-                q = _drop(k, q, JT, R, uu, act, l)
-                sp = _ndot(p, k, G, x) - _bval(p, k, lb, ub, h)
-        if infeasible:
-            status = STATUS_INFEASIBLE
-            break
-        if not done:
-            break
-    work[QW_ITERS] = it
-    # outputs: the working set, multipliers or certificate
-    for i in range(k + m):
-        active[i] = 0
-    for c in range(q):
-        i = act[c]
-        if i < k:
-            active[i] = -1
-        else:
-            active[i - k] = 1
-    for i in range(nc):
-        lamf[i] = 0.0
-    if status == STATUS_INFEASIBLE:
-        lamf[p] = 1.0
-        for c in range(q):
-            lamf[act[c]] = max(-r[c], 0.0)
-        for i in range(k):
-            zl[i] = lamf[i]
-            zu[i] = lamf[k + i]
-            u[i] = np.nan
-        for j in range(m):
-            y[j] = lamf[2 * k + j]
-        fr, fg = farkas_residual(lb, ub, G, h, y, zl, zu, t1)
-        work[QW_FARKAS_RES] = fr
-        work[QW_FARKAS_GAP] = fg
-        if fr <= tol and fg < -QP_FARKAS_GAP_TOL:
-            work[QW_STATUS] = STATUS_INFEASIBLE
-            return ERR_NONE
-        return ERR_UNCERTIFIED
-    if status != STATUS_OPTIMAL:  # the iteration cap
-        for i in range(k):
-            u[i] = zl[i] = zu[i] = np.nan
-        for j in range(m):
-            y[j] = np.nan
-        return ERR_UNCERTIFIED
-    for c in range(q):
-        lamf[act[c]] = max(uu[c], 0.0)
-    for i in range(k):
-        t6[i] = 0.0
-    for j in range(k):
-        xj = x[j]
-        for i in range(k):
-            t6[i] += H[i, j] * xj  # H x
-    J0 = 0.0
-    for i in range(k):
-        u[i] = x[i]
-        zl[i] = lamf[i]
-        zu[i] = lamf[k + i]
-        J0 += x[i] * (0.5 * t6[i] + f[i])
-    for j in range(m):
-        y[j] = lamf[2 * k + j]
-    res = _kkt_fast(H, f, lb, ub, G, GT, h, u, zl, zu, y, t6, gx, gmax, t1, t2)
-    work[QW_KKT] = res
-    work[QW_OBJECTIVE] = J0
-    if res <= tol:
-        work[QW_STATUS] = STATUS_OPTIMAL
-        return ERR_NONE
-    return ERR_UNCERTIFIED
-
-
-@njit(cache=True, nogil=True)
 def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
     """:func:`dense_core` after checking the arguments against ``work`` (sizes) and the data.
 
@@ -887,42 +1038,9 @@ def dense_range(
     """
     k = f.shape[1]
     m = h.shape[1]
-    work = np.zeros(work_size(k, m))
+    work = np.empty(work_size(k, m))
     init_work(work, k, m, tol, pd_tol, max_iter)
-    flags = 0
-    for b in range(a0, a1):
-        if use_warm:
-            for i in range(k + m):
-                active[b, i] = warm[b, i]
-            work[QW_WARM] = 1.0
-        c = dense_core(H[b], f[b], lb[b], ub[b], G[b], h[b], u[b], zl[b], zu[b], y[b], active[b], work)
-        code[b] = c
-        st = int(work[QW_STATUS])
-        status[b] = st
-        iters[b] = int(work[QW_ITERS])
-        objective[b] = work[QW_OBJECTIVE]
-        kkt[b] = work[QW_KKT]
-        fres[b] = work[QW_FARKAS_RES]
-        fgap[b] = work[QW_FARKAS_GAP]
-        if c == ERR_NONCONVEX:
-            flags |= FLAG_NONCONVEX
-            for i in range(k):
-                u[b, i] = zl[b, i] = zu[b, i] = np.nan
-            for j in range(m):
-                y[b, j] = np.nan
-        if st == STATUS_FAILED:
-            flags |= FLAG_FAILED
-        if fres[b] == fres[b]:  # infeasibility detected (certified or not): the certificate
-            for i in range(k):
-                fzl[b, i] = zl[b, i]
-                fzu[b, i] = zu[b, i]
-                zl[b, i] = zu[b, i] = np.nan
-            for j in range(m):
-                fy[b, j] = y[b, j]
-                y[b, j] = np.nan
-        else:
-            for i in range(k):
-                fzl[b, i] = fzu[b, i] = 0.0
-            for j in range(m):
-                fy[b, j] = 0.0
-    return flags
+    return _solve_block(
+        H, f, lb, ub, G, h, warm, use_warm, a0, a1, u, zl, zu, y, active,
+        fzl, fzu, fy, objective, kkt, fres, fgap, status, iters, code, work, True,
+    )  # fmt: skip
