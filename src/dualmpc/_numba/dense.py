@@ -105,10 +105,13 @@ def init_work(work, k, m, tol, pd_tol, max_iter):  # pragma: no cover - compiled
 # Performance notes. The solver is one function, :func:`_solve_block`, that loops over problems ``a0 .. a1 - 1`` of
 # batch arrays and indexes them directly (``H[b, i, j]``): in numba every array argument of a call (inlined or not)
 # costs an atomic reference-count increment and decrement, contended when two threads share the batch arrays, so
-# nothing inside the loop over problems passes them to a function. The scratch (L', J', R, G', vectors) is one
-# float64 array ``work`` addressed by offsets (no views, which cost the same counting); the helpers below take only
-# ``work`` (per thread, so its counting is uncontended) and serve the paths that run once or twice per problem (the
-# warm start, the equality-constrained refinement, drops of the refinement); the iteration itself is written out.
+# nothing inside the loop over problems passes them to a function, and the iteration is written out. The scratch
+# (L', J', R, G', vectors) are views of ``work`` made once per block (not per problem); they are indexed from 0,
+# which matters: an index ``work[o + i]`` with a run-time offset keeps numba's negative-index wrap-around test in
+# every access and the loops scalar (about 1.5x slower here). The helpers take only views of ``work`` (per thread,
+# so their counting is uncontended) and serve the paths that run once or twice per problem (the warm start, the
+# equality-constrained refinement and its drops). Givens rotations take ``sqrt(a^2 + b^2)`` where that cannot
+# overflow or underflow (:func:`_hyp`) rather than ``math.hypot`` (a tenth of the solve): the same to rounding.
 #
 # fastmath is off (reproducible bits), so LLVM keeps every floating-point sum in its written order and cannot
 # vectorise a dot product: a k-term dot product is a chain of k dependent additions. The loops are therefore written
@@ -118,6 +121,16 @@ def init_work(work, k, m, tol, pd_tol, max_iter):  # pragma: no cover - compiled
 # the products ``G x`` contiguous axpy's. The slack of the constraint chosen as violated is the one the search
 # computed (the same bits as recomputing it), and the certificate reuses the search's ``G x`` of the final point.
 # ----------------------------------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True, inline="always")
+def _hyp(a, b):  # pragma: no cover - compiled
+    """``sqrt(a^2 + b^2)``: the square root of the sum where it cannot overflow or underflow, else ``math.hypot``
+    (which scales, at about 10 % of the whole solve when used for every rotation)."""
+    ss = a * a + b * b
+    if ss > 1e-300 and ss < 1e300:
+        return math.sqrt(ss)
+    return math.hypot(a, b)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _norm(d, a, b):  # pragma: no cover - compiled
     s = 0.0
@@ -144,7 +157,7 @@ def _add(k, q, JT, R, d):  # pragma: no cover - compiled
     for j in range(k - 1, q, -1):
         if d[j] == 0.0:
             continue
-        hyp = math.hypot(d[j - 1], d[j])
+        hyp = _hyp(d[j - 1], d[j])
         c = d[j - 1] / hyp
         s = d[j] / hyp
         d[j - 1] = hyp
@@ -170,7 +183,7 @@ def _drop(k, q, JT, R, u, act, l):  # pragma: no cover - compiled
         b = R[j + 1, j]
         if b == 0.0:
             continue
-        hyp = math.hypot(a, b)
+        hyp = _hyp(a, b)
         c = a / hyp
         s = b / hyp
         for col in range(j, q - 1):
@@ -602,7 +615,7 @@ def _solve_block(
                             if dj == 0.0:
                                 continue
                             dp = d[j - 1]
-                            hyp = math.hypot(dp, dj)
+                            hyp = _hyp(dp, dj)
                             cs = dp / hyp
                             sn = dj / hyp
                             d[j - 1] = hyp
@@ -631,7 +644,7 @@ def _solve_block(
                             x2 = R[j + 1, j]
                             if x2 == 0.0:
                                 continue
-                            hyp = math.hypot(x1, x2)
+                            hyp = _hyp(x1, x2)
                             cs = x1 / hyp
                             sn = x2 / hyp
                             for col in range(j, q - 1):
@@ -955,14 +968,9 @@ def farkas_residual(lb, ub, G, h, y, zl, zu, tmp):  # pragma: no cover - compile
     return res, gap
 
 
-@njit(cache=True, nogil=True)
-def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
-    """:func:`dense_core` after checking the arguments against ``work`` (sizes) and the data.
-
-    Returns ERR_SHAPE_H, ERR_SHAPE_F, ERR_SHAPE_LB, ERR_SHAPE_UB, ERR_SHAPE_G, ERR_SHAPE_RHS (h),
-    ERR_SHAPE_OUT (u, zl, zu, y, active), ERR_INVALID (H, f or G not finite, a bound NaN, ``lb > ub``, an empty box, h NaN or -inf),
-    each with nothing solved, else what :func:`dense_core` returns.
-    """
+@njit(cache=True, nogil=True, inline="always")
+def _checked(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
+    """The checks of :func:`dense_single`: ERR_NONE or the code (``work[QW_WARM]`` reset on invalid data)."""
     k = int(work[QW_K])
     m = int(work[QW_M])
     if H.shape[0] != k or H.shape[1] != k:
@@ -997,6 +1005,20 @@ def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no 
             if not math.isfinite(G[r, j]):
                 work[QW_WARM] = 0.0
                 return ERR_INVALID
+    return ERR_NONE
+
+
+@njit(cache=True, nogil=True)
+def dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, work):  # pragma: no cover - compiled
+    """:func:`dense_core` after checking the arguments against ``work`` (sizes) and the data.
+
+    Returns ERR_SHAPE_H, ERR_SHAPE_F, ERR_SHAPE_LB, ERR_SHAPE_UB, ERR_SHAPE_G, ERR_SHAPE_RHS (h),
+    ERR_SHAPE_OUT (u, zl, zu, y, active), ERR_INVALID (H, f or G not finite, a bound NaN, ``lb > ub``, an empty box, h NaN or -inf),
+    each with nothing solved, else what :func:`dense_core` returns.
+    """
+    c = _checked(H, f, lb, ub, G, h, u, zl, zu, y, active, work)
+    if c != ERR_NONE:
+        return c
     return dense_core(H, f, lb, ub, G, h, u, zl, zu, y, active, work)
 
 
@@ -1022,7 +1044,17 @@ def dense_ws(H, f, lb, ub, G, h, buf):  # pragma: no cover - compiled
     zu = buf[n + 2 * k : n + 3 * k]
     y = buf[n + 3 * k : n + 3 * k + m]
     active = buf[n + 3 * k + m :].view(np.int8)[: k + m]
-    return dense_single(H, f, lb, ub, G, h, u, zl, zu, y, active, buf[:n])
+    work = buf[:n]
+    c = _checked(H, f, lb, ub, G, h, u, zl, zu, y, active, work)
+    if c != ERR_NONE:
+        return c
+    a2 = active.reshape((1, k + m))
+    u2 = u.reshape((1, k))
+    return _solve_block(
+        H.reshape((1, k, k)), f.reshape((1, k)), lb.reshape((1, k)), ub.reshape((1, k)), G.reshape((1, m, k)),
+        h.reshape((1, m)), a2, False, 0, 1, u2, zl.reshape((1, k)), zu.reshape((1, k)), y.reshape((1, m)), a2,
+        u2, u2, u2, work, work, work, work, active, active, active, work, False,
+    )  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
