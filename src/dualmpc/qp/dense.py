@@ -811,9 +811,7 @@ def _solve_numba(
         )  # fmt: skip
 
     nthreads = default_threads() if threads is None else threads
-    per_thread = -(-nb // max(1, 4 * nthreads))
-    block = max(max(8, 200_000 // max(1, k * (k + m))), min(per_thread, 65_536))
-    run_split(work, nb, nthreads, block=block)
+    run_split(work, nb, nthreads, block=_block_size(nb, nthreads, k, m))
     seen = 0
     for fl in flags:
         seen |= fl
@@ -822,6 +820,21 @@ def _solve_numba(
         _raise_nonconvex(Hc[i], i, batch)
     R["computed"] = (objective, kkt, fres, fgap)
     return R
+
+
+def _block_size(nb: int, threads: int, k: int, m: int) -> int:
+    """Problems per kernel call of :func:`_solve_numba`: a whole number of blocks per thread.
+
+    A QP takes roughly ``0.03 k (k + m) + 1`` us on one core. Below ~2 ms of solves the batch is one block (no
+    thread pool, which costs ~0.3 ms to start); above, up to four blocks per thread of at least ~2 ms each, and
+    always a multiple of ``threads`` blocks, so that the threads finish together (5 blocks on 2 threads would leave
+    one thread idle for a fifth of the time). The results do not depend on it.
+    """
+    total = nb * (0.03 * k * (k + m) + 1.0)
+    if threads <= 1 or total < 2000.0:
+        return max(1, nb)
+    per = int(min(4.0, max(1.0, total // (threads * 2000.0))))
+    return max(1, -(-nb // (threads * per)))
 
 
 # ----------------------------------------------------------------------------------------------------------------------
