@@ -1,25 +1,36 @@
-"""The compiled branch and bound: the global minimiser of a non-convex box QP with a certified gap.
+"""The compiled branch and bound: the global minimiser of a non-convex QP with a certified gap (D-GLOBAL-BNB).
 
-``minimise q(u) = 1/2 u' H u + f' u  subject to  lb <= u <= ub`` (finite bounds, any inertia of ``H``), the algorithm
-of :func:`dualmpc.qp.box.solve_box_qp`'s path ``"bnb"`` (docs/decisions.md, D-GLOBAL-BNB):
+``minimise q(u) = 1/2 u' H u + f' u  subject to  lb <= u <= ub`` (finite bounds, any inertia of ``H``), and ``G u <= h``
+for :func:`bnb_dir`. Three entry points, one implementation for every backend (the numpy path of
+:func:`dualmpc.qp.box.solve_box_qp` and :func:`dualmpc.qp.dense.solve_qp` calls them as well as the compiled kernels):
+
+* :func:`bnb_solve` chooses: ``H`` without a negative eigenvalue (an ill-conditioned convex problem) on the box
+  solver's convex path without the convexity threshold; at most ``BNB_DIRECTIONS_MAX`` negative eigenvalues and no
+  negative diagonal entry: :func:`bnb_dir`; else :func:`bnb_box`;
+* :func:`bnb_dir` branches on the concave eigen-directions (see its docstring);
+* :func:`bnb_box` branches on the variables, as follows.
 
 * **Nodes** are sub-boxes ``[lo, hi]`` of the box. A variable with ``H_jj < 0`` is *binary*: ``q`` is concave along
   its axis, so moving it to the better end of its interval never increases ``q``, and some global minimiser has every
   such variable at a bound; branching on it makes two children with ``lo_j = hi_j`` at either bound. Any other
   variable is *continuous* and branched by bisection, at the relaxation's minimiser when that lies inside its
   interval (else at the midpoint).
-* **Lower bound** of a node: the minimum over the node's box of the alpha-BB underestimator
-  ``q(u) + d/2 sum_j (u_j - lo_j)(u_j - hi_j)`` over its free variables (``lo_j < hi_j``), with the uniform shift
-  ``d = max(0, -lambda_min(H_FF)) + delta`` that makes it convex (``delta = DELTA_REL * max(1, max|H_FF|)`` keeps
-  it strictly convex), the fixed variables substituted. The convex box QP is solved by the box solver's convex path
-  (:func:`dualmpc._numba.boxqp.solve_list`), and the bound taken is the first-order bound at its solution ``v``,
-  ``phi(v) + sum_j min(g_j (lo_j - v_j), g_j (hi_j - v_j))`` with ``g`` the gradient of the underestimator
-  ``phi``: valid whatever the accuracy of ``v`` (phi is convex, so it lies above its tangent plane), and equal to
-  the relaxation's minimum at an exact ``v``. A child's bound is at least its parent's.
+* **Lower bound** of a node: the better of two convex underestimators over the node's box, its fixed variables
+  substituted: the alpha-BB one ``q(u) + d/2 sum_j (u_j - lo_j)(u_j - hi_j)`` over its free variables with the uniform
+  shift ``d`` that makes the free block's smallest eigenvalue ``delta = BNB_DELTA_REL * max(1, max|H_FF|)`` (``d``
+  may be negative when every free variable is binary: the added terms vanish where they matter), and the spectral
+  one (each eigen-term of ``H_FF`` below ``delta`` written as ``delta/2 y^2`` plus a concave rest replaced by its
+  secant over the range of ``y`` on the box; separable, in closed form, when every eigenvalue is below ``delta``).
+  Each is solved by the box solver's convex path (:func:`dualmpc._numba.boxqp.solve_list`), and the bound taken is
+  the first-order bound at its solution ``v``, ``phi(v) + sum_j min(g_j (lo_j - v_j), g_j (hi_j - v_j))`` with ``g``
+  the gradient of the underestimator ``phi``: valid whatever the accuracy of ``v`` (phi is convex, so it lies above
+  its tangent plane), and equal to the relaxation's minimum at an exact ``v``. A child's bound is at least its
+  parent's.
 * **Upper bound** (the incumbent): at every node, the relaxation's minimiser and its rounding (binary variables to
   the nearer bound) are improved by coordinate descent (each variable in turn to the minimiser of ``q`` along its
-  axis within the box, until no pass lowers ``q`` by more than a relative ``1e-15``); a coordinate-wise minimiser
-  of a box QP satisfies its KKT conditions, which the caller certifies.
+  axis within the box, until no pass lowers ``q`` by more than a relative ``1e-15``), and one that beats the
+  incumbent is polished on its face (the face's stationary point when ``H_FF`` is positive definite); a
+  coordinate-wise minimiser of a box QP satisfies its KKT conditions, which the caller certifies.
 * **Search**: best first (the open node of the lowest bound). It stops when that bound is within
   ``gap_tol * max(1, |upper|)`` of the incumbent (proved: status global), or after ``node_limit`` nodes (status gap,
   with both bounds). A node whose bound is within the same tolerance of the incumbent is pruned.
@@ -171,6 +182,20 @@ def _local(H, f, lb, ub, k, u, w, g, upper):  # pragma: no cover - compiled
     if val < upper:
         val = _polish(H, f, lb, ub, k, u, w, g, val)
     return val
+
+
+@njit(cache=True, nogil=True)
+def _grow2(a, n):  # pragma: no cover - compiled
+    b = np.empty((n, a.shape[1]), dtype=a.dtype)
+    b[: a.shape[0]] = a
+    return b
+
+
+@njit(cache=True, nogil=True)
+def _grow1(a, n):  # pragma: no cover - compiled
+    b = np.empty(n, dtype=a.dtype)
+    b[: a.shape[0]] = a
+    return b
 
 
 @njit(cache=True, nogil=True)
@@ -539,33 +564,15 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
                             else:
                                 if used == cap:
                                     cap2 = 2 * cap
-                                    a1 = np.empty((cap2, k))
-                                    a1[:cap] = nlo
-                                    nlo = a1
-                                    a2 = np.empty((cap2, k))
-                                    a2[:cap] = nhi
-                                    nhi = a2
-                                    a4 = np.empty((cap2, k))
-                                    a4[:cap] = nv
-                                    nv = a4
-                                    a5 = np.empty((cap2, k))
-                                    a5[:cap] = ngap
-                                    ngap = a5
-                                    a3 = np.empty(cap2)
-                                    a3[:cap] = nlb
-                                    nlb = a3
-                                    k1 = np.empty(cap2)
-                                    k1[:cap] = keys
-                                    keys = k1
-                                    i1 = np.empty(cap2, dtype=np.int64)
-                                    i1[:cap] = ids
-                                    ids = i1
-                                    t1 = np.empty(cap2, dtype=np.int64)
-                                    t1[:cap] = tie
-                                    tie = t1
-                                    f1 = np.empty(cap2, dtype=np.int64)
-                                    f1[:cap] = free_slots
-                                    free_slots = f1
+                                    nlo = _grow2(nlo, cap2)
+                                    nhi = _grow2(nhi, cap2)
+                                    nv = _grow2(nv, cap2)
+                                    ngap = _grow2(ngap, cap2)
+                                    nlb = _grow1(nlb, cap2)
+                                    keys = _grow1(keys, cap2)
+                                    ids = _grow1(ids, cap2)
+                                    tie = _grow1(tie, cap2)
+                                    free_slots = _grow1(free_slots, cap2)
                                     cap = cap2
                                 slot = used
                                 used += 1
@@ -619,20 +626,6 @@ def bnb_box(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma:
 
 # ----------------------------------------------------------------------------------------------------------------------
 # few concave directions: branching on them
-
-
-@njit(cache=True, nogil=True)
-def _grow2(a, n):  # pragma: no cover - compiled
-    b = np.empty((n, a.shape[1]), dtype=a.dtype)
-    b[: a.shape[0]] = a
-    return b
-
-
-@njit(cache=True, nogil=True)
-def _grow1(a, n):  # pragma: no cover - compiled
-    b = np.empty(n, dtype=a.dtype)
-    b[: a.shape[0]] = a
-    return b
 
 
 @njit(cache=True, nogil=True)
