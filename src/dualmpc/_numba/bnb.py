@@ -641,8 +641,8 @@ def _dir_relax(f, lb, ub, D, k, m, nc, ns, ya, yb, v, cgap):  # pragma: no cover
     # the node's linear term, constant and interval rows. The active-set solver can fail on a degenerate node (a
     # split plane through a vertex of the box); then the intervals are widened a little (the secants over wider
     # intervals still bound q from below on them) and solved again.
-    for attempt in range(3):
-        widen = 0.0 if attempt == 0 else (1e-9 if attempt == 1 else 1e-6)
+    for attempt in range(4):
+        widen = 0.0 if attempt == 0 else 10.0 ** (3 * attempt - 15)  # 1e-12, 1e-9, 1e-6 of the root width
         const = 0.0
         for c in range(ns):
             pad = widen * (1.0 + yb0[c] - ya0[c]) if c < nc else 0.0

@@ -337,7 +337,7 @@ def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePoli
     """
     table: dict[str, tuple[type, tuple[str, ...]]] = {
         "ce": (CEPolicy, ("cost",)),
-        "dual": (DualPolicy, ("cost", "alpha", "sigma_w2", "nonconvex", "clip_fraction")),
+        "dual": (DualPolicy, ("cost", "alpha", "sigma_w2", "nonconvex", "clip_fraction", "node_limit")),
         "oracle": (OraclePolicy, ("cost", "system")),
     }
     if kind not in table:

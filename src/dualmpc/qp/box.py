@@ -619,7 +619,7 @@ def _branch_and_bound(
     """Solve problems ``idx`` of a flat batch by the compiled branch and bound, writing their outputs.
 
     The status is the search's (global, or gap at the node limit) when its point passes the KKT certificate, else
-    failed. Both backends run this one implementation (:func:`dualmpc._numba.bnb.bnb_box`).
+    failed. Both backends run this one implementation (:func:`dualmpc._numba.bnb.bnb_solve`).
     """
     if not idx.size:
         return

@@ -19,6 +19,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc.results.schema import (
+    QP_INT_DTYPES,
     QP_INT_STEPS,
     SCHEMA_VERSION,
     STATS,
@@ -77,9 +78,9 @@ def build_dataset(
         put(name, _pad(learn[name], 2, np.nan))
     put("E_par", np.concatenate([learn["E_par"], learn["E_par_final"][..., None]], axis=2))
     put("J_reg", _pad(np.cumsum(learn["stage_cost"], axis=2), 2, np.nan))
-    for name in (*QP_INT_STEPS, "sqp_status"):
-        dt = np.int32 if name.startswith("qp_nodes") else np.int8
-        put(name, _pad(learn[name].astype(dt), 2, -1))
+    for name in QP_INT_STEPS:
+        put(name, _pad(learn[name].astype(QP_INT_DTYPES[name]), 2, -1))
+    put("sqp_status", _pad(learn["sqp_status"].astype(np.int8), 2, -1))
     put("sqp_iterations", _pad(learn["sqp_iterations"].astype(np.int32), 2, -1))
     put("sqp_residual", _pad(learn["sqp_residual"], 2, np.nan))
     put("w", _pad(noise, 1, np.nan))

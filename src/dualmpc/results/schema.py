@@ -36,6 +36,7 @@ __all__ = [
     "SCHEMA",
     "SCHEMA_VERSION",
     "SENSITIVITY_VARIABLES",
+    "QP_INT_DTYPES",
     "QP_INT_STEPS",
     "STEP_SCALARS",
     "STATS",
@@ -73,7 +74,9 @@ QP_INT_STEPS = (
     "qp_nodes_dual_eps",
 )
 """The per-step integer records of the dual QPs' solves, shape (methods, episodes, T) each: int8 codes, int32 node
-counts; -1 where no QP was solved (after an episode stopped, and at ``t = T``)."""
+counts (:data:`QP_INT_DTYPES`); -1 where no QP was solved (after an episode stopped, and at ``t = T``)."""
+QP_INT_DTYPES = {name: ("int32" if name.startswith("qp_nodes") else "int8") for name in QP_INT_STEPS}
+"""The dtype of each of :data:`QP_INT_STEPS`."""
 
 SCHEMA_VERSION = 3
 """Version of the results contract, stored in every results file (``schema_version``)."""

@@ -63,7 +63,7 @@ from dualmpc.model.metrics import (
     stage_cost,
 )
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
-from dualmpc.results.schema import QP_INT_STEPS, STEP_SCALARS
+from dualmpc.results.schema import QP_INT_DTYPES, QP_INT_STEPS, STEP_SCALARS
 from dualmpc.study.divergence import beyond_bound, blank_learning, breakdown_hint
 from dualmpc.study.kernels import (
     resolve_specialize,
@@ -276,7 +276,7 @@ def _simulate_learning_numpy(
     for key in STEP_SCALARS:
         out[key] = np.empty((M, E, T))
     for key in QP_INT_STEPS:
-        out[key] = np.empty((M, E, T), dtype=np.int32 if key.startswith("qp_nodes") else np.int8)
+        out[key] = np.empty((M, E, T), dtype=QP_INT_DTYPES[key])
     _with_sqp_defaults(out)
 
     div: NDArray[Any] = np.full((M, E), -1, dtype=np.int32)

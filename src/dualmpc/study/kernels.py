@@ -18,6 +18,7 @@ from dualmpc._runtime import default_threads, run_split
 from dualmpc.exceptions import InvalidTypeError
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import MPCCost
+from dualmpc.results.schema import QP_INT_DTYPES
 from dualmpc.study.divergence import blank_learning, breakdown_hint
 from dualmpc.study.spec import LearningSpec
 
@@ -227,7 +228,7 @@ def simulate_learning_compiled(
         for _, slot in ints:
             scal[slot][never] = -1
     for name, slot in ints:
-        out[name] = r(scal[slot].astype(np.int32 if name.startswith("qp_nodes") else np.int8))
+        out[name] = r(scal[slot].astype(QP_INT_DTYPES[name]))
     out["diverged_step"] = r(div)
     blank_learning(out, out["diverged_step"])
     return out
