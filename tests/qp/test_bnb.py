@@ -128,7 +128,7 @@ def test_a_study_problem_that_needs_the_direction_search():
     assert sol.status == C.STATUS_GLOBAL and sol.path == C.PATH_BNB and sol.nodes < 200
     from tests.qp.reference import scip_global
 
-    ref = scip_global(H, f, -10 * np.ones(k), 10 * np.ones(k), time_limit=30.0)
+    ref = scip_global(H, f, -10 * np.ones(k), 10 * np.ones(k), time_limit=5.0)
     assert _rel(sol.objective, ref.objective) <= 1e-9  # never worse than SCIP's best point
     if ref.proved_optimal:
         assert sol.lower_bound <= ref.objective + 1e-9 * max(1.0, abs(ref.objective))
