@@ -55,14 +55,14 @@ def _problem_sets(seed, count_per_k, ks):
             yield f"paper k={k}", (qps.H, qps.f, qps.lb, qps.ub)
 
 
-def _check_against_enumeration(H, f, lb, ub, backend):
+def _check_against_enumeration(H, f, lb, ub, backend, ref_backend="numpy"):
     lam = np.linalg.eigvalsh(H)[:, 0]
     keep = lam < 0.0
     H, f, lb, ub = H[keep], f[keep], lb[keep], ub[keep]
     if not len(f):
         return 0
     sol = dm.solve_box_qp(H, f, lb, ub, method="bnb", backend=backend)
-    ref = dm.solve_box_qp(H, f, lb, ub, method="enumerate", backend="numpy")
+    ref = dm.solve_box_qp(H, f, lb, ub, method="enumerate", backend=ref_backend)
     assert np.all(sol.path == C.PATH_BNB)
     assert np.all(sol.status == C.STATUS_GLOBAL), sol.status
     assert np.all(sol.kkt <= 1e-10)
@@ -84,7 +84,8 @@ def test_branch_and_bound_equals_enumeration_up_to_k10():
     # fewer problems where the enumeration's 3^k faces cost most
     n = 0
     for k, count in ((1, 60), (2, 60), (3, 60), (4, 60), (5, 60), (6, 60), (7, 30), (8, 30), (9, 15), (10, 15)):
-        n += sum(_check_against_enumeration(*qp, "numba") for _, qp in _problem_sets(12 + k, count, (k,)))
+        # the compiled enumeration (held to the numpy one by tests/_numba/test_kernels.py): ten times faster
+        n += sum(_check_against_enumeration(*qp, "numba", "numba") for _, qp in _problem_sets(12 + k, count, (k,)))
     assert n >= 1000
 
 

@@ -176,8 +176,10 @@ def _objective(H, f, u):
     return 0.5 * u @ H @ u + f @ u
 
 
-def _compare(groups, backend):
+def _compare(groups, backend, *, clarabel=True):
     """Solve every batch with ``backend``; compare each problem with DAQP and Clarabel. Returns the counts.
+
+    ``clarabel=False`` leaves Clarabel out (DAQP and the constructed minimisers only).
 
     Degenerate problems (active constraints with zero multipliers, linearly dependent active rows) are where an
     interior-point method converges slowly in ``u`` (like the square root of its complementarity gap): Clarabel
@@ -201,6 +203,9 @@ def _compare(groups, backend):
             jx = _objective(H[b], f[b], x)
             assert dev <= 1e-8 and abs(ju - jx) <= 1e-8 * (1.0 + abs(jx)), ("daqp", b, dev, ju, jx)
             worst["daqp"] = max(worst["daqp"], dev)
+            if not clarabel:
+                n += 1
+                continue
             x, status = _clarabel(H[b], f[b], lb[b], ub[b], G[b], h[b])
             jx = _objective(H[b], f[b], x)
             dev = np.max(np.abs(u - x) / (1.0 + np.abs(x)))
@@ -236,7 +241,10 @@ def test_agrees_with_daqp_and_clarabel(backend):
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_agrees_with_daqp_and_clarabel_10k(backend):
-    n, worst = _compare(_batches(2, 250, 40), backend)
+    # Clarabel (an interior-point method, ~5 ms a problem at k = 40) on the compiled backend's answers; the numpy
+    # reference is held to DAQP and the constructed minimisers on the same 10^4 (and to the compiled answers to
+    # rounding by the quick tests)
+    n, worst = _compare(_batches(2, 250, 40), backend, clarabel=backend == "numba")
     assert n == 10_000
     print(f"{backend}: {n} problems, largest relative deviations in u: {worst}")
 
