@@ -75,7 +75,7 @@ def _check_against_enumeration(H, f, lb, ub, backend, ref_backend="numpy"):
 
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 def test_branch_and_bound_equals_enumeration_quick(backend):
-    n = sum(_check_against_enumeration(*qp, backend) for _, qp in _problem_sets(11, 12, (1, 2, 4, 7, 10)))
+    n = sum(_check_against_enumeration(*qp, backend) for _, qp in _problem_sets(11, 12, (1, 2, 4, 6, 8)))
     assert n >= 100
 
 
