@@ -299,3 +299,23 @@ def test_an_ill_conditioned_convex_problem_is_solved_without_nodes():
         ref = dm.solve_box_qp(H, f, lb, ub, pd_tol=0.0, backend="numpy")  # the convex path, no threshold
         # at a condition number of 1e12 the minimiser is determined to about 1e-4 only; the minimum to rounding
         assert ref.kkt <= 1e-10 and abs(_rel(sol.objective, ref.objective)) <= 1e-12
+
+
+def test_solve_qp_mixed_batch_routes_only_the_nonconvex_problems_on_both_backends():
+    """The convex kernel's own convexity test picks the problems for branch and bound (no second test in Python)."""
+    rng = np.random.default_rng(3)
+    nb, k, m = 40, 5, 4
+    M = rng.standard_normal((nb, k, k))
+    shift = np.where(np.arange(nb) % 3 == 0, -0.5, 4.0)[:, None, None]
+    H = 0.5 * (M + np.swapaxes(M, 1, 2)) + shift * np.eye(k)
+    f, G = rng.standard_normal((nb, k)), rng.standard_normal((nb, m, k))
+    lb, ub, h = -np.ones((nb, k)), np.ones((nb, k)), rng.uniform(0.1, 1.0, (nb, m))
+    nonconvex = np.linalg.eigvalsh(H)[:, 0] <= 0
+    assert 0 < nonconvex.sum() < nb
+    a = solve_qp(H, f, lb, ub, G, h, backend="numba")
+    b = solve_qp(H, f, lb, ub, G, h, backend="numpy")
+    for sol in (a, b):
+        np.testing.assert_array_equal(sol.path == C.PATH_BNB, nonconvex)
+        assert np.all(sol.status[nonconvex] == C.STATUS_GLOBAL) and np.all(sol.status[~nonconvex] == C.STATUS_OPTIMAL)
+    np.testing.assert_allclose(a.u, b.u, atol=1e-12)
+    np.testing.assert_allclose(a.lower_bound, b.lower_bound, atol=1e-12)

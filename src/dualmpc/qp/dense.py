@@ -548,6 +548,7 @@ def _solve_numpy(
     pd_tol: float,
     max_iter: int,
     batch: tuple[int, ...],
+    keep_nonconvex: bool = False,
 ) -> dict[str, Any]:
     nb, k = ff.shape
     m = hf.shape[1]
@@ -555,6 +556,9 @@ def _solve_numpy(
     for i in range(nb):
         L = _chol_pd(Hf[i], pd_tol)
         if L is None:
+            if keep_nonconvex:  # left to the caller (status failed, flagged in R["nonconvex"])
+                R["nonconvex"][i] = True
+                continue
             _raise_nonconvex(Hf[i], i, batch)
         assert L is not None
         o = _gi_numpy(Hf[i], ff[i], lbf[i], ubf[i], Gf[i], hf[i], L, None if warm is None else warm[i], tol, max_iter)
@@ -586,6 +590,7 @@ def _empty_results(nb: int, k: int, m: int) -> dict[str, Any]:
         "farkas_y": np.zeros((nb, m)),
         "farkas_zl": np.zeros((nb, k)),
         "farkas_zu": np.zeros((nb, k)),
+        "nonconvex": np.zeros(nb, dtype=bool),
     }
 
 
@@ -750,25 +755,20 @@ def solve_qp(
     from dualmpc._runtime import resolve_backend
 
     # the non-convex problems (nonconvex="global"): feasibility on the convex path, then branch and bound
-    glob = np.zeros(nb, dtype=bool)
-    if nonconvex == "global":
-        glob = np.array([_chol_pd(Hf[i], pd_tol) is None for i in range(nb)], dtype=bool)
-    conv = np.flatnonzero(~glob)
-    sub = (Hf[conv], ff[conv], lbf[conv], ubf[conv], Gf[conv], hf[conv], None if warm is None else warm[conv])
-    if resolve_backend(backend, work=nb, small=500) == "numba" and conv.size:
-        Rc = _solve_numba(*sub, tol, pd_tol, mi, batch, threads)
+    # the convex path decides convexity (its Cholesky test); with nonconvex="global" the problems it finds
+    # non-convex are left to branch and bound (feasibility first, then the search)
+    keep = nonconvex == "global"
+    if resolve_backend(backend, work=nb, small=500) == "numba" and nb:
+        R = _solve_numba(Hf, ff, lbf, ubf, Gf, hf, warm, tol, pd_tol, mi, batch, threads, keep_nonconvex=keep)
     else:
-        Rc = _solve_numpy(*sub, tol, pd_tol, mi, batch)
-    if "computed" in Rc:  # the compiled kernel certified its answers itself (the same definitions)
-        computed = Rc["computed"]
+        R = _solve_numpy(Hf, ff, lbf, ubf, Gf, hf, warm, tol, pd_tol, mi, batch, keep_nonconvex=keep)
+    if "computed" in R:  # the compiled kernel certified its answers itself (the same definitions)
+        objective, kkt, fres, fgap = R["computed"]
     else:
-        computed = _certify(Rc, *sub[:6], tol)
-    R = _empty_results(nb, k, m)
-    for key in R:
-        R[key][conv] = Rc[key]
-    objective, kkt, fres, fgap = (np.full(nb, np.nan) for _ in range(4))
-    for arr, part in zip((objective, kkt, fres, fgap), computed, strict=True):
-        arr[conv] = part
+        objective, kkt, fres, fgap = _certify(R, Hf, ff, lbf, ubf, Gf, hf, tol)
+    glob = R["nonconvex"]
+    for arr in (objective, kkt, fres, fgap):
+        arr[glob] = np.nan
     path = np.full(nb, QP_PATH_DUAL, dtype=np.int8)
     lower = objective.copy()
     nodes = np.zeros(nb, dtype=np.int64)
@@ -948,8 +948,12 @@ def _solve_numba(
     max_iter: int,
     batch: tuple[int, ...],
     threads: int | None,
+    keep_nonconvex: bool = False,
 ) -> dict[str, Any]:
-    """The compiled path of :func:`solve_qp` (:func:`dualmpc._numba.dense.dense_range` on blocks of the batch)."""
+    """The compiled path of :func:`solve_qp` (:func:`dualmpc._numba.dense.dense_range` on blocks of the batch).
+
+    A non-convex problem raises, or with ``keep_nonconvex`` is flagged in ``R["nonconvex"]`` (status failed).
+    """
     from dualmpc._numba import dense as DK
     from dualmpc._runtime import default_threads, run_split
 
@@ -983,8 +987,9 @@ def _solve_numba(
     seen = 0
     for fl in flags:
         seen |= fl
-    if seen & C.FLAG_NONCONVEX:
-        i = int(np.flatnonzero(code == C.ERR_NONCONVEX)[0])
+    R["nonconvex"] = code == C.ERR_NONCONVEX
+    if seen & C.FLAG_NONCONVEX and not keep_nonconvex:
+        i = int(np.flatnonzero(R["nonconvex"])[0])
         _raise_nonconvex(Hc[i], i, batch)
     R["computed"] = (objective, kkt, fres, fgap)
     return R
