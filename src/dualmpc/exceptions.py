@@ -11,6 +11,7 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DualMPCError",
+    "InfeasibleError",
     "InvalidTypeError",
     "NonConvexError",
     "NonFiniteError",
@@ -73,6 +74,10 @@ class NonConvexError(DualMPCError, ValueError):
 
 class ProblemTooLargeError(DualMPCError, ValueError):
     """A non-convex QP is too large for the exact global (face enumeration) path."""
+
+
+class InfeasibleError(DualMPCError, ValueError):
+    """A hard-constrained problem has no feasible point and the caller asked for an error in that case."""
 
 
 class UncertifiedSolutionError(DualMPCError, ArithmeticError):

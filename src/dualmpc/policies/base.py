@@ -29,6 +29,7 @@ from dualmpc.exceptions import InvalidTypeError, NonFiniteError, OutOfRangeError
 from dualmpc.model.belief import Belief
 from dualmpc.model.information import stage_matrix
 from dualmpc.qp.box import BoxQPSolution
+from dualmpc.qp.dense import QPSolution
 
 __all__ = [
     "FunctionPolicy",
@@ -201,8 +202,10 @@ class PolicyResult:
         The input to apply (the first planned input ``u_{0|t}`` for the MPC policies).
     U : ndarray, shape (..., N, m) or None
         The planned input sequence, where the policy plans one.
-    qp : BoxQPSolution or None
-        The QP solution with its certificate (status, KKT residual, lambda_min(H), path).
+    qp : BoxQPSolution, QPSolution or None
+        The QP solution with its certificate (status, KKT residual, lambda_min(H), path): a
+        :class:`~dualmpc.qp.box.BoxQPSolution` for the box QP, a :class:`~dualmpc.qp.dense.QPSolution`
+        for a QP with the rows of state or input-rate constraints (``D-CONSTRAINTS``).
     lambda_min_L : ndarray, shape (...) or None
         Smallest eigenvalue of the stage matrix ``L`` of eq. (20) (dual policy).
     alpha : ndarray, shape (...) or None
@@ -211,12 +214,14 @@ class PolicyResult:
     info : mapping of str to any
         Further diagnostics of the policy, read-only (empty by default). The covariance-propagated
         dual MPC puts its SQP diagnostics here (``iterations``, ``status``, ``residual``, ``J``,
-        ``J_start``, ``gradient_steps``; :class:`~dualmpc.policies.horizon.HorizonDualPolicy`).
+        ``J_start``, ``gradient_steps``; :class:`~dualmpc.policies.horizon.HorizonDualPolicy`); a
+        policy with constraints puts ``slack``, ``fallback``, ``status``, ``rows`` and ``backoff`` here
+        (:class:`~dualmpc.policies.constraints.ConstrainedSolution`).
     """
 
     u: F64
     U: F64 | None = None
-    qp: BoxQPSolution | None = None
+    qp: BoxQPSolution | QPSolution | None = None
     lambda_min_L: F64 | None = None
     alpha: F64 | None = None
     info: Mapping[str, Any] = field(default_factory=_no_info)

@@ -10,8 +10,12 @@
 
 Each condenses its problem (:func:`~dualmpc.qp.condense.condense`) and solves the box QP with a
 certificate (:func:`~dualmpc.qp.box.solve_box_qp`, ``D-CERTIFIED``), for a whole batch of states
-and beliefs at once. All three are deterministic: they accept the protocol's ``t`` and ``rng``
-(:class:`~dualmpc.policies.base.Policy`) and ignore them.
+and beliefs at once. With ``constraints`` (:class:`~dualmpc.policies.constraints.MPCConstraints`:
+state bounds, stage rows, a terminal set, input-rate limits; ``D-CONSTRAINTS``) the same condensed QP
+gets the constraints' rows and is solved by :func:`~dualmpc.qp.dense.solve_qp`
+(:func:`~dualmpc.policies.constraints.solve_constrained`); without, nothing changes. All three are
+deterministic: they accept the protocol's ``t`` and ``rng`` (:class:`~dualmpc.policies.base.Policy`)
+and ignore them.
 """
 
 from __future__ import annotations
@@ -39,8 +43,10 @@ from dualmpc.policies.base import (
     check_step,
     checked_keywords,
 )
+from dualmpc.policies.constraints import MPCConstraints, check_constraints, check_u_prev, solve_constrained
 from dualmpc.qp.box import BoxQPSolution, solve_box_qp
 from dualmpc.qp.condense import CondensedQP, condense
+from dualmpc.qp.dense import QPSolution
 
 __all__ = ["CEPolicy", "DualPolicy", "OraclePolicy", "make_policy"]
 
@@ -69,6 +75,28 @@ def _solve_condensed(
     )
     U = sol.u.reshape(*sol.u.shape[:-1], cost.N, cost.m)
     return PolicyResult(u=U[..., 0, :], U=U, qp=sol), sol
+
+
+def _solve_with_constraints(
+    cost: MPCCost,
+    constraints: MPCConstraints,
+    qp: CondensedQP,
+    A: F64,
+    B: F64,
+    x: F64,
+    *,
+    u_prev: F64 | None,
+    Sigma: F64 | None,
+    nonconvex: Literal["global", "raise"],
+    warm_start: ArrayLike | None,
+    node_limit: int = BNB_NODE_LIMIT,
+) -> PolicyResult:
+    """The condensed QP with the constraints' rows (``D-CONSTRAINTS``), as a :class:`PolicyResult`."""
+    out = solve_constrained(
+        qp, cost, constraints, A, B, x, u_prev=u_prev, Sigma=Sigma, nonconvex=nonconvex, node_limit=node_limit,
+        warm_start=warm_start,
+    )  # fmt: skip
+    return PolicyResult(u=out.U[..., 0, :], U=out.U, qp=out.qp, info=out.info)
 
 
 @dataclass(frozen=True, eq=False)
@@ -114,10 +142,13 @@ class _PlansWithTheBelief:
     """The :class:`~dualmpc.policies.base.Policy` call of CE and dual MPC: check, then plan with the belief."""
 
     cost: MPCCost
+    constraints: MPCConstraints | None
     randomized: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         check_cost(self.cost)
+        if self.constraints is not None:
+            check_constraints(self.constraints, self.cost)
 
     def __call__(
         self,
@@ -127,18 +158,23 @@ class _PlansWithTheBelief:
         t: int = 0,
         rng: np.random.Generator | None = None,
         warm_start: ArrayLike | None = None,
+        u_prev: ArrayLike | None = None,
     ) -> PolicyResult:
         """First input for each state ``x`` (..., n) and belief of the batch: the :class:`~dualmpc.policies.base.Policy` call.
 
         ``t`` and ``rng`` are ignored (the policy is deterministic and time-invariant);
-        ``warm_start`` (int8, shape (..., N m)) is an active set to start the QP solver from, e.g.
-        the previous step's ``qp.active``. Bad arguments raise as in
-        :func:`~dualmpc.policies.base.check_call`.
+        ``warm_start`` (int8) is an active set to start the QP solver from, e.g. the previous step's
+        ``qp.active`` (shape (..., N m); with constraints (..., k + r) of the constrained QP). ``u_prev``
+        (..., m) is the input applied at the previous step, ``u_{-1}`` of the input-rate limits (needed
+        when the constraints set them, else ignored). Bad arguments raise as in
+        :func:`~dualmpc.policies.base.check_call`; ``u_prev`` as in
+        :func:`~dualmpc.policies.constraints.check_u_prev`.
         """
         xa, b, _ = check_call(self.cost, x, belief, t, rng)
-        return self._plan(xa, b, warm_start)
+        up = None if self.constraints is None else check_u_prev(u_prev, self.constraints, self.cost)
+        return self._plan(xa, b, warm_start, up)
 
-    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None) -> PolicyResult:
+    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None, u_prev: F64 | None) -> PolicyResult:
         raise NotImplementedError  # pragma: no cover - every subclass plans
 
 
@@ -147,24 +183,49 @@ class CEPolicy(_PlansWithTheBelief):
     """Certainty-equivalent MPC, eq. (10): plans with the posterior mean ``[A_hat B_hat] = mat(theta_hat)`` (eq. (9)).
 
     Called as a :class:`~dualmpc.policies.base.Policy`, it returns the first input ``u``, the
-    plan ``U`` and the QP solution ``qp``; the belief's covariance never enters.
+    plan ``U`` and the QP solution ``qp``; the belief's covariance never enters the cost (only the
+    back-off of ``constraints.tighten="sigma"``).
 
     Parameters
     ----------
     cost : MPCCost
         Weights, horizon and input box (an :class:`MPCCost`, else
         :class:`~dualmpc.exceptions.InvalidTypeError`).
+    constraints : MPCConstraints, optional
+        State and input-rate constraints (``D-CONSTRAINTS``), predicted with the posterior mean
+        ``A_hat``, ``B_hat``; ``qp`` is then a :class:`~dualmpc.qp.dense.QPSolution` and ``info`` holds
+        ``slack``, ``fallback``, ``status``, ``rows`` (and ``backoff`` when tightened;
+        :class:`~dualmpc.policies.constraints.ConstrainedSolution`). None (default): the box QP alone.
     """
 
     cost: MPCCost
+    constraints: MPCConstraints | None = None
 
-    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None) -> PolicyResult:
-        return self.solve_model(x, belief.A, belief.B, warm_start=warm_start)
+    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None, u_prev: F64 | None) -> PolicyResult:
+        return self.solve_model(x, belief.A, belief.B, warm_start=warm_start, u_prev=u_prev, Sigma=belief.Sigma)
 
-    def solve_model(self, x: F64, A: F64, B: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """Eq. (10) for given (unchecked) model matrices ``A`` (..., n, n), ``B`` (..., n, m)."""
-        res, _ = _solve_mpc(self.cost, x, A, B, self.cost.stage, nonconvex="global", warm_start=warm_start)
-        return res
+    def solve_model(
+        self,
+        x: F64,
+        A: F64,
+        B: F64,
+        *,
+        warm_start: ArrayLike | None = None,
+        u_prev: F64 | None = None,
+        Sigma: F64 | None = None,
+    ) -> PolicyResult:
+        """Eq. (10) for given (unchecked) model matrices ``A`` (..., n, n), ``B`` (..., n, m).
+
+        ``u_prev`` and ``Sigma`` (the covariance of the back-off) are used only with ``constraints``.
+        """
+        cost = self.cost
+        if self.constraints is None:
+            res, _ = _solve_mpc(cost, x, A, B, cost.stage, nonconvex="global", warm_start=warm_start)
+            return res
+        qp = condense(A, B, x, cost.stage, cost.P, cost.N)
+        return _solve_with_constraints(
+            cost, self.constraints, qp, A, B, x, u_prev=u_prev, Sigma=Sigma, nonconvex="global", warm_start=warm_start
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,6 +258,11 @@ class DualPolicy(_PlansWithTheBelief):
     node_limit : int
         Largest number of branch-and-bound nodes per QP (``>= 1``); a QP that reaches it returns
         its best point with status ``gap`` (``qp.status``, ``qp.lower_bound``).
+    constraints : MPCConstraints, optional
+        State and input-rate constraints (``D-CONSTRAINTS``), predicted with the posterior mean; the
+        constrained QP, non-convex or not, is solved by :func:`~dualmpc.qp.dense.solve_qp` (branch and
+        bound for a non-convex one), ``qp`` is then a :class:`~dualmpc.qp.dense.QPSolution` and ``info``
+        holds the constraints' diagnostics (as for :class:`CEPolicy`). None (default): the box QP alone.
 
     Raises
     ------
@@ -211,6 +277,7 @@ class DualPolicy(_PlansWithTheBelief):
     nonconvex: NonConvexMode = "global"
     clip_fraction: float = 0.9
     node_limit: int = BNB_NODE_LIMIT
+    constraints: MPCConstraints | None = None
     _alpha: float = field(init=False, repr=False, default=0.0)
 
     def __post_init__(self) -> None:
@@ -222,11 +289,23 @@ class DualPolicy(_PlansWithTheBelief):
         v.scalar("clip_fraction", self.clip_fraction, low=0.0, high=1.0, low_open=True, high_open=True)
         object.__setattr__(self, "node_limit", v.integer("node_limit", self.node_limit, low=1))
 
-    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None) -> PolicyResult:
-        return self.solve_model(x, belief.A, belief.B, belief.Sigma, warm_start=warm_start)
+    def _plan(self, x: F64, belief: Belief, warm_start: ArrayLike | None, u_prev: F64 | None) -> PolicyResult:
+        return self.solve_model(x, belief.A, belief.B, belief.Sigma, warm_start=warm_start, u_prev=u_prev)
 
-    def solve_model(self, x: F64, A: F64, B: F64, Sigma: F64, *, warm_start: ArrayLike | None = None) -> PolicyResult:
-        """Eq. (22) for (unchecked) model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p)."""
+    def solve_model(
+        self,
+        x: F64,
+        A: F64,
+        B: F64,
+        Sigma: F64,
+        *,
+        warm_start: ArrayLike | None = None,
+        u_prev: F64 | None = None,
+    ) -> PolicyResult:
+        """Eq. (22) for (unchecked) model matrices ``A``, ``B`` and covariance ``Sigma`` (..., p, p).
+
+        ``u_prev`` (the previous input of the rate limits) is used only with ``constraints``.
+        """
         cost = self.cost
         problem = _dual_problem(
             cost,
@@ -240,11 +319,19 @@ class DualPolicy(_PlansWithTheBelief):
         )
         W, M, alpha = problem.W, cost.stage, problem.alpha
         lam_L: F64 = np.asarray(np.linalg.eigvalsh(problem.L)[..., 0], dtype=np.float64)
-        mode = "raise" if self.nonconvex == "raise" else "global"
+        mode: Literal["global", "raise"] = "raise" if self.nonconvex == "raise" else "global"
+        sol: BoxQPSolution | QPSolution | None
         try:
-            res, sol = _solve_condensed(
-                cost, problem.qp, nonconvex=mode, warm_start=warm_start, node_limit=self.node_limit
-            )
+            if self.constraints is None:
+                res, sol = _solve_condensed(
+                    cost, problem.qp, nonconvex=mode, warm_start=warm_start, node_limit=self.node_limit
+                )
+            else:
+                res = _solve_with_constraints(
+                    cost, self.constraints, problem.qp, A, B, x, u_prev=u_prev, Sigma=Sigma, nonconvex=mode,
+                    warm_start=warm_start, node_limit=self.node_limit,
+                )  # fmt: skip
+                sol = res.qp
         except NonConvexError as exc:
             if mode == "global":  # the exact non-convex path refused an infinite bound
                 raise NonConvexError(
@@ -261,7 +348,7 @@ class DualPolicy(_PlansWithTheBelief):
                 f"(nonconvex='raise'), found alpha = {self.alpha:g} with lambda_min(L) = {np.min(lam_L):.6g}; "
                 f"largest safe alpha for this batch: {safe:.6g}. ({exc})"
             ) from None
-        return PolicyResult(u=res.u, U=res.U, qp=sol, lambda_min_L=lam_L, alpha=alpha)
+        return PolicyResult(u=res.u, U=res.U, qp=sol, lambda_min_L=lam_L, alpha=alpha, info=res.info)
 
 
 @dataclass(frozen=True, eq=False)
@@ -273,6 +360,10 @@ class OraclePolicy:
     cost : MPCCost
     system : LinearSystem
         The true system, of the cost's ``n`` and ``m``.
+    constraints : MPCConstraints, optional
+        State and input-rate constraints (``D-CONSTRAINTS``), predicted with the true model. The oracle
+        has no parameter covariance, so ``tighten="sigma"`` backs nothing off. None (default): the box
+        QP alone.
 
     Raises
     ------
@@ -281,10 +372,13 @@ class OraclePolicy:
 
     cost: MPCCost
     system: LinearSystem
+    constraints: MPCConstraints | None = None
     randomized: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         check_cost(self.cost)
+        if self.constraints is not None:
+            check_constraints(self.constraints, self.cost)
         if not isinstance(self.system, LinearSystem):
             raise InvalidTypeError(f"system: expected a LinearSystem, found {type(self.system).__name__}")
         if (self.system.n, self.system.m) != (self.cost.n, self.cost.m):
@@ -301,22 +395,28 @@ class OraclePolicy:
         t: int = 0,
         rng: np.random.Generator | None = None,
         warm_start: ArrayLike | None = None,
+        u_prev: ArrayLike | None = None,
     ) -> PolicyResult:
         """First input of eq. (10) with the true model for each state: the :class:`~dualmpc.policies.base.Policy` call.
 
         The belief is not used, only checked when given (so that a wrong one is not passed
-        unnoticed); ``t`` and ``rng`` are ignored; ``warm_start`` as for :class:`CEPolicy`. Bad
-        arguments raise as in :func:`~dualmpc.policies.base.check_call`.
+        unnoticed); ``t`` and ``rng`` are ignored; ``warm_start`` and ``u_prev`` as for
+        :class:`CEPolicy`. Bad arguments raise as in :func:`~dualmpc.policies.base.check_call`.
         """
         xa = check_state(x, self.cost.n)
         if belief is not None:
             check_belief(belief, self.cost)
         check_step(t)
         check_rng(rng)
-        res, _ = _solve_mpc(
-            self.cost, xa, self.system.A, self.system.B, self.cost.stage, nonconvex="global", warm_start=warm_start
+        cost, A, B = self.cost, self.system.A, self.system.B
+        if self.constraints is None:
+            res, _ = _solve_mpc(cost, xa, A, B, cost.stage, nonconvex="global", warm_start=warm_start)
+            return res
+        up = check_u_prev(u_prev, self.constraints, cost)
+        qp = condense(A, B, xa, cost.stage, cost.P, cost.N)
+        return _solve_with_constraints(
+            cost, self.constraints, qp, A, B, xa, u_prev=up, Sigma=None, nonconvex="global", warm_start=warm_start
         )
-        return res
 
 
 def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePolicy:
@@ -336,9 +436,12 @@ def make_policy(kind: str, **options: Any) -> CEPolicy | DualPolicy | OraclePoli
         A keyword the policy does not take; the message lists the valid ones.
     """
     table: dict[str, tuple[type, tuple[str, ...]]] = {
-        "ce": (CEPolicy, ("cost",)),
-        "dual": (DualPolicy, ("cost", "alpha", "sigma_w2", "nonconvex", "clip_fraction", "node_limit")),
-        "oracle": (OraclePolicy, ("cost", "system")),
+        "ce": (CEPolicy, ("cost", "constraints")),
+        "dual": (
+            DualPolicy,
+            ("cost", "alpha", "sigma_w2", "nonconvex", "clip_fraction", "node_limit", "constraints"),
+        ),
+        "oracle": (OraclePolicy, ("cost", "system", "constraints")),
     }
     if kind not in table:
         raise OutOfRangeError(f"kind: expected one of {sorted(table)}, found {kind!r}")

@@ -63,6 +63,7 @@ from dualmpc.model.metrics import (
     stage_cost,
 )
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
+from dualmpc.qp.box import BoxQPSolution
 from dualmpc.results.schema import QP_INT_DTYPES, QP_INT_STEPS, STEP_SCALARS
 from dualmpc.study.divergence import beyond_bound, blank_learning, breakdown_hint
 from dualmpc.study.kernels import (
@@ -341,6 +342,8 @@ def _simulate_learning_numpy(
             out["info_gain"][:, :, t] = information_gain_unchecked(Sigma, z, s2, n)
             out["info_gain_approx"][:, :, t] = information_gain_approx_unchecked(Sigma, z, s2, n)
             out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
+            # the study's policies carry no constraints, so their QPs are box QPs (D-CONSTRAINTS)
+            assert isinstance(r_du.qp, BoxQPSolution) and isinstance(r_de.qp, BoxQPSolution)
             out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
             out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
             out["kkt_max"][:, :, t] = kkt
