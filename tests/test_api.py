@@ -40,3 +40,10 @@ def test_unknown_attribute_is_an_attribute_error():
         assert "no_such_name" in str(exc)
     else:  # pragma: no cover - the assertion below fails
         raise AssertionError("expected AttributeError")
+
+
+def test_the_constraints_are_exported():
+    assert "MPCConstraints" in dm.__all__ and "InfeasibleError" in dm.__all__
+    assert dm.MPCConstraints.__module__ == "dualmpc.policies.constraints"
+    assert issubclass(dm.InfeasibleError, dm.DualMPCError) and issubclass(dm.InfeasibleError, ValueError)
+    assert dm.policies.MPCConstraints is dm.MPCConstraints

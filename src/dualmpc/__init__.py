@@ -15,6 +15,7 @@ from dualmpc._version import __version__
 from dualmpc.exceptions import (
     ConfigError,
     DualMPCError,
+    InfeasibleError,
     InvalidTypeError,
     NonConvexError,
     NonFiniteError,
@@ -69,6 +70,7 @@ from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
 from dualmpc.policies.bayes import BayesOptimalPolicy
 from dualmpc.policies.check import check_policy
+from dualmpc.policies.constraints import MPCConstraints
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult, horizon_objective, predict_covariances
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy, make_policy
@@ -210,6 +212,7 @@ __all__ = [
     "check_policy",
     "is_randomized",
     "MPCCost",
+    "MPCConstraints",
     "Policy",
     "PolicyResult",
     "CEPolicy",
@@ -254,6 +257,7 @@ __all__ = [
     "UnknownKeywordError",
     "ConfigError",
     "NonConvexError",
+    "InfeasibleError",
     "PolicyCheckError",
     "ProblemTooLargeError",
     "UncertifiedSolutionError",

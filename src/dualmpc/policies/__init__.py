@@ -5,6 +5,8 @@ One concept per module:
 * :mod:`dualmpc.policies.base`: :class:`MPCCost`, :class:`PolicyResult`, the :class:`Policy`
   protocol, :class:`FunctionPolicy` / :func:`as_policy` and the shared argument checks;
 * :mod:`dualmpc.policies.mpc`: CE (eq. (10)), dual (eq. (22)) and oracle MPC, :func:`make_policy`;
+* :mod:`dualmpc.policies.constraints`: :class:`MPCConstraints`, state and input-rate constraints of
+  those three, hard or soft, and their rows of the condensed QP (``D-CONSTRAINTS``);
 * :mod:`dualmpc.policies.exploration`: CE with excitation and Thompson sampling (``D-BASELINES``);
 * :mod:`dualmpc.policies.horizon`: the dual MPC with the covariance propagated over the horizon
   (``D-HORIZON-SQP``);
@@ -18,6 +20,7 @@ from dualmpc.policies.adapt import as_policy
 from dualmpc.policies.base import FunctionPolicy, MPCCost, Policy, PolicyResult, is_randomized
 from dualmpc.policies.bayes import BayesOptimalPolicy
 from dualmpc.policies.check import check_policy
+from dualmpc.policies.constraints import MPCConstraints
 from dualmpc.policies.exploration import ExcitedCEPolicy, ThompsonPolicy, posterior_sample
 from dualmpc.policies.horizon import HorizonDualPolicy, HorizonResult
 from dualmpc.policies.instances import DualQP, DualQPSet, dual_qp, paper_dual_qps
@@ -33,6 +36,7 @@ __all__ = [
     "FunctionPolicy",
     "HorizonDualPolicy",
     "HorizonResult",
+    "MPCConstraints",
     "MPCCost",
     "OraclePolicy",
     "Policy",

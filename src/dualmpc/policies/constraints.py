@@ -593,7 +593,7 @@ def row_backoff(rows: ConstraintRows, J: F64, Sigma: F64, kappa: float) -> F64:
     """
     steps = rows.step[: rows.n_state]
     v_ = np.einsum("rn,...rnp->...rp", rows.state_coef, J[..., steps, :, :])
-    var = np.einsum("...rp,...pq,...rq->...r", v_, Sigma[..., None, :, :], v_)
+    var = np.einsum("...rp,...pq,...rq->...r", v_, Sigma, v_)
     return np.asarray(kappa * np.sqrt(np.maximum(var, 0.0)))
 
 
