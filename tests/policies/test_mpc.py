@@ -286,7 +286,9 @@ def test_make_policy_builds_each_kind(paper):
     assert isinstance(o, dm.OraclePolicy)
     with pytest.raises(dm.OutOfRangeError, match="kind: expected one of"):
         dm.make_policy("lqr", cost=paper.cost)
-    with pytest.raises(dm.UnknownKeywordError, match=r"make_policy\('ce'\): expected keywords among \['cost'\]"):
+    with pytest.raises(
+        dm.UnknownKeywordError, match=r"make_policy\('ce'\): expected keywords among \['cost', 'constraints'\]"
+    ):
         dm.make_policy("ce", cost=paper.cost, alpha=1.0)
 
 
