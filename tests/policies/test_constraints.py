@@ -349,10 +349,10 @@ def test_constrained_ce_against_daqp(paper):
     rng = np.random.default_rng(21)
     E = 40
     belief = _paper_belief(paper, rng, E)
-    x = rng.uniform(-1.5, 1.5, (E, 2))
+    x = rng.uniform(-1.0, 1.0, (E, 2))
     u_prev = rng.uniform(-3.0, 3.0, (E, 1))
     cons = MPCConstraints(
-        x_min=[-1.0, -0.8], x_max=[1.0, 0.8], C=[[0.5, 1.0]], D=[[0.05]], d=[0.9], C_N=[[1.0, 0.5]], d_N=[0.6],
+        x_min=[-1.2, -0.9], x_max=[1.2, 0.9], C=[[0.5, 1.0]], D=[[0.05]], d=[1.0], C_N=[[1.0, 0.5]], d_N=[0.7],
         du_min=-4.0, du_max=4.0,
     )  # fmt: skip
     r = dm.CEPolicy(paper.cost, constraints=cons)(x, belief, u_prev=u_prev)
@@ -371,7 +371,7 @@ def test_constrained_ce_against_daqp(paper):
         worst = max(worst, float(np.max(np.abs(r.u[e] - U[:1]))))
         binding += int(np.any(np.abs(G @ U - h) <= 1e-8))
     assert worst <= 1e-7, worst
-    assert solved >= 20 and binding >= 10, (solved, binding)
+    assert solved >= 25 and binding >= 10 and solved < E, (solved, binding)  # binding rows and fallbacks both seen
 
 
 def test_constrained_nonconvex_dual_against_scip(paper):
@@ -504,3 +504,15 @@ def test_tightening_backs_the_bounds_off_and_kappa_zero_is_no_tightening(paper):
         x
     )
     assert np.array_equal(o_plain.U, o_tight.U) and "backoff" not in o_tight.info
+
+
+def test_nonconvex_raise_still_names_alpha_with_constraints(paper):
+    pol = dm.DualPolicy(
+        paper.cost, alpha=paper.alpha, sigma_w2=SIGMA_W2, nonconvex="raise", constraints=MPCConstraints(x_max=1.0)
+    )
+    with pytest.raises(dm.NonConvexError, match=r"^alpha: expected alpha below"):
+        pol(paper.x0, paper.belief0)
+    clipped = dm.DualPolicy(
+        paper.cost, alpha=paper.alpha, sigma_w2=SIGMA_W2, nonconvex="clip", constraints=MPCConstraints(x_max=1.0)
+    )(paper.x0, paper.belief0)
+    assert clipped.alpha < paper.alpha and clipped.info["status"] == 0
