@@ -95,7 +95,7 @@ def _optional(name: str, value: Any, ndim: int, *, finite: bool) -> F64 | None:
     return arr
 
 
-def _length(name: str, arr: F64 | None, axis: int = -1) -> int | None:
+def _length(arr: F64 | None, axis: int) -> int | None:
     """The length ``arr`` fixes (None for a scalar or an absent field)."""
     if arr is None or arr.ndim == 0:
         return None
@@ -266,7 +266,7 @@ class MPCConstraints:
     def n(self) -> int | None:
         """The state dimension the fields fix (None when none does: scalar or absent state bounds and rows)."""
         for arr, axis in ((self.x_min, 0), (self.x_max, 0), (self.C, 1), (self.C_N, 1)):
-            size = _length("", arr, axis)
+            size = _length(arr, axis)
             if size is not None:
                 return size
         return None
@@ -275,7 +275,7 @@ class MPCConstraints:
     def m(self) -> int | None:
         """The input dimension the fields fix (None when none does)."""
         for arr, axis in ((self.D, 1), (self.du_min, 0), (self.du_max, 0)):
-            size = _length("", arr, axis)
+            size = _length(arr, axis)
             if size is not None:
                 return size
         return None
@@ -314,7 +314,7 @@ def check_constraints(constraints: object, cost: MPCCost) -> MPCConstraints:
               ("du_max", 0, m))  # fmt: skip
     for name, axis, want in checks:
         arr = getattr(constraints, name)
-        size = _length(name, arr, axis)
+        size = _length(arr, axis)
         if size is not None and size != want:
             what = "states" if want == n and name not in ("D", "du_min", "du_max") else "inputs"
             raise ShapeError(
