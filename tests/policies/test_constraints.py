@@ -516,3 +516,11 @@ def test_nonconvex_raise_still_names_alpha_with_constraints(paper):
         paper.cost, alpha=paper.alpha, sigma_w2=SIGMA_W2, nonconvex="clip", constraints=MPCConstraints(x_max=1.0)
     )(paper.x0, paper.belief0)
     assert clipped.alpha < paper.alpha and clipped.info["status"] == 0
+
+
+@pytest.mark.parametrize("kind", ["ce", "dual", "oracle"])
+def test_constrained_policies_keep_the_protocol(paper, kind):
+    """Soft, tightened constraints: batching, input box, unchanged arguments (check_policy)."""
+    cons = MPCConstraints(x_min=-0.5, x_max=[0.5, 0.5], soft="x", tighten="sigma", kappa=0.5)
+    kw = {"ce": {}, "dual": {"alpha": paper.alpha, "sigma_w2": SIGMA_W2}, "oracle": {"system": paper.system}}[kind]
+    dm.check_policy(dm.make_policy(kind, cost=paper.cost, constraints=cons, **kw), paper.cost)
