@@ -72,7 +72,7 @@ _FIELDS = (
 )
 
 _BOX_TOL = 1e-9
-"""``u_prev`` counts as inside the input box when it is within ``_BOX_TOL * max(1, |bound|)`` of it."""
+"""``u_prev`` counts as inside the input box when it is within ``_BOX_TOL * max(1, |u_prev|)`` of it."""
 
 
 def _optional(name: str, value: Any, ndim: int, *, finite: bool) -> F64 | None:
@@ -773,7 +773,7 @@ def check_u_prev(u_prev: ArrayLike | None, constraints: MPCConstraints, cost: MP
             )
         return None
     u = v.array("u_prev", u_prev, (cost.m,))
-    tol = _BOX_TOL * np.maximum(1.0, np.abs(np.where(np.isfinite(cost.u_max), cost.u_max, 0.0)))
+    tol = _BOX_TOL * np.maximum(1.0, np.abs(u))
     out = (u < cost.u_min - tol) | (u > cost.u_max + tol)
     if np.any(out):
         i = tuple(int(j) for j in np.argwhere(out)[0])
