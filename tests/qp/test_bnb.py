@@ -151,6 +151,23 @@ def test_node_limit_returns_the_best_point_with_valid_bounds():
         dm.solve_box_qp(H, f, lb, ub, node_limit=0)
 
 
+def test_node_limit_on_a_problem_of_many_concave_directions_is_a_certified_gap():
+    """A paper QP at k = 30 with 28 negative eigenvalues, not proved within 200,000 nodes: at a node limit its
+    incumbent is a KKT point (the face polish steps along negative curvature to the box) and the status is gap
+    with a finite lower bound, not failed."""
+    qps = paper_dual_qps(30, 16, seed=2056)
+    i = 14
+    H, f, lb, ub = qps.H[i], qps.f[i], qps.lb[i], qps.ub[i]
+    assert np.sum(np.linalg.eigvalsh(H) < 0) > 3  # the variable search (no direction search) decides
+    for backend in ("numpy", "numba"):
+        sol = dm.solve_box_qp(H, f, lb, ub, node_limit=300, backend=backend)
+        assert sol.status == C.STATUS_GAP and sol.path == C.PATH_BNB
+        assert sol.kkt <= 1e-10
+        assert np.isfinite(sol.lower_bound) and sol.lower_bound < sol.objective
+        assert np.all((lb <= sol.u) & (sol.u <= ub))
+        assert sol.objective == pytest.approx(0.5 * sol.u @ H @ sol.u + f @ sol.u, rel=1e-13)
+
+
 def test_workspace_runs_the_same_search():
     rng = np.random.default_rng(9)
     H, f, lb, ub = indefinite_box_qps(rng, 8, 14)

@@ -127,9 +127,15 @@ def _descend(H, f, lb, ub, k, u, g, max_pass):  # pragma: no cover - compiled
 @njit(cache=True, nogil=True)
 def _polish(H, f, lb, ub, k, u, w, g, val):  # pragma: no cover - compiled
     """The stationary point of ``u``'s face (bounds of the variables at them kept, the others solved for), taken
-    when ``H_FF`` is positive definite, it lies inside the box and it does not raise ``q``; then coordinate descent.
-    Makes the incumbent a KKT point to rounding (descent alone converges only linearly). Returns ``q(u)``."""
-    for _ in range(3):
+    when ``H_FF`` is positive definite and it does not raise ``q``; then coordinate descent. Makes the incumbent a
+    KKT point to rounding (descent alone converges only linearly). Returns ``q(u)``.
+
+    A stationary point outside the box is not jumped to: the step goes as far towards it as the box allows (``q``
+    is convex along the segment, so it decreases), the variable that stops it joins its bound, and the face
+    shrinks. Where ``H_FF`` is not positive definite the step follows its eigenvector of the smallest eigenvalue
+    downhill to the box. At most ``k`` such steps besides the three to stationary points."""
+    full = 0
+    for _ in range(k + 3):
         nf = 0
         for j in range(k):
             if lb[j] < u[j] < ub[j]:
@@ -153,24 +159,69 @@ def _polish(H, f, lb, ub, k, u, w, g, val):  # pragma: no cover - compiled
             rhs[a] = s
             for c in range(nf):
                 HF[a, c] = H[i, fidx[c]]
-        if np.linalg.eigvalsh(HF)[0] <= 0.0:
-            break
-        sol = np.linalg.solve(HF, rhs)
-        for j in range(k):
-            w[j] = u[j]
-        inside = True
+        lam, vec = np.linalg.eigh(HF)
+        dvec = np.empty(nf)
+        if lam[0] > 0.0:
+            sol = np.linalg.solve(HF, rhs)
+            for a in range(nf):
+                dvec[a] = sol[a] - u[fidx[a]]
+            t = 1.0
+        else:
+            # not positive definite on the face, so no local minimiser inside it: along the eigenvector of the
+            # smallest eigenvalue, signed downhill, to the box (q decreases all the way: slope <= 0, curvature
+            # <= 0), where a variable joins its bound
+            sol = rhs  # not used
+            slope = 0.0
+            for a in range(nf):
+                i = fidx[a]
+                gi = f[i]
+                for j in range(k):
+                    gi += H[i, j] * u[j]
+                slope += gi * vec[a, 0]
+            if lam[0] == 0.0 and slope == 0.0:
+                break
+            sgn = -1.0 if slope > 0.0 else 1.0
+            for a in range(nf):
+                dvec[a] = sgn * vec[a, 0]
+            t = np.inf
+        # the longest step t (at most 1 towards the stationary point) that stays in the box, and the variable
+        # that stops it
+        jb = -1
+        bval = 0.0
         for a in range(nf):
             j = fidx[a]
-            inside = inside and lb[j] <= sol[a] <= ub[j]
-            w[j] = sol[a]
-        if not inside:
+            dj = dvec[a]
+            if dj < 0.0:
+                tj = (lb[j] - u[j]) / dj
+                bj = lb[j]
+            elif dj > 0.0:
+                tj = (ub[j] - u[j]) / dj
+                bj = ub[j]
+            else:
+                continue
+            if tj < t:
+                t = tj
+                jb = j
+                bval = bj
+        if not math.isfinite(t):
             break
+        for j in range(k):
+            w[j] = u[j]
+        for a in range(nf):
+            j = fidx[a]
+            w[j] = sol[a] if jb < 0 else min(max(u[j] + t * dvec[a], lb[j]), ub[j])
+        if jb >= 0:
+            w[jb] = bval  # exactly at its bound, so that the face shrinks
         wv = _q(H, f, k, w)
         if not wv <= val + 1e-14 * max(1.0, abs(val)):
             break
         for j in range(k):
             u[j] = w[j]
         val = _descend(H, f, lb, ub, k, u, g, 10 * k + 10)
+        if jb < 0:
+            full += 1
+            if full >= 3:
+                break
     return _q(H, f, k, u)
 
 
