@@ -149,6 +149,9 @@ def test_node_limit_returns_the_best_point_with_valid_bounds():
     assert np.all(sol.gap[gap] > 1e-9) and np.all(sol.kkt <= 1e-10)
     with pytest.raises(dm.OutOfRangeError, match="node_limit"):
         dm.solve_box_qp(H, f, lb, ub, node_limit=0)
+    for method in ("bnb", "enumerate"):  # asking for a non-convex solve and for a raise on one: refused
+        with pytest.raises(dm.OutOfRangeError, match=f"nonconvex, method: .*method='{method}'"):
+            dm.solve_box_qp(H, f, lb, ub, method=method, nonconvex="raise")
 
 
 def test_node_limit_on_a_problem_of_many_concave_directions_is_a_certified_gap():

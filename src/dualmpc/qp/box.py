@@ -401,7 +401,8 @@ def solve_box_qp(
         raise :class:`NonConvexError`.
     method : {"auto", "enumerate", "bnb"}
         ``"enumerate"`` solves every problem by face enumeration (a brute-force reference);
-        ``"bnb"`` solves every non-convex problem by branch and bound, whatever its size.
+        ``"bnb"`` solves every non-convex problem by branch and bound, whatever its size. Either
+        with ``nonconvex="raise"`` is refused (:class:`OutOfRangeError`): they contradict.
     warm_start : array_like of int, shape (..., k), optional
         Active set to start from (-1 lower, 0 free, +1 upper), e.g. ``previous.active``.
     tol : float
@@ -444,6 +445,11 @@ def solve_box_qp(
         raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {nonconvex!r}")
     if method not in ("auto", "enumerate", "bnb"):
         raise OutOfRangeError(f"method: expected 'auto', 'enumerate' or 'bnb', found {method!r}")
+    if nonconvex == "raise" and method != "auto":
+        raise OutOfRangeError(
+            f"nonconvex, method: expected method='auto' with nonconvex='raise' (method={method!r} asks for "
+            "non-convex problems to be solved, nonconvex='raise' for them to raise), found both"
+        )
     node_limit = v.integer("node_limit", node_limit, low=1)
     gap_tol = v.scalar("gap_tol", gap_tol, low=0.0)
     if on_failure not in ("raise", "flag"):
