@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import scipy.special
 
+from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from dualmpc.results.episodes import rankdata
 
@@ -52,13 +53,16 @@ __all__ = [
     "MIXED",
     "OPPOSITE",
     "WILCOXON_EXACT_MAX",
+    "WILSON_Z",
     "PairedTest",
     "bootstrap_intervals",
     "bootstrap_seed",
+    "cvar",
     "paired_verdict",
     "sign_test",
     "t_interval",
     "wilcoxon_test",
+    "wilson_interval",
 ]
 
 ALPHA = 0.05
@@ -478,3 +482,76 @@ def paired_verdict(
         alpha=float(alpha),
         verdict=verdict,
     )
+
+
+# ---- shares and tails over episodes ------------------------------------------------------------
+
+WILSON_Z = 1.959963984540054
+"""The standard normal 0.975 quantile: the Wilson intervals of :func:`wilson_interval` are 95%."""
+
+
+def wilson_interval(successes: int, trials: int, *, z: float = WILSON_Z) -> tuple[float, float]:
+    """The Wilson score interval of a binomial share ``successes / trials`` (95% by default).
+
+    ``(c - h, c + h)`` with ``c = (x + z^2 / 2) / (K + z^2)`` and
+    ``h = z sqrt(x (K - x) / K + z^2 / 4) / (K + z^2)``; within [0, 1], and ``(nan, nan)`` for ``K = 0``.
+
+    Parameters
+    ----------
+    successes : int
+        ``x``, with ``0 <= x <= trials``.
+    trials : int
+        ``K >= 0``.
+    z : float
+        The normal quantile of the interval's level (> 0).
+
+    Returns
+    -------
+    (float, float)
+    """
+    K = v.integer("trials", trials, low=0)
+    x = v.integer("successes", successes, low=0)
+    if x > K:
+        raise OutOfRangeError(f"successes: expected a value <= trials = {K}, found {x}")
+    zz = v.scalar("z", z, low=0.0, low_open=True)
+    if K == 0:
+        return float("nan"), float("nan")
+    c = (x + zz**2 / 2) / (K + zz**2)
+    h = zz * np.sqrt(x * (K - x) / K + zz**2 / 4) / (K + zz**2)
+    return max(0.0, float(c - h)), min(1.0, float(c + h))
+
+
+def cvar(values: Any, level: float = 0.9) -> float:
+    """The conditional value at risk ``CVaR_level`` of the empirical distribution of ``values`` (upper tail).
+
+    Rockafellar and Uryasev's definition,
+    ``CVaR_b(X) = min_c { c + E[(X - c)_+] / (1 - b) }``, with the expectation over the empirical
+    distribution of the ``K`` finite values (each of weight ``1 / K``). The minimum is attained at
+    ``c = VaR_b``, the lower ``b``-quantile ``x_(ceil(b K))`` of the sorted values
+    ``x_(1) <= ... <= x_(K)``, so ``CVaR_b = x_(j) + sum_i (x_i - x_(j))_+ / ((1 - b) K)`` with
+    ``j = ceil(b K)``: the mean of the worst ``(1 - b)`` share of the values, the value ``x_(j)``
+    weighted by the fraction of it that falls in that share. ``CVaR_b >= VaR_b`` and
+    ``mean <= CVaR_b <= max``; with ``b K`` an integer it is the mean of the ``(1 - b) K`` largest
+    values (at ``b = 0.9`` and ``K = 20``: the mean of the two largest).
+
+    Parameters
+    ----------
+    values : array_like
+        The sample (NaN entries are left out).
+    level : float
+        ``b`` in ``[0, 1)``.
+
+    Returns
+    -------
+    float
+        NaN when no value is finite.
+    """
+    b = v.scalar("level", level, low=0.0, high=1.0, high_open=True)
+    x = np.sort(np.asarray(values, dtype=float).ravel())
+    x = x[np.isfinite(x)]
+    K = x.size
+    if K == 0:
+        return float("nan")
+    j = max(1, int(np.ceil(b * K - 1e-12)))  # the 1-based index of VaR_b (tolerates b K = integer rounding)
+    c = x[j - 1]
+    return float(c + np.sum(np.maximum(x - c, 0.0)) / ((1.0 - b) * K))

@@ -17,11 +17,10 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
-from dualmpc import _validate as v
 from dualmpc.analysis import stats
 from dualmpc.analysis.report import HIGHER, LOWER, difference_verdict
-from dualmpc.analysis.stats import paired_verdict
-from dualmpc.exceptions import OutOfRangeError, ResultsError
+from dualmpc.analysis.stats import WILSON_Z, paired_verdict, wilson_interval
+from dualmpc.exceptions import ResultsError
 from dualmpc.model.information import max_alpha_stage
 from dualmpc.study.config import StudyConfig
 from dualmpc.sweep.config import short_value
@@ -362,41 +361,7 @@ def render_yardstick_points(ds: xr.Dataset) -> list[str]:
 
 # ---- many-systems summary ------------------------------------------------------------------
 
-WILSON_Z = 1.959963984540054
-"""The standard normal 0.975 quantile: the Wilson intervals of :func:`wilson_interval` are 95%."""
-
 _PAPER_LEVEL = "alpha = 1 (paper)"
-
-
-def wilson_interval(successes: int, trials: int, *, z: float = WILSON_Z) -> tuple[float, float]:
-    """The Wilson score interval of a binomial share ``successes / trials`` (95% by default).
-
-    ``(c - h, c + h)`` with ``c = (x + z^2 / 2) / (K + z^2)`` and
-    ``h = z sqrt(x (K - x) / K + z^2 / 4) / (K + z^2)``; within [0, 1], and ``(nan, nan)`` for ``K = 0``.
-
-    Parameters
-    ----------
-    successes : int
-        ``x``, with ``0 <= x <= trials``.
-    trials : int
-        ``K >= 0``.
-    z : float
-        The normal quantile of the interval's level (> 0).
-
-    Returns
-    -------
-    (float, float)
-    """
-    K = v.integer("trials", trials, low=0)
-    x = v.integer("successes", successes, low=0)
-    if x > K:
-        raise OutOfRangeError(f"successes: expected a value <= trials = {K}, found {x}")
-    zz = v.scalar("z", z, low=0.0, low_open=True)
-    if K == 0:
-        return float("nan"), float("nan")
-    c = (x + zz**2 / 2) / (K + zz**2)
-    h = zz * np.sqrt(x * (K - x) / K + zz**2 / 4) / (K + zz**2)
-    return max(0.0, float(c - h)), min(1.0, float(c + h))
 
 
 def _point_config(ds: xr.Dataset, idx: tuple[int, ...]) -> Any:
