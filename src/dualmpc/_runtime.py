@@ -45,7 +45,12 @@ state of a cache, so the same configuration always runs the same arithmetic.
 
 
 def resolve_backend(
-    backend: str, *, belief_form: str = "covariance", work: int | None = None, small: int = SMALL_WORK
+    backend: str,
+    *,
+    belief_form: str = "covariance",
+    work: int | None = None,
+    small: int = SMALL_WORK,
+    constrained: bool = False,
 ) -> Literal["numba", "numpy"]:
     """``"numba"`` or ``"numpy"`` for a requested backend.
 
@@ -53,11 +58,24 @@ def resolve_backend(
     (``work`` below ``small``, default :data:`SMALL_WORK`), which run on numpy. The two paths
     agree to rounding (about 1e-12). The compiled kernels implement the
     covariance and Joseph forms of the belief update; the information form always runs on
-    the numpy reference path.
+    the numpy reference path. The compiled kernels take no state or rate constraints:
+    ``constrained=True`` (a study with a ``[constraints]`` section) runs on numpy with ``"auto"``
+    and refuses ``"numba"``.
+
+    Raises
+    ------
+    OutOfRangeError
+        An unknown ``backend``; ``"numba"`` without numba, or with ``constrained=True`` (naming
+        ``backend`` and ``constraints``).
     """
     if backend not in ("auto", "numba", "numpy"):
         raise OutOfRangeError(f"backend: expected 'auto', 'numba' or 'numpy', found {backend!r}")
-    if backend == "numpy" or belief_form == "information":
+    if constrained and backend == "numba":
+        raise OutOfRangeError(
+            "backend, constraints: expected backend 'auto' or 'numpy' for a study with constraints (the compiled "
+            "kernels take no state or rate constraints; they run on the numpy path), found 'numba'"
+        )
+    if backend == "numpy" or belief_form == "information" or constrained:
         return "numpy"
     if not numba_available():
         if backend == "numba":

@@ -12,6 +12,9 @@ A configuration has four tables::
                post_learning, excitation_var, excitation_decay, horizon_max_iter, horizon_tol,
                divergence_bound, sensitivity, true_model
 
+and two optional ones: ``[bayes]`` (the DP grid of ``bayes_optimal``) and ``[constraints]`` (state and
+input-rate constraints of every MPC of the study, :class:`ConstraintsConfig`; absent: none).
+
 Unknown keys, wrong types and out-of-range values raise :class:`~dualmpc.exceptions.ConfigError`
 (or its siblings) naming the key, what was expected and what was found.
 """
@@ -21,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -35,8 +39,9 @@ from dualmpc.model.bayes import DPGrid, ScalarGainProblem
 from dualmpc.model.belief import vec
 from dualmpc.model.systems import SYSTEMS, LinearSystem, double_integrator
 from dualmpc.policies.base import MPCCost
+from dualmpc.policies.constraints import MPCConstraints, check_constraints
 from dualmpc.study.bayes import BayesGridConfig, bayes_problem, check_bayes_study
-from dualmpc.study.methods import ALL_METHODS
+from dualmpc.study.methods import ALL_METHODS, check_constrained_methods
 
 __all__ = [
     "ALL_METHODS",
@@ -44,6 +49,8 @@ __all__ = [
     "CostConfig",
     "PriorConfig",
     "RunConfig",
+    "STUDY_PRESETS",
+    "ConstraintsConfig",
     "StudyConfig",
     "SystemConfig",
     "load_config",
@@ -211,13 +218,87 @@ class RunConfig:
     node_limit: int = BNB_NODE_LIMIT
 
 
+@dataclass(frozen=True)
+class ConstraintsConfig:
+    """State and input-rate constraints of every MPC of the study (decision D-CONSTRAINTS), and ``u_init``.
+
+    The keys are the fields of :class:`~dualmpc.policies.constraints.MPCConstraints` (``x_min``, ``x_max``,
+    ``C``, ``D``, ``d``, ``C_N``, ``d_N``, ``du_min``, ``du_max``, ``soft``, ``slack_l1``, ``slack_l2``,
+    ``fallback``, ``tighten``, ``kappa``), with the same meaning and defaults; a key left out
+    constrains nothing. ``u_init`` is the input "applied before step 0", ``u_{-1}`` of the input-rate
+    limits at ``t = 0`` (default 0; it must lie inside the input box). With the section in a
+    configuration, the CE, dual (at ``Sigma_t`` and ``(1 + eps) Sigma_t``) and oracle shadow solves
+    of Algorithm 1, ``ce_excite`` and ``thompson`` all solve the constrained problems, and the results
+    hold the safety metrics of the true closed loop (D-SAFETY).
+    """
+
+    x_min: list[float] | None = None
+    x_max: list[float] | None = None
+    C: Matrix | None = None
+    D: Matrix | None = None
+    d: list[float] | None = None
+    C_N: Matrix | None = None
+    d_N: list[float] | None = None
+    du_min: list[float] | None = None
+    du_max: list[float] | None = None
+    soft: list[str] = field(default_factory=list)
+    slack_l1: float = 1e4
+    slack_l2: float = 1e-2
+    fallback: str = "soft"
+    tighten: str = "none"
+    kappa: float = 0.0
+    u_init: list[float] | None = None
+
+    def build(self, cost: MPCCost | None = None) -> MPCConstraints:
+        """The :class:`~dualmpc.policies.constraints.MPCConstraints`, checked against ``cost`` when given.
+
+        Raises
+        ------
+        ConfigError, ShapeError, OutOfRangeError, NonFiniteError, InvalidTypeError
+            A bad value, the message naming ``constraints.<key>``.
+        """
+        kwargs = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "u_init"}
+        kwargs["soft"] = tuple(self.soft)
+        try:
+            cons = MPCConstraints(**kwargs)
+        except DualMPCError as exc:
+            raise type(exc)(f"constraints.{exc}") from None
+        if cost is not None:
+            check_constraints(cons, cost)
+        return cons
+
+    def initial_input(self, cost: MPCCost) -> np.ndarray:
+        """``u_init`` as an array of shape (m,) (zeros when not given), checked to lie inside the input box.
+
+        Raises
+        ------
+        ShapeError, NonFiniteError, OutOfRangeError
+            Naming ``constraints.u_init``.
+        """
+        if self.u_init is None:
+            u0 = np.zeros(cost.m)
+        else:
+            u0 = v.array("constraints.u_init", self.u_init, (cost.m,), batch=False)
+        bad = (u0 < cost.u_min) | (u0 > cost.u_max)
+        if np.any(bad):
+            i = int(np.flatnonzero(bad)[0])
+            raise OutOfRangeError(
+                f"constraints.u_init: expected the input applied before step 0 inside the input box [cost.u_min, "
+                f"cost.u_max], found u_init[{i}] = {u0[i]:g} outside [{cost.u_min[i]:g}, {cost.u_max[i]:g}]"
+            )
+        return np.asarray(u0, dtype=float)
+
+
 SECTIONS = {
     "system": SystemConfig,
     "cost": CostConfig,
     "prior": PriorConfig,
     "study": RunConfig,
     "bayes": BayesGridConfig,
+    "constraints": ConstraintsConfig,
 }
+OPTIONAL_SECTIONS = ("constraints",)
+"""Sections that are None when a configuration leaves them out (the others take their defaults)."""
 
 
 @dataclass(frozen=True)
@@ -229,6 +310,8 @@ class StudyConfig:
     prior: PriorConfig = field(default_factory=PriorConfig)
     study: RunConfig = field(default_factory=RunConfig)
     bayes: BayesGridConfig = field(default_factory=BayesGridConfig)
+    constraints: ConstraintsConfig | None = None
+    """State and input-rate constraints (``[constraints]``); None: an unconstrained study, the paper's."""
 
     # ---- construction -------------------------------------------------------------------
     @classmethod
@@ -248,6 +331,9 @@ class StudyConfig:
             raise UnknownKeywordError(f"config: expected tables among {sorted(SECTIONS)}, found unknown {unknown}")
         parts: dict[str, Any] = {}
         for name, klass in SECTIONS.items():
+            if name in OPTIONAL_SECTIONS and name not in data:
+                parts[name] = None
+                continue
             section = data.get(name, {})
             if not isinstance(section, dict):
                 raise InvalidTypeError(f"[{name}]: expected a table, found {type(section).__name__}")
@@ -278,6 +364,8 @@ class StudyConfig:
         """Nested plain mapping (``None`` entries dropped, as TOML has no null)."""
         out: dict[str, Any] = {}
         for name in SECTIONS:
+            if getattr(self, name) is None:  # an optional section left out
+                continue
             sec = dataclasses.asdict(getattr(self, name))
             out[name] = {k: _listify(val) for k, val in sec.items() if val is not None}
         return out
@@ -286,7 +374,7 @@ class StudyConfig:
         """The configuration as commented TOML text (round-trips through :func:`load_config`)."""
         lines: list[str] = []
         for name, table in self.to_dict().items():
-            if not table:  # an empty [bayes] table: every key at its default
+            if not table and name not in OPTIONAL_SECTIONS:  # an empty [bayes] table: every key at its default
                 continue
             if lines:
                 lines.append("")
@@ -352,9 +440,13 @@ class StudyConfig:
         v.integer("study.node_limit", s.node_limit, low=1)
         v.scalar("study.horizon_tol", s.horizon_tol, low=0.0, low_open=True)
         v.scalar("system.Ts", self.system.Ts, low=0.0, low_open=True)
-        if "bayes_optimal" in s.methods:
+        if "bayes_optimal" in s.methods and self.constraints is None:
             self.bayes_solution_inputs()
         _check_infinite_bounds(cost, Sigma0, s.alpha, s.nonconvex, system.sigma_w2)
+        if self.constraints is not None:
+            self.constraints.build(cost)
+            self.constraints.initial_input(cost)
+            check_constrained_methods(s.methods, sensitivity=s.sensitivity)
 
 
 def _check_infinite_bounds(cost: MPCCost, Sigma0: np.ndarray, alpha: float, nonconvex: str, sigma_w2: float) -> None:
@@ -392,6 +484,9 @@ _SECTION_DOC = {
     "prior": "prior mean = [A* + A_offset, B* + B_offset] (or theta0), Sigma_0 = Sigma0_scale * I (or Sigma0)",
     "bayes": "the DP grid of the method bayes_optimal (dualmpc.model.bayes.DPGrid): x_max, n_x, mu_min, mu_max, "
     "n_mu, s2_min, s2_max, n_s2, n_u, n_quad, u_tol; keys left out follow dualmpc.study.bayes.default_grid",
+    "constraints": "state bounds x_min <= x_t <= x_max, stage rows C x + D u <= d, terminal C_N x_N <= d_N, rate "
+    "limits du_min <= u_k - u_{k-1} <= du_max (u_init before step 0); soft groups, slack weights, fallback, "
+    "tightening (decision D-CONSTRAINTS)",
     "study": "closed loop: x0, steps T, Monte Carlo episodes E, seed, exploration weight alpha, G_t perturbation eps, "
     "applied methods (dual, ce, oracle; beyond the paper ce_excite, thompson, dual_horizon) and their settings; "
     "episodes whose state passes divergence_bound (max |x_t[i]|; inf: non-finite only) are stopped and flagged; "
@@ -413,7 +508,15 @@ def toml_value(val: Any) -> str:
     raise InvalidTypeError(f"config value: expected a number, string, bool, list or table, found {val!r}")
 
 
-_INFINITE_OK = ("cost.u_min", "cost.u_max", "study.divergence_bound")
+_INFINITE_OK = (
+    "cost.u_min",
+    "cost.u_max",
+    "study.divergence_bound",
+    "constraints.x_min",
+    "constraints.x_max",
+    "constraints.du_min",
+    "constraints.du_max",
+)
 """The config keys whose values may be +-inf (the divergence bound's own check refuses -inf)."""
 
 
@@ -484,15 +587,21 @@ def preset_config(name: str) -> StudyConfig:
     ``P = Q``, ``N``, input box), ``x0`` and ``alpha``; every other setting (steps, episodes,
     seed, eps, ...) is the paper's, and so are ``steps``, ``methods`` and ``true_model`` unless the benchmark
     sets them (``scalar_gain`` does). ``preset_config("double_integrator")`` equals
-    :func:`paper_config`.
+    :func:`paper_config`. ``name`` may also be a study preset of :data:`STUDY_PRESETS`
+    (``paper_constrained``, ``paper_constrained_hard``: the paper's study with state bounds).
 
     Raises
     ------
     ConfigError
         ``name`` is not registered (the message lists the registered names).
     """
+    if isinstance(name, str) and name in STUDY_PRESETS:
+        return STUDY_PRESETS[name]()
     if not isinstance(name, str) or name not in SYSTEMS:
-        raise ConfigError(f"system: expected a registered system name among {sorted(SYSTEMS)}, found {name!r}")
+        raise ConfigError(
+            f"system: expected a study preset among {sorted(STUDY_PRESETS)} or a registered system name among "
+            f"{sorted(SYSTEMS)}, found {name!r}"
+        )
     b = SYSTEMS[name]
 
     def rows(mat: tuple[tuple[float, ...], ...]) -> Matrix:
@@ -516,6 +625,36 @@ def preset_config(name: str) -> StudyConfig:
         ),
         study=run,
     )
+
+
+PAPER_STATE_BOUNDS = ((-1.0, -1.5), (1.0, 1.5))
+"""``(x_min, x_max)`` of the constrained paper presets: ``|x1| <= 1`` (position), ``|x2| <= 1.5`` (velocity)."""
+
+
+def _paper_constrained() -> StudyConfig:
+    lo, hi = PAPER_STATE_BOUNDS
+    cons = ConstraintsConfig(x_min=list(lo), x_max=list(hi), soft=["x"])
+    return dataclasses.replace(paper_config(), constraints=cons)
+
+
+def _paper_constrained_hard() -> StudyConfig:
+    lo, hi = PAPER_STATE_BOUNDS
+    cons = ConstraintsConfig(x_min=list(lo), x_max=list(hi), soft=[], fallback="soft")
+    return dataclasses.replace(paper_config(), constraints=cons)
+
+
+STUDY_PRESETS: dict[str, Callable[[], StudyConfig]] = {
+    "paper_constrained": _paper_constrained,
+    "paper_constrained_hard": _paper_constrained_hard,
+}
+"""Study presets beyond the benchmark systems' (``dualmpc paper --system NAME``, :func:`preset_config`).
+
+``paper_constrained``: the paper's study (double integrator, every paper default) with the soft state
+bounds ``|x1| <= 1``, ``|x2| <= 1.5`` (:data:`PAPER_STATE_BOUNDS`; the unconstrained dual MPC drives the
+position to about 1.3 and the velocity to about 2.1 in its first steps). ``paper_constrained_hard``: the
+same bounds hard, with ``fallback = "soft"`` where a hard QP has no feasible point. Their configuration
+names the system ``double_integrator`` and holds a ``[constraints]`` section, so its TOML round-trips.
+"""
 
 
 def _over_preset(data: dict[str, Any], base: StudyConfig | None) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 from dualmpc._codes import BNB_NODE_LIMIT, DIVERGENCE_BOUND
 from dualmpc.model.systems import LinearSystem
 from dualmpc.policies.base import MPCCost
+from dualmpc.policies.constraints import MPCConstraints
 
 __all__ = ["LearningSpec"]
 
@@ -43,3 +44,7 @@ class LearningSpec:
     """The DP policy of ``bayes_optimal`` (:class:`~dualmpc.policies.bayes.BayesOptimalPolicy`), when applied."""
     node_limit: int = BNB_NODE_LIMIT
     """Branch-and-bound nodes per non-convex dual QP above the enumeration size (D-GLOBAL-BNB)."""
+    constraints: MPCConstraints | None = None
+    """State and input-rate constraints of every MPC solve of the loop (D-CONSTRAINTS); None: the box QPs only."""
+    u_init: F64 | None = None
+    """``u_{-1}`` of the rate limits at ``t = 0`` for every method and episode, shape (m,); None: zeros."""
