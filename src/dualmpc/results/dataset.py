@@ -59,8 +59,14 @@ def build_dataset(
     attrs: dict[str, Any],
     post_E_par: NDArray[np.float64] | None = None,
     episode_stats: dict[str, NDArray[np.float64]] | None = None,
+    constraint_labels: list[str] | None = None,
 ) -> xr.Dataset:
-    """Assemble the Dataset of section 4 (the full form) from the closed-loop traces."""
+    """Assemble the Dataset of section 4 (the full form) from the closed-loop traces.
+
+    ``constraint_labels``: the ``constraint`` coordinate of a constrained study, whose ``learn`` then
+    holds ``violation``, ``slack_max`` and ``fallback`` (D-SAFETY); they and their per-episode
+    statistics are added.
+    """
     E = noise.shape[0]
     T = noise.shape[1]
     p = n * (n + m)
@@ -108,6 +114,20 @@ def build_dataset(
         put("post_diverged_step", post["diverged_step"].astype(np.int32))
     for name, arr in (episode_stats or {}).items():
         put(name, arr)
+    if "violation" in learn:
+        from dualmpc.model.safety import episode_safety
+
+        assert constraint_labels is not None
+        coords["constraint"] = list(constraint_labels)
+        put("violation", learn["violation"])
+        put("slack_max", _pad(learn["slack_max"], 2, np.nan))
+        put("fallback", _pad(learn["fallback"].astype(np.int8), 2, -1))
+        ep = episode_safety(learn["violation"])
+        put("ep_violation_steps", ep["steps"])
+        put("ep_violation_max", ep["max"])
+        put("ep_failure", ep["failure"])
+        put("ep_fallback_steps", np.sum(learn["fallback"] == 1, axis=-1).astype(float))
+        put("ep_slack_mean", np.nanmean(learn["slack_max"], axis=-1))
     assert data["theta_hat"].shape[-1] == p
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(attrs)

@@ -226,6 +226,24 @@ _FULL = [
         "dual_horizon: first-order residual max abs(U - P_box(U - grad J)) / max(1, max abs(grad J)) of the answer (NaN for the others)",
         "D-HORIZON-SQP",
     ),
+    _v(
+        "full", "violation", (*MET, "constraint"),
+        "amount by which the true closed loop exceeds each state constraint (only with a [constraints] section): "
+        "x_t beyond x_max[i] / x_min[i] for t = 1..T, C x_t + D u_t - d for t = 0..T-1, 0 inside, NaN where the "
+        "constraint does not apply (state bounds at t = 0, stage rows at t = T)",
+        "D-SAFETY",
+    ),
+    _v(
+        "full", "slack_max", MET,
+        "largest slack of the applied method's own QP at the step (0 when it met every row; constraints only)",
+        "D-CONSTRAINTS", "D-SAFETY",
+    ),
+    _v(
+        "full", "fallback", MET,
+        "1 where the applied method's own hard-constrained QP had no feasible point and fell back to all-soft, "
+        "0 where not, -1 none (constraints only)",
+        "D-CONSTRAINTS", "D-SAFETY",
+    ),
     _v("full", "post_x", (*_POST, "state"), "post-learning state: CE MPC (alpha = 0) with the frozen model", "D-POST-LEARNING"),
     _v("full", "post_u", (*_POST, "input"), "post-learning input", "D-POST-LEARNING"),
     _v("full", "post_stage_cost", _POST, "post-learning stage cost", "eq:ell_reg"),
@@ -273,6 +291,19 @@ _EPISODE = [
             "dual_horizon: largest first-order residual of the step's SQP answer (NaN for the others)",
             "D-HORIZON-SQP",
         ),
+        (
+            "ep_violation_steps",
+            "number of times t at which the true closed loop violates a state constraint (constraints only)",
+            "D-SAFETY",
+        ),
+        ("ep_violation_max", "largest violation over times and constraints, 0 if none (constraints only)", "D-SAFETY"),
+        (
+            "ep_failure",
+            "1 where the episode violates a state constraint (ep_violation_max > 0), else 0 (constraints only)",
+            "D-SAFETY",
+        ),
+        ("ep_fallback_steps", "steps whose applied QP fell back to all-soft (constraints only)", "D-SAFETY"),
+        ("ep_slack_mean", "time-mean of slack_max over t = 0..T-1 (constraints only)", "D-SAFETY"),
         (
             "diverged_step",
             "first time t whose state is beyond study.divergence_bound or not finite: the episode stopped there "

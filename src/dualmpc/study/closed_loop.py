@@ -39,6 +39,15 @@ from streams of their own, ``SeedSequence(seed, spawn_key=(2, e))`` (excitation,
 compiled kernels implement every method but ``dual_horizon``, which runs on the numpy path
 (with ``backend="numba"`` a study runs the others compiled and ``dual_horizon`` on numpy, and
 merges them).
+
+Constraints (``spec.constraints``, D-CONSTRAINTS): every shadow solve (CE, dual at ``Sigma_t`` and
+at ``(1 + eps) Sigma_t``, oracle) and the solves of ``ce_excite`` and ``thompson`` are the
+constrained problems, on the numpy path only. Each (method, episode) carries its own ``u_prev``,
+the input it applied at the previous step (``spec.u_init`` at ``t = 0``), and the shadow solves of
+method ``i`` use method ``i``'s ``u_prev``, so ``S_t`` and ``G_t`` measure the constrained policies.
+The loop then also returns the safety records of the true closed loop (D-SAFETY):
+``violation`` (:func:`dualmpc.model.safety.violations`), ``slack_max`` and ``fallback`` of the
+applied method's own QP. ``dual_horizon`` and ``bayes_optimal`` take no constraints yet.
 """
 
 from __future__ import annotations
@@ -53,6 +62,7 @@ from numpy.typing import NDArray
 from dualmpc._runtime import Backend, resolve_backend
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError, UncertifiedSolutionError
 from dualmpc.model.belief import Belief, blr_update_unchecked, mat
+from dualmpc.model.information import info_weight_unchecked
 from dualmpc.model.metrics import (
     covariance_sensitivity,
     information_gain_approx_unchecked,
@@ -62,15 +72,18 @@ from dualmpc.model.metrics import (
     separation_gap,
     stage_cost,
 )
+from dualmpc.model.safety import violations
+from dualmpc.policies.base import MPCCost, PolicyResult
 from dualmpc.policies.mpc import CEPolicy, DualPolicy, OraclePolicy
 from dualmpc.qp.box import BoxQPSolution
+from dualmpc.qp.condense import condense
 from dualmpc.results.schema import QP_INT_DTYPES, QP_INT_STEPS, STEP_SCALARS
 from dualmpc.study.divergence import beyond_bound, blank_learning, breakdown_hint
 from dualmpc.study.kernels import (
     resolve_specialize,
     simulate_learning_compiled,
 )
-from dualmpc.study.methods import ALL_METHODS, KERNEL_METHODS
+from dualmpc.study.methods import ALL_METHODS, KERNEL_METHODS, check_constrained_methods
 from dualmpc.study.spec import LearningSpec
 
 __all__ = ["LearningSpec", "simulate_learning"]
@@ -117,13 +130,18 @@ def simulate_learning(
         (D-DIVERGENCE): its outputs of the steps ``t .. T-1``, its states and beliefs after ``t``
         and its ``E_par_final`` and ``theta_final`` are NaN (integer codes -1).
         With ``store_belief=False`` ``theta_hat`` and ``Sigma`` are omitted (memory: ``Sigma`` is
-        ``p^2`` numbers per pair and step).
+        ``p^2`` numbers per pair and step). With ``spec.constraints`` also ``violation``
+        (M, E, T+1, r) of :func:`dualmpc.model.safety.violations`, ``slack_max`` (M, E, T), the largest
+        slack of the applied method's own QP at the step, and ``fallback`` (M, E, T) int8, 1 where that
+        QP fell back to all-soft (-1 after a stop).
 
     Other Parameters
     ----------------
     backend : {"auto", "numba", "numpy"}
         The compiled kernels (default when numba is importable) or the numpy reference path;
-        they agree to rounding (about 1e-12).
+        they agree to rounding (about 1e-12). With ``spec.constraints``: the numpy path
+        (``"numba"`` raises :class:`~dualmpc.exceptions.OutOfRangeError` naming ``backend`` and
+        ``constraints``).
     store_belief : bool
         Keep the full ``theta_hat`` and ``Sigma`` traces.
     threads : int, optional
@@ -148,6 +166,10 @@ def simulate_learning(
         raise InvalidTypeError(
             "bayes_policy: expected a BayesOptimalPolicy in the LearningSpec for method 'bayes_optimal', found None"
         )
+    constrained = spec.constraints is not None
+    if constrained:
+        check_constrained_methods(spec.methods)
+        resolve_backend(backend, belief_form=spec.belief_form, constrained=True)  # "numba" raises
     needed = {"ce_excite": "excite", "thompson": "thompson"}
     draws = {} if draws is None else draws
     if spec.true_model not in ("fixed", "prior"):
@@ -165,7 +187,7 @@ def simulate_learning(
             got = None if key not in draws else np.shape(draws[key])
             if got != want:
                 raise ShapeError(f"draws[{key!r}]: expected shape {want} for method {mth!r}, found {got}")
-    if resolve_backend(backend, belief_form=spec.belief_form) == "numba":
+    if resolve_backend(backend, belief_form=spec.belief_form, constrained=constrained) == "numba":
         spz = resolve_specialize(specialize, len(spec.methods) * noise.shape[0] * noise.shape[1])
         kern = [mth for mth in spec.methods if mth in KERNEL_METHODS]
         extra = [mth for mth in spec.methods if mth not in KERNEL_METHODS]
@@ -201,6 +223,50 @@ def _with_sqp_defaults(out: dict[str, F64]) -> dict[str, F64]:
     return out
 
 
+def _qp_record(r: PolicyResult) -> dict[str, NDArray[Any]]:
+    """``kkt``, ``path``, ``status``, ``nodes`` and ``gap`` of a result's QP (the all-soft re-solve's where it fell back)."""
+    q = r.qp
+    if isinstance(q, BoxQPSolution):
+        return {"kkt": q.kkt, "path": q.path, "status": q.status, "nodes": q.nodes, "gap": q.gap}
+    assert q is not None
+    rec: dict[str, NDArray[Any]] = {
+        "kkt": np.array(q.kkt),
+        "path": np.array(q.path),
+        "nodes": np.array(q.nodes),
+        "gap": np.array(q.gap),
+    }
+    sub = r.info.get("fallback_qp")
+    if sub is not None:
+        idx = np.flatnonzero(np.asarray(r.info["fallback"]).reshape(-1))
+        for key in rec:
+            rec[key].reshape(-1)[idx] = np.asarray(getattr(sub, key)).reshape(-1)
+    rec["status"] = np.asarray(r.info["status"])
+    return rec
+
+
+def _warm(r: PolicyResult) -> Any:
+    """The working set to warm-start the next step from (cleared for the items that fell back to all-soft)."""
+    assert r.qp is not None
+    fb = r.info.get("fallback")
+    if fb is None or not np.any(fb):
+        return r.qp.active
+    return np.where(np.asarray(fb)[..., None], 0, r.qp.active).astype(np.int8)
+
+
+def _dual_lambda_min_H(cost: MPCCost, x: F64, A: F64, B: F64, Sigma: F64, alpha: F64, sigma_w2: float) -> F64:
+    """``lambda_min`` of the condensed Hessian of the dual QP (eq. (22)) with the ``alpha`` the policy used."""
+    W = info_weight_unchecked(Sigma, sigma_w2, cost.n)
+    L = cost.stage - np.asarray(alpha)[..., None, None] * W
+    H = condense(A, B, x, L, cost.P, cost.N).H
+    return np.asarray(np.linalg.eigvalsh(H)[..., 0])
+
+
+def _slack_fallback(r: PolicyResult) -> tuple[F64, NDArray[np.int8]]:
+    """The largest slack of each item's QP (0 without soft rows) and its fallback flag."""
+    slack = np.asarray(r.info["slack"])
+    return np.max(slack, axis=-1, initial=0.0), np.asarray(r.info["fallback"]).astype(np.int8)
+
+
 def _simulate_learning_numpy(
     spec: LearningSpec,
     noise: F64,
@@ -218,11 +284,19 @@ def _simulate_learning_numpy(
     E, T = noise.shape[0], noise.shape[1]
     M = len(spec.methods)
     s2 = sysm.sigma_w2
-    ce = CEPolicy(cost)
-    dual = DualPolicy(cost, alpha=spec.alpha, sigma_w2=s2, nonconvex=spec.nonconvex, node_limit=spec.node_limit)  # type: ignore[arg-type]
-    oracle = OraclePolicy(cost, sysm)
-    excite = ExcitedCEPolicy(cost, variance=spec.excitation_var, decay=spec.excitation_decay)
-    thompson = ThompsonPolicy(cost)
+    cons = spec.constraints
+    ce = CEPolicy(cost, constraints=cons)
+    dual = DualPolicy(
+        cost,
+        alpha=spec.alpha,
+        sigma_w2=s2,
+        nonconvex=spec.nonconvex,  # type: ignore[arg-type]
+        node_limit=spec.node_limit,
+        constraints=cons,
+    )
+    oracle = OraclePolicy(cost, sysm, constraints=cons)
+    excite = ExcitedCEPolicy(cost, variance=spec.excitation_var, decay=spec.excitation_decay, constraints=cons)
+    thompson = ThompsonPolicy(cost, constraints=cons)
     horizon = HorizonDualPolicy(
         cost,
         alpha=spec.alpha,
@@ -255,6 +329,9 @@ def _simulate_learning_numpy(
     x = np.broadcast_to(spec.x0, (M, E, n)).copy()
     theta = np.broadcast_to(spec.theta0, (M, E, p)).copy()
     Sigma = np.broadcast_to(spec.Sigma0, (M, E, p, p)).copy()
+    u_init = np.zeros(m) if spec.u_init is None else np.asarray(spec.u_init, dtype=float)
+    # each (method, episode)'s previous input u_{t-1}: the rate limits of its own and its shadow solves
+    u_prev = np.broadcast_to(u_init, (M, E, m)).copy() if cons is not None else None
 
     def stop_diverged(t: int) -> bool:
         """Flag the episodes whose state at ``t`` is beyond the bound; give every stopped one placeholders.
@@ -262,7 +339,7 @@ def _simulate_learning_numpy(
         The batch keeps stepping together: a stopped episode goes on from ``x0`` and the prior, and
         :func:`blank_learning` blanks what it computes. True when every episode has stopped.
         """
-        nonlocal x, theta, Sigma
+        nonlocal x, theta, Sigma, u_prev
         new = beyond_bound(x, spec.divergence_bound) & (div < 0)
         div[new] = t
         stopped = div >= 0
@@ -270,6 +347,8 @@ def _simulate_learning_numpy(
             x = np.where(stopped[..., None], spec.x0, x)
             theta = np.where(stopped[..., None], spec.theta0, theta)
             Sigma = np.where(stopped[..., None, None], spec.Sigma0, Sigma)
+            if u_prev is not None:
+                u_prev = np.where(stopped[..., None], u_init, u_prev)
         return bool(np.all(stopped))
 
     for key in ("u", "u_ce", "u_dual", "u_dual_eps", "u_oracle"):
@@ -279,6 +358,9 @@ def _simulate_learning_numpy(
     for key in QP_INT_STEPS:
         out[key] = np.empty((M, E, T), dtype=QP_INT_DTYPES[key])
     _with_sqp_defaults(out)
+    if cons is not None:
+        out["slack_max"] = np.full((M, E, T), np.nan)
+        out["fallback"] = np.full((M, E, T), -1, dtype=np.int8)
 
     div: NDArray[Any] = np.full((M, E), -1, dtype=np.int32)
     ws_ce = ws_du = ws_de = ws_or = ws_ts = None
@@ -290,29 +372,41 @@ def _simulate_learning_numpy(
                 break
             Theta = mat(theta, n)
             A_hat, B_hat = Theta[..., :n], Theta[..., n:]
-            r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce)
-            r_du = dual.solve_model(x, A_hat, B_hat, Sigma, warm_start=ws_du)
-            r_de = dual.solve_model(x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, warm_start=ws_de)
-            if spec.true_model == "prior":
-                r_or = ce.solve_model(x, A_true, B_true, warm_start=ws_or)  # the oracle: CE with the true model
+            r_ce = ce.solve_model(x, A_hat, B_hat, warm_start=ws_ce, u_prev=u_prev, Sigma=Sigma)
+            r_du = dual.solve_model(x, A_hat, B_hat, Sigma, warm_start=ws_du, u_prev=u_prev)
+            r_de = dual.solve_model(x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, warm_start=ws_de, u_prev=u_prev)
+            if spec.true_model == "prior":  # the oracle: CE with the true model (which it does not back off from)
+                ce_true = ce if cons is None else CEPolicy(cost, constraints=dataclasses.replace(cons, tighten="none"))
+                r_or = ce_true.solve_model(x, A_true, B_true, warm_start=ws_or, u_prev=u_prev)
             else:
-                r_or = oracle(x, warm_start=ws_or)
+                r_or = oracle(x, warm_start=ws_or, u_prev=u_prev)
             assert r_ce.qp is not None and r_du.qp is not None and r_de.qp is not None and r_or.qp is not None
-            ws_ce, ws_du, ws_de, ws_or = r_ce.qp.active, r_du.qp.active, r_de.qp.active, r_or.qp.active
-            shadows = {"dual": r_du.u, "ce": r_ce.u, "oracle": r_or.u}
+            ws_ce, ws_du, ws_de, ws_or = _warm(r_ce), _warm(r_du), _warm(r_de), _warm(r_or)
+            rec = {"ce": _qp_record(r_ce), "dual": _qp_record(r_du), "dual_eps": _qp_record(r_de),
+                   "oracle": _qp_record(r_or)}  # fmt: skip
+            shadows: dict[str, PolicyResult] = {"dual": r_du, "ce": r_ce, "oracle": r_or}
             u = np.empty((M, E, m))
-            kkt = np.maximum.reduce([r_ce.qp.kkt, r_du.qp.kkt, r_de.qp.kkt, r_or.qp.kkt])
+            kkt = np.maximum.reduce([rec[k]["kkt"] for k in ("ce", "dual", "dual_eps", "oracle")])
             for i, mth in enumerate(spec.methods):
+                own: PolicyResult | None = None  # the applied method's own QP (for its slack and fallback)
                 if mth in shadows:
-                    u[i] = shadows[mth][i]
+                    own = shadows[mth]
+                    u[i] = own.u[i]
                 elif mth == "ce_excite":
-                    u[i] = excite.excite(r_ce.u[i], draws["excite"][:, t], t)
+                    own = r_ce
+                    u_p = None if u_prev is None else u_prev[i]
+                    u[i] = excite.excite(r_ce.u[i], draws["excite"][:, t], t, u_prev=u_p)
                 elif mth == "thompson":
-                    r_ts = thompson.solve_sample(x[i], theta[i], Sigma[i], draws["thompson"][:, t], warm_start=ws_ts)
+                    r_ts = thompson.solve_sample(
+                        x[i], theta[i], Sigma[i], draws["thompson"][:, t], warm_start=ws_ts,
+                        u_prev=None if u_prev is None else u_prev[i],
+                    )  # fmt: skip
                     assert r_ts.qp is not None
-                    ws_ts = r_ts.qp.active
+                    ws_ts = _warm(r_ts)
                     u[i] = r_ts.u
-                    kkt[i] = np.maximum(kkt[i], r_ts.qp.kkt)
+                    kkt[i] = np.maximum(kkt[i], _qp_record(r_ts)["kkt"])
+                    if cons is not None:
+                        out["slack_max"][i, :, t], out["fallback"][i, :, t] = _slack_fallback(r_ts)
                 elif mth == "bayes_optimal":  # the DP's input at the method's own belief (D-BAYES-OPTIMAL)
                     u[i] = spec.bayes_policy(x[i], Belief(theta[i], Sigma[i], n, validate=False), t=t).u
                 else:  # dual_horizon, from the step's fixed-covariance dual plan
@@ -322,6 +416,9 @@ def _simulate_learning_numpy(
                     out["sqp_iterations"][i, :, t] = r_hz.iterations
                     out["sqp_status"][i, :, t] = r_hz.status
                     out["sqp_residual"][i, :, t] = r_hz.residual
+                if cons is not None and own is not None:
+                    slack_i, fb_i = _slack_fallback(own)
+                    out["slack_max"][i, :, t], out["fallback"][i, :, t] = slack_i[i], fb_i[i]
             w = noise[:, t][None, :, :]
             if spec.true_model == "prior":
                 x_next = np.einsum("eij,mej->mei", A_true, x) + np.einsum("eij,mej->mei", B_true, u) + w
@@ -342,19 +439,27 @@ def _simulate_learning_numpy(
             out["info_gain"][:, :, t] = information_gain_unchecked(Sigma, z, s2, n)
             out["info_gain_approx"][:, :, t] = information_gain_approx_unchecked(Sigma, z, s2, n)
             out["lambda_min_L"][:, :, t] = r_du.lambda_min_L
-            # the study's policies carry no constraints, so their QPs are box QPs (D-CONSTRAINTS)
-            assert isinstance(r_du.qp, BoxQPSolution) and isinstance(r_de.qp, BoxQPSolution)
-            out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
-            out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
+            if isinstance(r_du.qp, BoxQPSolution) and isinstance(r_de.qp, BoxQPSolution):
+                out["lambda_min_H"][:, :, t] = r_du.qp.lambda_min
+                out["lambda_min_H_eps"][:, :, t] = r_de.qp.lambda_min
+            else:  # the constrained QP's solution carries no eigenvalue: from its condensed Hessian
+                assert r_du.alpha is not None and r_de.alpha is not None
+                out["lambda_min_H"][:, :, t] = _dual_lambda_min_H(cost, x, A_hat, B_hat, Sigma, r_du.alpha, s2)
+                out["lambda_min_H_eps"][:, :, t] = _dual_lambda_min_H(
+                    cost, x, A_hat, B_hat, (1.0 + spec.eps) * Sigma, r_de.alpha, s2
+                )
             out["kkt_max"][:, :, t] = kkt
-            for sfx, r_q in (("dual", r_du.qp), ("dual_eps", r_de.qp)):
-                out[f"qp_path_{sfx}"][:, :, t] = r_q.path
-                out[f"qp_status_{sfx}"][:, :, t] = r_q.status
-                out[f"qp_nodes_{sfx}"][:, :, t] = r_q.nodes
-                out[f"qp_gap_{sfx}"][:, :, t] = np.maximum(r_q.gap, 0.0)
+            for sfx in ("dual", "dual_eps"):
+                r_q = rec[sfx]
+                out[f"qp_path_{sfx}"][:, :, t] = r_q["path"]
+                out[f"qp_status_{sfx}"][:, :, t] = r_q["status"]
+                out[f"qp_nodes_{sfx}"][:, :, t] = r_q["nodes"]
+                out[f"qp_gap_{sfx}"][:, :, t] = np.maximum(r_q["gap"], 0.0)
 
             theta, Sigma = blr_update_unchecked(theta, Sigma, z, x_next, s2, spec.belief_form)
             x = x_next
+            if u_prev is not None:
+                u_prev = u
             if progress is not None:
                 progress(t + 1, T)
         else:
@@ -367,4 +472,7 @@ def _simulate_learning_numpy(
     out["theta_final"] = theta
     out["diverged_step"] = div
     blank_learning(out, div)
+    if cons is not None:  # the safety of the true closed loop (D-SAFETY), from its blanked trajectories
+        out["violation"] = violations(out["x"], out["u"], x_min=cons.x_min, x_max=cons.x_max, C=cons.C, D=cons.D,
+                                      d=cons.d)  # fmt: skip
     return out

@@ -28,7 +28,7 @@ F64 = NDArray[np.float64]
 
 _STATE_TIMES = ("x", "tr_Sigma", "theta_hat", "Sigma")
 """Learning outputs over the times ``0 .. T``: kept up to and including the step of divergence."""
-_INT_STEPS = (*QP_INT_STEPS, "sqp_iterations", "sqp_status")
+_INT_STEPS = (*QP_INT_STEPS, "sqp_iterations", "sqp_status", "fallback")
 """Per-step integer codes: -1 from the step of divergence on."""
 _FINAL = ("E_par_final", "theta_final")
 

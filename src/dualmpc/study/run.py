@@ -27,6 +27,7 @@ from dualmpc import _validate as v
 from dualmpc._runtime import Backend, available_memory, resolve_backend
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.model.belief import mat
+from dualmpc.model.safety import constraint_labels
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
 from dualmpc.results.io import check_attrs_writable
@@ -71,8 +72,18 @@ def _setup(cfg: StudyConfig) -> tuple[Any, Any, LearningSpec]:
         true_model=s.true_model,
         node_limit=s.node_limit,
         bayes_policy=_bayes_policy(cfg) if "bayes_optimal" in s.methods else None,
+        constraints=None if cfg.constraints is None else cfg.constraints.build(cost),
+        u_init=None if cfg.constraints is None else cfg.constraints.initial_input(cost),
     )
     return system, cost, spec
+
+
+def constraint_coordinate(cfg: StudyConfig) -> list[str] | None:
+    """The ``constraint`` coordinate of a constrained study's safety records (None without constraints)."""
+    if cfg.constraints is None:
+        return None
+    c = cfg.constraints.build()
+    return constraint_labels(cfg.system.build().n, x_min=c.x_min, x_max=c.x_max, d=c.d)
 
 
 def _bayes_policy(cfg: StudyConfig) -> Any:
@@ -241,6 +252,11 @@ def run_study(
     (D-POST-LEARNING): each method's final posterior mean, and the true model, drive CE MPC
     (``alpha = 0``) from ``x0`` for ``steps`` steps with fresh noise shared across models.
 
+    With a ``[constraints]`` section (``config.constraints``) the learning phase solves the constrained
+    problems on the numpy path (``backend="numba"`` raises, ``"auto"`` takes numpy) and the results add
+    the safety records (D-SAFETY); the post-learning evaluation stays unconstrained (it measures the
+    learned models), and the summary form is refused.
+
     Parameters
     ----------
     config : StudyConfig, optional
@@ -288,7 +304,8 @@ def run_study(
     s = cfg.study
     n, m = system.n, system.m
     work = len(s.methods) * s.episodes * s.steps
-    used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work)
+    constrained = cfg.constraints is not None
+    used: Backend = resolve_backend(backend, belief_form=s.belief_form, work=work, constrained=constrained)
     if s.true_model == "prior":  # per-episode true models: the numpy path whatever is asked (D-TRUE-MODEL)
         used = "numpy"
     spz = resolve_specialize(specialize, work)
@@ -322,6 +339,11 @@ def run_study(
             "summary form does not keep), found summary=True; run the full form (dualmpc paper --full) or "
             "set study.sensitivity = false"
         )
+    if summary and constrained:
+        raise OutOfRangeError(
+            "constraints: expected the full form for a study with constraints (the summary form keeps no safety "
+            "records yet), found summary=True; run the full form (dualmpc paper --full), or fewer episodes"
+        )
     if not summary:
         _check_fits_in_memory(cfg, ep_hi - ep_lo)
         episodes = np.arange(ep_lo, ep_hi)
@@ -343,6 +365,7 @@ def run_study(
             attrs=attrs,
             post_E_par=post_E,
             episode_stats=episode_statistics(learn, t_seconds),
+            constraint_labels=constraint_coordinate(cfg),
         )
         if s.sensitivity:
             from dualmpc.study.sensitivity import add_exact_sensitivity
