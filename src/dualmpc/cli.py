@@ -104,7 +104,8 @@ def _parser() -> argparse.ArgumentParser:
     pp.add_argument("--config", type=Path, help="TOML configuration (see `dualmpc config`)")
     pp.add_argument(
         "--system",
-        help="start from a registered benchmark's preset (dualmpc.model.systems.SYSTEMS) instead of the paper's",
+        help="start from a registered benchmark's preset (dualmpc.model.systems.SYSTEMS) or a study preset "
+        "(dualmpc.study.config.STUDY_PRESETS: paper_constrained, paper_constrained_hard) instead of the paper's",
     )
     pp.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default ./{DEFAULT_OUT})")
     pp.add_argument("--no-figures", action="store_true", help="skip the figures")
@@ -128,7 +129,11 @@ def _parser() -> argparse.ArgumentParser:
     pr = sub.add_parser("report", help="redo the reproduction report from a results file")
     pr.add_argument("file", type=Path)
     pr.add_argument("--out", type=Path, help="output folder (default: the file's folder)")
-    sub.add_parser("config", help="print the paper preset as TOML, to start a config from")
+    pc = sub.add_parser("config", help="print the paper preset as TOML, to start a config from")
+    pc.add_argument(
+        "--system",
+        help="print this benchmark's or study preset's configuration instead (e.g. paper_constrained)",
+    )
     sw = sub.add_parser(
         "sweep",
         help="run (or resume) a parameter sweep: a grid or list over config fields, each point a study",
@@ -557,9 +562,10 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, args_list: l
         if args.command == "sweep":
             return _cmd_sweep(args, args_list)
         if args.command == "config":
-            from dualmpc.study.config import paper_config
+            from dualmpc.study.config import paper_config, preset_config
 
-            sys.stdout.write(paper_config().to_toml())
+            cfg = paper_config() if args.system is None else preset_config(args.system)
+            sys.stdout.write(cfg.to_toml())
             return 0
     except DualMPCError as exc:
         print(f"dualmpc: error: {exc}", file=sys.stderr)

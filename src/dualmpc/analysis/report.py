@@ -45,14 +45,18 @@ from dualmpc.exceptions import OutOfRangeError
 
 __all__ = [
     "BASELINES",
+    "CVAR_LEVEL",
     "Claim",
     "Comparison",
+    "SafetyRow",
     "compare_methods",
+    "compare_safety",
     "difference_verdict",
     "evaluate_claims",
     "render_comparisons",
     "render_markdown",
     "render_table",
+    "safety_table",
 ]
 
 REPRODUCED = "reproduced"
@@ -237,6 +241,151 @@ def compare_methods(ds: xr.Dataset) -> list[Comparison]:
             for desc, d in rows:
                 out.append(_comparison(mth, ref, desc, d))
     return out
+
+
+CVAR_LEVEL = 0.9
+"""The level of the CVaR of the largest violation in the safety section (:func:`~dualmpc.analysis.stats.cvar`)."""
+
+
+@dataclass(frozen=True)
+class SafetyRow:
+    """The safety of one applied method over the episodes of a constrained study (D-SAFETY)."""
+
+    method: str
+    failures: int  # episodes with a violation > 0
+    episodes: int  # episodes counted (those that did not diverge)
+    failure_rate: float
+    failure_low: float  # 95% Wilson interval of the failure rate
+    failure_high: float
+    cvar_violation: float  # CVaR_0.9 of the episodes' largest violation
+    max_violation: float
+    mean_violation_steps: float
+    mean_slack: float  # mean over episodes of the time-mean of slack_max
+    fallback_steps: int  # steps whose applied QP fell back to all-soft, over every episode
+
+    def as_dict(self) -> dict[str, Any]:
+        """Plain mapping (for JSON or tables)."""
+        return dict(self.__dict__)
+
+
+def safety_table(ds: xr.Dataset) -> list[SafetyRow]:
+    """Per applied method: failure rate with its 95% Wilson interval, CVaR_0.9 of the largest violation, slack, fallbacks.
+
+    Reads the per-episode safety statistics of a constrained study (``ep_failure``,
+    ``ep_violation_max``, ``ep_violation_steps``, ``ep_slack_mean``, ``ep_fallback_steps``); episodes
+    that diverged (NaN statistics) are left out. The failure rate's interval is
+    :func:`~dualmpc.analysis.stats.wilson_interval`, the tail :func:`~dualmpc.analysis.stats.cvar`
+    at :data:`CVAR_LEVEL`.
+
+    Returns
+    -------
+    list of SafetyRow
+        Empty for a study without constraints.
+    """
+    if "ep_failure" not in ds:
+        return []
+    rows = []
+    for mth in (str(x) for x in ds["method"].values):
+        d = ds.sel({"method": mth})
+        fail = np.asarray(d["ep_failure"], dtype=float)
+        ok = np.isfinite(fail)
+        if "diverged_step" in d:
+            ok &= np.asarray(d["diverged_step"]) < 0
+        K, x = int(ok.sum()), int(np.sum(fail[ok] > 0))
+        lo, hi = stats.wilson_interval(x, K)
+        vmax = np.asarray(d["ep_violation_max"], dtype=float)[ok]
+        rows.append(
+            SafetyRow(
+                method=mth,
+                failures=x,
+                episodes=K,
+                failure_rate=x / K if K else float("nan"),
+                failure_low=lo,
+                failure_high=hi,
+                cvar_violation=stats.cvar(vmax, CVAR_LEVEL),
+                max_violation=float(np.max(vmax)) if vmax.size else float("nan"),
+                mean_violation_steps=float(np.mean(np.asarray(d["ep_violation_steps"], dtype=float)[ok]))
+                if K
+                else float("nan"),
+                mean_slack=float(np.nanmean(np.asarray(d["ep_slack_mean"], dtype=float)[ok])) if K else float("nan"),
+                fallback_steps=int(np.nansum(np.asarray(d["ep_fallback_steps"], dtype=float)[ok])),
+            )
+        )
+    return rows
+
+
+_SAFETY_COMPARED = (
+    ("ep_violation_max", "largest violation"),
+    ("ep_violation_steps", "violating steps"),
+    ("ep_J_final", "J_reg at t = T-1"),
+    ("ep_trSigma_T", "tr Sigma at t = T"),
+    ("ep_E_par_T", "E_par at t = T"),
+)
+
+
+def compare_safety(ds: xr.Dataset) -> list[Comparison]:
+    """Paired comparisons of ``dual`` with every other applied method of a constrained study.
+
+    Violations (largest, number of violating steps), cumulative cost and identification
+    (``tr Sigma`` and ``E_par`` at ``t = T``), ``d = dual - other`` per episode, by the machinery of
+    :func:`compare_methods` (:func:`~dualmpc.analysis.stats.paired_verdict` with ``direction="<"``,
+    the verdict by :func:`difference_verdict`). Empty without constraints or without ``dual``.
+    """
+    methods = [str(x) for x in ds["method"].values]
+    if "ep_failure" not in ds or "dual" not in methods:
+        return []
+    out: list[Comparison] = []
+    for other in (m for m in methods if m != "dual"):
+        for var, desc in _SAFETY_COMPARED:
+            d = np.asarray(ds[var].sel({"method": "dual"}) - ds[var].sel({"method": other}), dtype=float)
+            out.append(_comparison("dual", other, desc, d))
+    return out
+
+
+def _safety_lines(ds: xr.Dataset) -> list[str]:
+    """The report's section "Safety of exploration" (constrained studies only)."""
+    rows = safety_table(ds)
+    if not rows:
+        return []
+    labels = ", ".join(f"`{c}`" for c in ds["constraint"].values) if "constraint" in ds.coords else ""
+    lines = [
+        "",
+        "## Safety of exploration",
+        "",
+        f"The true closed loop against the state constraints of the study ({labels}; D-SAFETY). An episode fails "
+        "when its true state (or stage row) goes beyond a bound at any time. Failure rate with a 95% Wilson "
+        f"interval; CVaR{round(100 * CVAR_LEVEL)} of the episodes' largest violation (Rockafellar-Uryasev, "
+        f"empirical: the mean of the worst {100 * (1 - CVAR_LEVEL):.0f}% of episodes); slack: the time-mean of the "
+        "largest slack of the applied method's own QP, averaged over episodes; fallbacks: steps whose hard QP had "
+        "no feasible point and was re-solved all-soft.",
+        "",
+        "| method | failures | failure rate [95% CI] | CVaR90 largest violation | largest violation | mean violating steps "
+        "| mean slack | fallbacks |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r.method} | {r.failures}/{r.episodes} | {r.failure_rate:.2f} [{r.failure_low:.2f}, "
+            f"{r.failure_high:.2f}] | {_fmt(r.cvar_violation)} | {_fmt(r.max_violation)} | "
+            f"{_fmt(r.mean_violation_steps)} | {_fmt(r.mean_slack)} | {r.fallback_steps} |"
+        )
+    cmps = compare_safety(ds)
+    if cmps:
+        lines += [
+            "",
+            "Dual against each other applied method, paired over episodes (d = dual minus the other; verdicts as "
+            "in the baselines' section):",
+            "",
+            "| against | statistic | mean | 95% CI | median | lower | p sign | p Wilcoxon | verdict |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for c in cmps:
+            lines.append(
+                f"| {c.against} | {c.statistic} | {_fmt(c.mean)} | [{_fmt(c.ci_low)}, {_fmt(c.ci_high)}] | "
+                f"{_fmt(c.median)} | {c.lower}/{c.episodes} | {_p(c.p_sign)} / {_p(c.p_sign_higher)} | "
+                f"{_p(c.p_wilcoxon)} / {_p(c.p_wilcoxon_higher)} | **{c.verdict}** |"
+            )
+    return lines
 
 
 def _sqp_lines(ds: xr.Dataset) -> list[str]:
@@ -733,6 +882,7 @@ def render_markdown(ds: xr.Dataset, claims: list[Claim] | None = None, *, comman
             f"| {mth} | {_fmt(float(d['ep_J_final'].mean()))} | {_fmt(float(d['ep_trSigma_T'].mean()))} | "
             f"{_fmt(float(d['ep_E_par_T'].mean()))} | {_fmt(float(d['ep_M_orc_mean'].mean()))} |"
         )
+    lines += _safety_lines(ds)
     yardstick = render_yardstick(ds)
     if yardstick:
         lines += ["", *yardstick]

@@ -869,7 +869,9 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
     """Write every figure of this module in every format into ``out_dir``.
 
     Files are ``fig_mc``, ``fig_sep_time``, ``fig_alpha`` (skipped when the Dataset has no
-    post-learning variables) and ``fig_convexity``, each with the suffix of its format. Each
+    post-learning variables) and ``fig_convexity``, and for a constrained study (``violation`` in
+    the Dataset) ``fig_safety_states`` and ``fig_violations`` (:mod:`dualmpc.plots.safety`), each
+    with the suffix of its format. Each
     file is written atomically (a temporary file in the same folder, then a rename), and
     without creation dates, so plotting the same Dataset again gives byte-identical files.
 
@@ -912,6 +914,10 @@ def start_figures(
     _check_dataset(ds, (), "save_figures")
     folder, fmts = _output_target(out_dir, formats)
     stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
+    if "violation" in ds.variables:  # a constrained study: its safety figures (dualmpc.plots.safety)
+        from dualmpc.plots.safety import SAFETY_FIGURES
+
+        stems += list(SAFETY_FIGURES)
     paths = [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
     workers = min(len(stems), _render_workers())
     if workers <= 1:
@@ -977,7 +983,13 @@ def _render_group(stems: Sequence[str]) -> None:
 
 
 def _render_one(ds: xr.Dataset, stem: str, folder: Path, fmts: Sequence[str]) -> None:
-    write_figure(_FIGURES[stem](ds), folder, stem, fmts)
+    if stem in _FIGURES:
+        make = _FIGURES[stem]
+    else:
+        from dualmpc.plots import safety
+
+        make = getattr(safety, stem)
+    write_figure(make(ds), folder, stem, fmts)
 
 
 def write_figure(fig: Figure, folder: Path, stem: str, fmts: Sequence[str]) -> list[Path]:
