@@ -245,12 +245,16 @@ def _qp_record(r: PolicyResult) -> dict[str, NDArray[Any]]:
 
 
 def _warm(r: PolicyResult) -> Any:
-    """The working set to warm-start the next step from (cleared for the items that fell back to all-soft)."""
+    """The working set to warm-start the next step's box QP from; None (a cold start) for a constrained QP.
+
+    A constrained QP's working set from the previous step can be accepted after 0 iterations with a KKT
+    residual just above the certificate's tolerance, which fails the certified solve; cold starts of these
+    small QPs cost little and are always certified.
+    """
     assert r.qp is not None
-    fb = r.info.get("fallback")
-    if fb is None or not np.any(fb):
+    if isinstance(r.qp, BoxQPSolution):
         return r.qp.active
-    return np.where(np.asarray(fb)[..., None], 0, r.qp.active).astype(np.int8)
+    return None
 
 
 def _dual_lambda_min_H(cost: MPCCost, x: F64, A: F64, B: F64, Sigma: F64, alpha: F64, sigma_w2: float) -> F64:
