@@ -13,7 +13,7 @@ import xarray as xr
 import dualmpc as dm
 from dualmpc.exceptions import ResultsError
 from dualmpc.results.io import read_results, write_results
-from dualmpc.results.schema import SCHEMA, SCHEMA_VERSION, VARIABLES, markdown_table
+from dualmpc.results.schema import CONSTRAINED_ONLY, SCHEMA, SCHEMA_VERSION, VARIABLES, markdown_table
 from dualmpc.study.config import load_config, paper_config
 from dualmpc.study.run import run_study
 
@@ -30,7 +30,9 @@ def test_every_contract_variable_is_present_with_its_schema_attributes(ds):
     paper = {"x", "u", "u_ce", "u_dual", "u_dual_eps", "u_oracle", "theta_hat", "Sigma", "S", "G", "E_par",
              "M_orc", "stage_cost", "J_reg", "tr_Sigma", "lambda_min_L", "lambda_min_H", "qp_path_dual"}  # fmt: skip
     assert paper <= set(ds.data_vars)
-    optional = {"theta_true"}  # only in studies with study.true_model = "prior" (checked below)
+    # theta_true only in studies with study.true_model = "prior" (checked below), the safety records only with
+    # a [constraints] section (tests/study/test_constrained_study.py)
+    optional = {"theta_true", *CONSTRAINED_ONLY}
     for name, var in VARIABLES.items():
         if name in optional:
             assert name not in ds

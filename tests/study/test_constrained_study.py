@@ -211,6 +211,16 @@ def test_cvar_is_the_rockafellar_uryasev_minimum():
     assert np.isnan(cvar([np.nan]))
 
 
+def test_the_safety_records_follow_the_contract(soft_study):
+    from dualmpc.results.schema import CONSTRAINED_ONLY, VARIABLES
+
+    for name in CONSTRAINED_ONLY:
+        assert soft_study[name].dims == VARIABLES[name].dims, name
+        assert soft_study[name].attrs == VARIABLES[name].attrs(), name
+    assert set(soft_study.data_vars) <= set(VARIABLES)
+    assert soft_study["fallback"].dtype == np.int8
+
+
 def test_an_infeasible_hard_constraint_falls_back_and_the_run_goes_on():
     # x2 must drop from 0.1 to 0.05 in one step, but the rate limits keep |u_0| <= 0.1 around u_init = 0
     cfg = _with(paper_config().replace(steps=6, episodes=2), x_max=[np.inf, 0.05], du_min=[-0.1], du_max=[0.1])

@@ -30,6 +30,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 
 __all__ = [
+    "CONSTRAINED_ONLY",
     "EPISODE_VARIABLES",
     "EQUATION_NUMBERS",
     "QUANTILES",
@@ -382,6 +383,19 @@ _SENSITIVITY = [
         "Prop. 5.2",
     ),
 ]  # fmt: skip
+
+CONSTRAINED_ONLY = (
+    "violation",
+    "slack_max",
+    "fallback",
+    "ep_violation_steps",
+    "ep_violation_max",
+    "ep_failure",
+    "ep_fallback_steps",
+    "ep_slack_mean",
+)
+"""The safety records (D-SAFETY): only in the results of a study with a ``[constraints]`` section, with the
+``constraint`` coordinate of :func:`dualmpc.model.safety.constraint_labels`."""
 
 SCHEMA: dict[str, dict[str, Variable]] = {
     form: {v.name: v for v in group}
