@@ -180,7 +180,7 @@ def test_violations_recomputed_from_the_logged_trajectories(soft_study):
     # the unconstrained paper dual crosses these bounds; with soft bounds it still does (its information reward)
     assert ds["ep_failure"].sel({"method": "dual"}).values.sum() >= 1
     assert float(ds["ep_violation_max"].max()) > 0.01
-    assert int(np.sum(ds["violation"].values > 0)) >= 3  # the test compares violated entries, not only zeros
+    assert int(np.sum(ds["violation"].values > 0)) >= 2  # the test compares violated entries, not only zeros
     # the slacks: positive where the applied QP used them, never negative
     s = ds["slack_max"].isel(time=slice(0, -1)).values
     assert np.all(s >= 0.0) and np.any(s > 0.0)

@@ -19,6 +19,9 @@ Figures
     of the true model.
 :func:`fig_convexity`
     The convexity diagnostics of the dual QP (D-NONCONVEX), not in the paper.
+:func:`fig_safety_states`, :func:`fig_violations`
+    A constrained study's true states against their bounds, and the violations over time
+    (D-SAFETY), not in the paper; only for results that hold ``violation``.
 
 Log scales and zeros
 --------------------
@@ -37,6 +40,7 @@ from __future__ import annotations
 import math
 import os
 import tomllib
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal
@@ -63,6 +67,9 @@ __all__ = [
     "fig_sep_time",
     "fig_alpha",
     "fig_convexity",
+    "SAFETY_FIGURES",
+    "fig_safety_states",
+    "fig_violations",
     "save_figures",
     "write_figure",
 ]
@@ -834,11 +841,134 @@ def fig_convexity(ds: xr.Dataset) -> Figure:
 # ---------------------------------------------------------------------------------------------
 # Files
 # ---------------------------------------------------------------------------------------------
+# ---------------------------------------------------------------------------------------------
+# Safety of a constrained study (D-SAFETY): written when the Dataset holds ``violation``
+# ---------------------------------------------------------------------------------------------
+SAFETY_FIGURES = ("fig_safety_states", "fig_violations")
+"""The figures of this module, in the order ``save_figures`` writes them."""
+
+
+def _state_bounds(ds: xr.Dataset, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(x_min, x_max)`` (each (n,), +-inf where unbounded) from the configuration stored in the Dataset."""
+    lo, hi = np.full(n, -np.inf), np.full(n, np.inf)
+    text = ds.attrs.get("config_toml")
+    if isinstance(text, str):
+        try:
+            cons = tomllib.loads(text).get("constraints", {})
+        except tomllib.TOMLDecodeError:
+            cons = {}
+        if "x_min" in cons:
+            lo = np.broadcast_to(np.asarray(cons["x_min"], dtype=float), (n,))
+        if "x_max" in cons:
+            hi = np.broadcast_to(np.asarray(cons["x_max"], dtype=float), (n,))
+    return lo, hi
+
+
+def fig_safety_states(ds: xr.Dataset) -> Figure:
+    """The true state trajectories of every applied method against the state bounds.
+
+    One row per applied method, one column per state; each episode's trajectory (the first
+    :data:`~dualmpc.plots.paper.MAX_DRAWN`) as a thin line, the bounds ``x_min``, ``x_max`` of the
+    study's ``[constraints]`` dashed, the region beyond them shaded.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A full-form results Dataset of a constrained study.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    _check_dataset(ds, ("x", "violation"), "fig_safety_states")
+    t, tlabel = _time_axis(ds)
+    methods = _names(ds, "method")
+    states = _names(ds, "state")
+    n = len(states)
+    lo, hi = _state_bounds(ds, n)
+    x = np.asarray(ds["x"].transpose("method", "episode", "time", "state").values, dtype=float)
+    E = min(ds.sizes["episode"], MAX_DRAWN)
+    fig = _new_figure(len(methods), n, width=4.6 * n, height=2.6 * len(methods) + 0.6)
+    axes = _grid(fig, len(methods) * n, n)
+    for i, mth in enumerate(methods):
+        color = _color(mth, methods)
+        for j, name in enumerate(states):
+            ax = axes[i * n + j]
+            for e in range(E):
+                ax.plot(t, x[i, e, :, j], color=color, lw=0.7, alpha=0.45)
+            for bound, side in ((hi[j], 1.0), (lo[j], -1.0)):
+                if np.isfinite(bound):
+                    ax.axhline(bound, color="tab:red", ls="--", lw=1.0)
+                    top = max(float(np.nanmax(np.abs(x[:, :, :, j]))), abs(float(bound))) * 1.05 * side
+                    ax.axhspan(bound, top, color="tab:red", alpha=0.06, lw=0)
+            _finish(
+                ax,
+                title=f"{_METHOD_LABELS.get(mth, mth)}: state {name}",
+                xlabel=tlabel,
+                ylabel=f"${name[0]}_{{{name[1:]}}}$ [-]",
+            )
+    fig.suptitle(f"True states against the state bounds (dashed), {E} episode{'s' * (E != 1)} per method")
+    return fig
+
+
+def fig_violations(ds: xr.Dataset) -> Figure:
+    """The violation of the state constraints over time, per applied method.
+
+    (a) The largest violation over the constraints at each time: mean over episodes (line) and the
+    largest over episodes (dotted). (b) The share of episodes violating some constraint at each time.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A full-form results Dataset of a constrained study.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    _check_dataset(ds, ("violation",), "fig_violations")
+    t, tlabel = _time_axis(ds)
+    methods = _names(ds, "method")
+    v = np.asarray(ds["violation"].transpose("method", "episode", "time", "constraint").values, dtype=float)
+    with np.errstate(invalid="ignore"):
+        per_time = np.max(np.where(np.isnan(v), -np.inf, v), axis=-1, initial=-np.inf)  # (M, E, T + 1)
+    defined = np.isfinite(per_time)
+    per_time = np.where(defined, per_time, np.nan)
+    fig = _new_figure(1, 2, width=2 * 5.6, height=3.9)
+    ax_a, ax_b = _grid(fig, 2, 2)
+    for i, mth in enumerate(methods):
+        color = _color(mth, methods)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN time (t = 0 without stage rows)
+            mean = np.nanmean(per_time[i], axis=0)
+            worst = np.nanmax(per_time[i], axis=0)
+            share = np.nanmean(np.where(defined[i], per_time[i] > 0.0, np.nan), axis=0)
+        ax_a.plot(t, mean, color=color, lw=1.6)
+        ax_a.plot(t, worst, color=color, lw=0.9, ls=":")
+        ax_b.plot(t, share, color=color, lw=1.6)
+    _finish(
+        ax_a,
+        title="(a) largest violation over the constraints",
+        xlabel=tlabel,
+        ylabel="violation [-] (mean; dotted: max over episodes)",
+    )
+    _finish(ax_b, title="(b) share of episodes violating", xlabel=tlabel, ylabel="share [-]")
+    ax_b.set_ylim(-0.02, 1.02)
+    E = ds.sizes["episode"]
+    fig.suptitle(f"Violation of the state constraints by the true closed loop, {E} episode{'s' * (E != 1)}")
+    _figure_legend(fig, methods, {m: _METHOD_LABELS.get(m, m) for m in methods})
+    return fig
+
+
 _FIGURES: dict[str, Callable[[xr.Dataset], Figure]] = {
     "fig_mc": fig_mc,
     "fig_sep_time": fig_sep_time,
     "fig_alpha": fig_alpha,
     "fig_convexity": fig_convexity,
+}
+_SAFETY: dict[str, Callable[[xr.Dataset], Figure]] = {
+    "fig_safety_states": fig_safety_states,
+    "fig_violations": fig_violations,
 }
 
 
@@ -870,8 +1000,8 @@ def save_figures(ds: xr.Dataset, out_dir: str | Path, *, formats: Sequence[str] 
 
     Files are ``fig_mc``, ``fig_sep_time``, ``fig_alpha`` (skipped when the Dataset has no
     post-learning variables) and ``fig_convexity``, and for a constrained study (``violation`` in
-    the Dataset) ``fig_safety_states`` and ``fig_violations`` (:mod:`dualmpc.plots.safety`), each
-    with the suffix of its format. Each
+    the Dataset) ``fig_safety_states`` and ``fig_violations`` (:func:`fig_safety_states`,
+    :func:`fig_violations`), each with the suffix of its format. Each
     file is written atomically (a temporary file in the same folder, then a rename), and
     without creation dates, so plotting the same Dataset again gives byte-identical files.
 
@@ -914,9 +1044,7 @@ def start_figures(
     _check_dataset(ds, (), "save_figures")
     folder, fmts = _output_target(out_dir, formats)
     stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
-    if "violation" in ds.variables:  # a constrained study: its safety figures (dualmpc.plots.safety)
-        from dualmpc.plots.safety import SAFETY_FIGURES
-
+    if "violation" in ds.variables:  # a constrained study: its safety figures
         stems += list(SAFETY_FIGURES)
     paths = [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
     workers = min(len(stems), _render_workers())
@@ -983,12 +1111,7 @@ def _render_group(stems: Sequence[str]) -> None:
 
 
 def _render_one(ds: xr.Dataset, stem: str, folder: Path, fmts: Sequence[str]) -> None:
-    if stem in _FIGURES:
-        make = _FIGURES[stem]
-    else:
-        from dualmpc.plots import safety
-
-        make = getattr(safety, stem)
+    make = _FIGURES[stem] if stem in _FIGURES else _SAFETY[stem]
     write_figure(make(ds), folder, stem, fmts)
 
 

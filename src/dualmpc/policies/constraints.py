@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from dualmpc import _validate as v
-from dualmpc._codes import BNB_NODE_LIMIT, STATUS_INFEASIBLE
+from dualmpc._codes import BNB_NODE_LIMIT, STATUS_FAILED, STATUS_INFEASIBLE
 from dualmpc.exceptions import InfeasibleError, InvalidTypeError, NonFiniteError, OutOfRangeError, ShapeError
 from dualmpc.policies.base import MPCCost, checked_keywords
 from dualmpc.qp.condense import CondensedQP, predict_states, prediction_matrices
@@ -628,6 +628,26 @@ def _flat_items(a: F64, batch: tuple[int, ...], ntail: int, idx: NDArray[np.intp
     return np.asarray(full.reshape(-1, *a.shape[a.ndim - ntail :])[idx])
 
 
+QP_TOL = 1e-10
+"""The relative KKT tolerance the constrained QPs are certified to (``solve_qp``'s default)."""
+QP_RETRY_TOL = 1e-8
+"""The tolerance of the second solve of a batch in which some QP missed :data:`QP_TOL` (:func:`_certified_qp`)."""
+
+
+def _certified_qp(*arrays: Any, **options: Any) -> QPSolution:
+    """:func:`~dualmpc.qp.dense.solve_qp` certified to :data:`QP_TOL`, else the batch again to :data:`QP_RETRY_TOL`.
+
+    The non-convex QPs of the dual with tightened or hard state rows (Hessian entries of order ``alpha W``,
+    ``1e3 .. 1e4`` at the paper's prior) can end at a vertex whose relative KKT residual is a few ``1e-9``;
+    such a batch is solved once more with the looser tolerance (its residual stays visible in ``kkt``), and
+    a QP that misses that one too raises :class:`~dualmpc.exceptions.UncertifiedSolutionError`.
+    """
+    sol = solve_qp(*arrays, tol=QP_TOL, on_failure="flag", **options)
+    if np.any(sol.status == STATUS_FAILED):
+        sol = solve_qp(*arrays, tol=QP_RETRY_TOL, on_failure="raise", **options)
+    return sol
+
+
 def _solve_rows(
     qp: CondensedQP,
     cost: MPCCost,
@@ -641,7 +661,7 @@ def _solve_rows(
     k = cost.N * cost.m
     ns_state = rows.n_state
     arrays = augmented_qp(qp, cost.lb, cost.ub, rows, rows.soft, cons.slack_l1, cons.slack_l2)
-    sol = solve_qp(*arrays, nonconvex=nonconvex, node_limit=node_limit, warm_start=warm_start, validate=False)
+    sol = _certified_qp(*arrays, nonconvex=nonconvex, node_limit=node_limit, warm_start=warm_start, validate=False)
     batch = sol.status.shape
     U = np.array(sol.u[..., :k])
     slack = np.zeros((*batch, ns_state))
@@ -672,7 +692,7 @@ def _solve_rows(
             soft=all_soft,
             state_coef=rows.state_coef,
         )
-        sub = solve_qp(
+        sub = _certified_qp(
             *augmented_qp(sub_qp, cost.lb, cost.ub, sub_rows, all_soft, cons.slack_l1, cons.slack_l2),
             nonconvex=nonconvex,
             node_limit=node_limit,

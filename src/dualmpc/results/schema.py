@@ -245,6 +245,23 @@ _FULL = [
         "0 where not, -1 none (constraints only)",
         "D-CONSTRAINTS", "D-SAFETY",
     ),
+    _v(
+        "full", "ep_violation_steps", ("method", "episode"),
+        "number of times t at which the true closed loop violates a state constraint (constraints only)", "D-SAFETY",
+    ),
+    _v(
+        "full", "ep_violation_max", ("method", "episode"),
+        "largest violation over times and constraints, 0 if none (constraints only)", "D-SAFETY",
+    ),
+    _v(
+        "full", "ep_failure", ("method", "episode"),
+        "1 where the episode violates a state constraint (ep_violation_max > 0), else 0 (constraints only)", "D-SAFETY",
+    ),
+    _v(
+        "full", "ep_fallback_steps", ("method", "episode"),
+        "steps whose applied QP fell back to all-soft (constraints only)", "D-SAFETY",
+    ),
+    _v("full", "ep_slack_mean", ("method", "episode"), "time-mean of slack_max over t = 0..T-1 (constraints only)", "D-SAFETY"),
     _v("full", "post_x", (*_POST, "state"), "post-learning state: CE MPC (alpha = 0) with the frozen model", "D-POST-LEARNING"),
     _v("full", "post_u", (*_POST, "input"), "post-learning input", "D-POST-LEARNING"),
     _v("full", "post_stage_cost", _POST, "post-learning stage cost", "eq:ell_reg"),
@@ -292,19 +309,6 @@ _EPISODE = [
             "dual_horizon: largest first-order residual of the step's SQP answer (NaN for the others)",
             "D-HORIZON-SQP",
         ),
-        (
-            "ep_violation_steps",
-            "number of times t at which the true closed loop violates a state constraint (constraints only)",
-            "D-SAFETY",
-        ),
-        ("ep_violation_max", "largest violation over times and constraints, 0 if none (constraints only)", "D-SAFETY"),
-        (
-            "ep_failure",
-            "1 where the episode violates a state constraint (ep_violation_max > 0), else 0 (constraints only)",
-            "D-SAFETY",
-        ),
-        ("ep_fallback_steps", "steps whose applied QP fell back to all-soft (constraints only)", "D-SAFETY"),
-        ("ep_slack_mean", "time-mean of slack_max over t = 0..T-1 (constraints only)", "D-SAFETY"),
         (
             "diverged_step",
             "first time t whose state is beyond study.divergence_bound or not finite: the episode stopped there "
