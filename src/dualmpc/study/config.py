@@ -599,8 +599,8 @@ def preset_config(name: str) -> StudyConfig:
         return STUDY_PRESETS[name]()
     if not isinstance(name, str) or name not in SYSTEMS:
         raise ConfigError(
-            f"system: expected a study preset among {sorted(STUDY_PRESETS)} or a registered system name among "
-            f"{sorted(SYSTEMS)}, found {name!r}"
+            f"system: expected a registered system name among {sorted(SYSTEMS)}, found {name!r} (or a study "
+            f"preset among {sorted(STUDY_PRESETS)})"
         )
     b = SYSTEMS[name]
 
