@@ -145,6 +145,9 @@ def test_constraints_that_never_bind_change_nothing():
     assert np.all(con["slack_max"].isel(time=slice(0, -1)).values == 0.0)
     assert np.all(con["fallback"].isel(time=slice(0, -1)).values == 0)
     assert list(con["constraint"].values) == ["x_max[0]", "x_min[0]", "x_max[1]", "x_min[1]", "stage[0]"]
+    # the presets' bounds |x1| <= 1, |x2| <= 1.5 bind: the unconstrained dual's velocity passes 2 in its first steps
+    x_dual = free["x"].sel({"method": "dual"}).values
+    assert np.max(x_dual[..., 1]) > 2.0 and np.max(np.abs(free["x"].sel({"method": "oracle"}).values)) < 1.0
 
 
 @pytest.fixture(scope="module")
