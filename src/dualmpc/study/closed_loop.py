@@ -247,9 +247,9 @@ def _qp_record(r: PolicyResult) -> dict[str, NDArray[Any]]:
 def _warm(r: PolicyResult) -> Any:
     """The working set to warm-start the next step's box QP from; None (a cold start) for a constrained QP.
 
-    A constrained QP's working set from the previous step can be accepted after 0 iterations with a KKT
-    residual just above the certificate's tolerance, which fails the certified solve; cold starts of these
-    small QPs cost little and are always certified.
+    A constrained step's working set includes the rows of the items that fell back to all-soft, or of a
+    tightened second solve, and the step's QPs are small: every constrained solve starts cold, so its
+    answer does not depend on what the previous step did.
     """
     assert r.qp is not None
     if isinstance(r.qp, BoxQPSolution):
