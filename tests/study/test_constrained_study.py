@@ -294,6 +294,5 @@ def test_cli_writes_the_safety_figures_and_section(tmp_path, capsys):
     assert "## Safety of exploration" in report
     written = tomllib.loads((out / "config.toml").read_text())
     assert written["constraints"]["x_max"] == [1.0, 1.5]
-    ds = dm.read_results(out / "results.nc") if hasattr(dm, "read_results") else None
-    if ds is not None:
-        assert "violation" in ds and ds["violation"].dims == ("method", "episode", "time", "constraint")
+    ds = dm.read_results(out / "results.nc")
+    assert "violation" in ds and ds["violation"].dims == ("method", "episode", "time", "constraint")
