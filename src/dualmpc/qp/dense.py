@@ -880,6 +880,7 @@ def _solve_global(
     from scipy.optimize import nnls
 
     from dualmpc._numba import bnb as BK
+    from dualmpc._numba import bnb_rows as BR
 
     k = ff.shape[1]
     m = hf.shape[1]
@@ -908,7 +909,7 @@ def _solve_global(
         info = np.empty(BK.N_INFO)
         if keep.any():
             Gk, hk = np.ascontiguousarray(G[keep]), np.ascontiguousarray(h[keep])
-            sta = int(BK.bnb_dir(H, f, lb, ub, Gk, hk, gap_tol, node_limit, pd_tol, tol, u, info))
+            sta = int(BR.bnb_rows_solve(H, f, lb, ub, Gk, hk, gap_tol, node_limit, pd_tol, tol, u, info))
         else:
             sta = int(BK.bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info))
         nodes[i] = int(info[BK.B_NODES])
