@@ -689,26 +689,32 @@ def bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info, box)
 
 @njit(cache=True, nogil=True)
 def bnb_rows_solve(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
-    """The branch and bound of a non-convex QP with rows: :func:`dualmpc._numba.bnb.bnb_dir` (branching on the
-    concave eigen-directions) when ``H`` has at most ``BNB_DIRECTIONS_MAX`` negative eigenvalues, else
-    :func:`bnb_rows` (branching on the variables); decision D-GLOBAL-BNB. Arguments and results as
-    :func:`bnb_rows`."""
+    """The branch and bound of a non-convex QP with rows (decision D-GLOBAL-BNB): first
+    :func:`dualmpc._numba.bnb.bnb_dir` (branching on the concave eigen-directions) when ``H`` has at most
+    ``BNB_DIRECTIONS_MAX`` negative eigenvalues, else :func:`bnb_rows` (branching on the variables). When the first
+    stops at the node limit, the other runs on the box tightened by :func:`bnb_rows` (the same feasible set), with
+    the same node limit: the better point is kept and the larger lower bound (both are valid), and the problem is
+    proved when they meet. Arguments and results as :func:`bnb_rows` (``info``'s node and failure counts are the
+    sums of both searches')."""
+    k = f.shape[0]
     lam = np.linalg.eigvalsh(H)
     neg = 0
     for i in range(lam.shape[0]):
         if lam[i] < 0.0:
             neg += 1
-    if neg <= BNB_DIRECTIONS_MAX:
-        return bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info)
-    k = f.shape[0]
     box = np.empty((2, k))
-    st = bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info, box)
-    if st != STATUS_GAP:
-        return st
-    # not proved: the direction search on the tightened box (the same feasible set), the better of both kept
     u2 = np.empty(k)
     info2 = np.empty(info.shape[0])
-    st2 = bnb_dir(H, f, box[0], box[1], G, h, gap_tol, node_limit, pd_tol, tol, u2, info2)
+    if neg <= BNB_DIRECTIONS_MAX:
+        st = bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info)
+        if st != STATUS_GAP:
+            return st
+        st2 = bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u2, info2, box)
+    else:
+        st = bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info, box)
+        if st != STATUS_GAP:
+            return st
+        st2 = bnb_dir(H, f, box[0], box[1], G, h, gap_tol, node_limit, pd_tol, tol, u2, info2)
     if st2 != STATUS_GAP and st2 != STATUS_GLOBAL:
         return st
     lower = max(info[B_LOWER], info2[B_LOWER])
