@@ -26,6 +26,9 @@ equal answers. The project's targets at k = 12, m = 24: ``workspace`` no slower 
 Non-convex part (``--part nonconvex``): branch and bound against SCIP on the paper's dual QPs at k = 10, 20, 30
 (see :func:`nonconvex_part`; needs pyscipopt, the tests' extra).
 
+Rows part (``--part rows``): branch and bound with rows against SCIP on constrained dual QPs of the paper's
+system (see :func:`rows_part`; needs pyscipopt).
+
 Usage::
 
     python bench/qp.py                         # convex part, both sizes (about a minute)
@@ -343,6 +346,53 @@ def nonconvex_part(args: argparse.Namespace) -> list[str]:
     return ["", "Non-convex (paper-derived dual QPs):", "", *rows]
 
 
+def rows_part(args: argparse.Namespace) -> list[str]:
+    """Branch and bound with rows (``solve_qp(..., nonconvex="global")``) against SCIP on constrained dual QPs.
+
+    The problems are ``tests/qp/test_bnb_rows.paper_constrained_qps(N, soft, --rows-n, seed=--rows-seed)`` (``--rows-n`` draws) at each
+    ``--rows-N``, hard and soft (the double integrator's dual QP with state bounds on the predicted states; see
+    that function), solved once by each solver, one at a time (ours compiled beforehand; SCIP gap 1e-9, time
+    limit ``--scip-time``). Printed per set: the feasible problems, how many we prove (status global, gap <= 1e-9)
+    and SCIP proves, how many of our points are worse than SCIP's best point by more than 1e-9 relative, the
+    largest ``|u_0 - u_0^SCIP|`` where both prove, and the total times.
+    """
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from tests.qp.reference import scip_global
+    from tests.qp.test_bnb_rows import paper_constrained_qps
+
+    from dualmpc._codes import STATUS_GLOBAL, STATUS_INFEASIBLE
+
+    solve_qp(*paper_constrained_qps(5, False, 1, seed=args.rows_seed)[0], nonconvex="global")  # compile (or load)
+    print(f"\nrows part: branch and bound with rows vs SCIP {_pkg('pyscipopt')} (time limit {args.scip_time:g} s)")
+    head = "| N | rows | problems | ours proved | SCIP proved | ours worse | max du0 | ours s | SCIP s |"
+    rows = [head, "|" + "---|" * 9]
+    for N in args.rows_N:
+        for soft in (False, True):
+            n = proved = sproved = worse = 0
+            du = t_ours = t_scip = 0.0
+            for qp in paper_constrained_qps(N, soft, args.rows_n, seed=args.rows_seed):
+                t0 = time.perf_counter()
+                sol = solve_qp(*qp, nonconvex="global", on_failure="flag")
+                t_ours += time.perf_counter() - t0
+                if sol.status == STATUS_INFEASIBLE:
+                    continue
+                ref = scip_global(*qp, time_limit=args.scip_time)
+                t_scip += ref.seconds
+                n += 1
+                ok = bool(sol.status == STATUS_GLOBAL and sol.gap <= 1e-9)
+                proved += ok
+                sproved += ref.proved_optimal
+                worse += int(float(sol.objective) > ref.objective + 1e-9 * max(1.0, abs(ref.objective)))
+                if ok and ref.proved_optimal:
+                    du = max(du, abs(float(sol.u[0]) - float(ref.u[0])))
+            kind = "soft" if soft else "hard"
+            rows.append(
+                f"| {N} | {kind} | {n} | {proved} | {sproved} | {worse} | {du:.1e} | {t_ours:.1f} | {t_scip:.1f} |"
+            )
+            print(rows[-1], flush=True)
+    return ["", "Non-convex with rows (constrained paper dual QPs):", "", *rows]
+
+
 def _size(text: str) -> tuple[int, int]:
     k, _, m = text.partition(":")
     return int(k), int(m)
@@ -350,7 +400,7 @@ def _size(text: str) -> tuple[int, int]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--part", choices=("convex", "nonconvex", "all"), default="convex")
+    ap.add_argument("--part", choices=("convex", "nonconvex", "rows", "all"), default="convex")
     ap.add_argument("--sizes", type=_size, nargs="+", default=[(12, 24), (40, 120)], help="k:m pairs")
     ap.add_argument("--n", type=int, default=2000, help="problems per size (a quarter for k > 20)")
     ap.add_argument("--repeat", type=int, default=7, help="interleaved repetitions (the median counts)")
@@ -360,6 +410,9 @@ def main() -> None:
     ap.add_argument("--nc-sizes", type=int, nargs="+", default=[10, 20, 30], help="non-convex part: k values")
     ap.add_argument("--nc-n", type=int, default=20, help="non-convex part: paper instances drawn per k")
     ap.add_argument("--scip-time", type=float, default=10.0, help="non-convex part: SCIP's time limit (s)")
+    ap.add_argument("--rows-N", type=int, nargs="+", default=[5, 10], help="rows part: horizons")
+    ap.add_argument("--rows-n", type=int, default=40, help="rows part: draws per horizon and kind")
+    ap.add_argument("--rows-seed", type=int, default=1, help="rows part: the draws' seed")
     ap.add_argument("--quick", action="store_true", help="300 problems, 3 repetitions")
     ap.add_argument("--markdown", action="store_true", help="also print the tables as Markdown")
     args = ap.parse_args()
@@ -372,6 +425,8 @@ def main() -> None:
         md += convex_part(args)
     if args.part in ("nonconvex", "all"):
         md += nonconvex_part(args)
+    if args.part in ("rows", "all"):
+        md += rows_part(args)
     if args.markdown:
         print()
         print("\n".join(md))
