@@ -873,9 +873,11 @@ def _solve_global(
 
     Feasibility first: the convex QP ``min 1/2 |U|^2`` over the same constraints; an infeasible problem keeps
     that solve's checked Farkas certificate. Then :func:`dualmpc._numba.bnb.bnb_solve` (no rows) or
-    :func:`dualmpc._numba.bnb.bnb_dir` (rows; those with ``h = +inf`` left out). The point is certified as a KKT
-    point with multipliers fitted by non-negative least squares on the constraints active at it (the status is
-    failed if that residual exceeds ``tol``), and the gap certifies global optimality.
+    :func:`dualmpc._numba.bnb_rows.bnb_rows_solve` (rows; those with ``h = +inf`` left out: the direction search
+    or the variable search by the number of concave directions, each handing over to the other at its node
+    limit). The point is certified as a KKT point with multipliers fitted by non-negative least squares on the
+    constraints active at it (the status is failed if that residual exceeds ``tol``), and the gap certifies
+    global optimality.
     """
     from scipy.optimize import nnls
 
