@@ -353,7 +353,8 @@ def rows_part(args: argparse.Namespace) -> list[str]:
     ``--rows-N``, hard and soft (the double integrator's dual QP with state bounds on the predicted states; see
     that function), solved once by each solver, one at a time (ours compiled beforehand; SCIP gap 1e-9, time
     limit ``--scip-time``). Printed per set: the feasible problems, how many we prove (status global, gap <= 1e-9)
-    and SCIP proves, how many of our points are worse than SCIP's best point by more than 1e-9 relative, the
+    and SCIP proves, how many of our points are worse than SCIP's best point by more than 1e-9 relative (plus
+    SCIP's row violation times our multipliers), the
     largest ``|u_0 - u_0^SCIP|`` where both prove, and the total times.
     """
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -362,7 +363,7 @@ def rows_part(args: argparse.Namespace) -> list[str]:
 
     from dualmpc._codes import STATUS_GLOBAL, STATUS_INFEASIBLE
 
-    solve_qp(*paper_constrained_qps(5, False, 1, seed=args.rows_seed)[0], nonconvex="global")  # compile (or load)
+    solve_qp(*paper_constrained_qps(5, False, 8, seed=args.rows_seed)[0], nonconvex="global")  # compile (or load)
     print(f"\nrows part: branch and bound with rows vs SCIP {_pkg('pyscipopt')} (time limit {args.scip_time:g} s)")
     head = "| N | rows | problems | ours proved | SCIP proved | ours worse | max du0 | ours s | SCIP s |"
     rows = [head, "|" + "---|" * 9]
@@ -382,7 +383,11 @@ def rows_part(args: argparse.Namespace) -> list[str]:
                 ok = bool(sol.status == STATUS_GLOBAL and sol.gap <= 1e-9)
                 proved += ok
                 sproved += ref.proved_optimal
-                worse += int(float(sol.objective) > ref.objective + 1e-9 * max(1.0, abs(ref.objective)))
+                # SCIP meets the rows to its feasibility tolerance, so its value can lie below the minimum by about
+                # y' (G u - h)_+ (first order, y our rows' multipliers): allowed as well
+                viol = np.maximum(qp[4] @ ref.u - qp[5], 0.0)
+                allowed = 1e-9 * max(1.0, abs(ref.objective)) + float(np.abs(sol.y) @ viol)
+                worse += int(float(sol.objective) > ref.objective + allowed)
                 if ok and ref.proved_optimal:
                     du = max(du, abs(float(sol.u[0]) - float(ref.u[0])))
             kind = "soft" if soft else "hard"
