@@ -11,25 +11,28 @@ directions than :func:`dualmpc._numba.bnb.bnb_dir` can afford (:func:`bnb_rows_s
   (each a dense QP with the small Hessian ``rho I``), whose multipliers ``y >= 0`` give the Lagrangian bound
   ``min over the box of +-u_j + y'(G u - h)``, valid whatever the solver's accuracy. The solutions are feasible
   points, so they are incumbent candidates too.
-* **Nodes** are sub-boxes ``[lo, hi]`` of the curved variables' box. Their relaxation is the scaled alpha-BB
-  underestimator ``q(u) + 1/2 sum_j d_j (u_j - lo_j)(u_j - hi_j)`` over the curved variables, with
-  ``d_j = dz / w_j^2`` (``w`` the widths) and ``dz`` the shift that makes the smallest eigenvalue of
-  ``W (H_CC + D) W`` equal to ``delta max_j w_j^2`` (``delta = BNB_DELTA_REL * max(1, max|H|)``; ``dz = 0``: the
-  node is convex and its relaxation is the problem), minimised with the rows by
-  :func:`dualmpc._numba.dense.dense_core`. A node whose relaxation is certified infeasible is empty and pruned.
+* **Nodes** are sub-boxes ``[lo, hi]`` of the curved variables' box, a child's box tightened by propagating the
+  rows. Their relaxation is the alpha-BB underestimator ``q(u) + 1/2 sum_j d_j (u_j - lo_j)(u_j - hi_j)`` over the
+  curved variables, with the uniform shift ``d_j = dA`` (``H_CC + dA I`` positive definite) or the width-scaled
+  one ``d_j = dz / w_j^2`` (``w`` the widths, ``W (H_CC + D) W`` positive definite), whichever has the smaller
+  largest gap (``dA sum_j w_j^2`` against ``nc dz``); ``dz = 0``: the node is convex and its relaxation is the
+  problem. It is minimised with the rows by :func:`dualmpc._numba.dense.dense_core` in the node's scaled
+  coordinates, the objective divided by its scale; a degenerate node the solver fails on is solved again on a
+  box widened by 1e-12 (1e-9, 1e-6) of its widths. A node whose relaxation is certified infeasible is pruned.
 * **Lower bound**: the Lagrangian first-order bound at the relaxation's minimiser ``v`` with the rows' multipliers
   ``y >= 0``, ``phi(v) + y'(G v - h) + sum_j min over [lo_j, hi_j] of g_j (w_j - v_j)`` with ``g`` the gradient of
   the Lagrangian: valid for any ``v`` and ``y >= 0``. A child's bound is at least its parent's.
 * **Bound tightening**: when a node is taken from the pool, the same linear underestimator, held below the
   incumbent's value, bounds each curved variable (reduced-cost tightening); a node left empty is pruned.
 * **Upper bound** (the incumbent): feasible points only. Every relaxation's minimiser (it satisfies the box and
-  the rows) that beats the incumbent is improved by a proximal DC descent on the true objective with the rows:
+  the rows) that beats the incumbent, and every one of the first 200 nodes' children, is improved by a proximal DC descent on the true objective with the rows:
   ``u <- argmin q(u) + 1/2 (u - u_t)' P (u - u_t)`` over the box and rows, ``P`` the positive semidefinite matrix
   that lifts ``H``'s eigenvalues below ``delta`` to the smallest eigenvalue at or above it; each step is a convex
   QP and never raises ``q``, and its fixed points are KKT points.
-* **Branching**: on the curved variable of the largest alpha-BB gap ``d_j / 2 (v_j - lo_j)(hi_j - v_j)`` at ``v``,
-  at ``v_j`` when that lies inside its interval (else at the midpoint). Binary fixing of concave axes is not
-  valid with rows (a minimiser can lie on a row), so no variable is fixed.
+* **Branching**: on the curved variable of the largest alpha-BB gap ``d_j / 2 (v_j - lo_j)(hi_j - v_j)`` at ``v``
+  (``d_j`` at most the uniform shift), at ``v_j`` when that lies inside its interval (else at the midpoint); on
+  the widest one, at the midpoint, when those gaps explain less than half of ``q(v)`` minus the node's bound.
+  Binary fixing of concave axes is not valid with rows (a minimiser can lie on a row), so no variable is fixed.
 * **Search**: best first, as :func:`dualmpc._numba.bnb.bnb_box`: it stops when the lowest open bound is within
   ``gap_tol * max(1, |upper|)`` of the incumbent (status global), or after ``node_limit`` nodes (status gap).
 
