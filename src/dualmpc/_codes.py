@@ -96,6 +96,10 @@ BNB_NODE_LIMIT = 200_000
 BNB_DIRECTIONS_MAX = 3
 """Branch and bound branches on the concave eigen-directions of ``H`` when it has at most this many negative
 eigenvalues, else on the variables (decision D-GLOBAL-BNB)."""
+BNB_FIRST_NODES = 20000
+"""Node budget of the direction search when it is the first of the two searches of a non-convex QP with rows (at
+most ``node_limit``): when it stops there, the variable search runs with the whole ``node_limit``
+(``dualmpc._numba.bnb_rows.bnb_rows_solve``)."""
 BNB_DELTA_REL = 1e-10
 """The smallest eigenvalue of a branch-and-bound relaxation's Hessian, relative to ``max(1, max|H_FF|)``: keeps the
 relaxation strictly convex (its own solver needs that) at a cost of at most ``BNB_DELTA_REL / 8`` times the squared

@@ -49,6 +49,7 @@ from numba import njit
 from dualmpc._codes import (
     BNB_DELTA_REL,
     BNB_DIRECTIONS_MAX,
+    BNB_FIRST_NODES,
     QW_STATUS,
     STATUS_FAILED,
     STATUS_GAP,
@@ -693,12 +694,12 @@ def bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info, box)
 @njit(cache=True, nogil=True)
 def bnb_rows_solve(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # pragma: no cover - compiled
     """The branch and bound of a non-convex QP with rows (decision D-GLOBAL-BNB): first
-    :func:`dualmpc._numba.bnb.bnb_dir` (branching on the concave eigen-directions) when ``H`` has at most
-    ``BNB_DIRECTIONS_MAX`` negative eigenvalues, else :func:`bnb_rows` (branching on the variables). When the first
-    stops at the node limit, the other runs on the box tightened by :func:`bnb_rows` (the same feasible set), with
-    the same node limit: the better point is kept and the larger lower bound (both are valid), and the problem is
-    proved when they meet. Arguments and results as :func:`bnb_rows` (``info``'s node and failure counts are the
-    sums of both searches')."""
+    :func:`dualmpc._numba.bnb.bnb_dir` (branching on the concave eigen-directions, at most ``BNB_FIRST_NODES``
+    nodes) when ``H`` has at most ``BNB_DIRECTIONS_MAX`` negative eigenvalues, else :func:`bnb_rows` (branching
+    on the variables, the whole node limit). When the first stops at its limit, the other runs on the box
+    tightened by :func:`bnb_rows` (the same feasible set) with the whole node limit: the better point is kept
+    and the larger lower bound (both are valid), and the problem is proved when they meet. Arguments and results
+    as :func:`bnb_rows` (``info``'s node and failure counts are the sums of both searches')."""
     k = f.shape[0]
     lam = np.linalg.eigvalsh(H)
     neg = 0
@@ -708,8 +709,9 @@ def bnb_rows_solve(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info
     box = np.empty((2, k))
     u2 = np.empty(k)
     info2 = np.empty(info.shape[0])
+    first = min(node_limit, BNB_FIRST_NODES)  # the direction search, when it stalls, hands over early
     if neg <= BNB_DIRECTIONS_MAX:
-        st = bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info)
+        st = bnb_dir(H, f, lb, ub, G, h, gap_tol, first, pd_tol, tol, u, info)
         if st != STATUS_GAP:
             return st
         st2 = bnb_rows(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u2, info2, box)
