@@ -7,8 +7,9 @@ exact bits of seeded results of every compiled entry point: the batch solver ``s
 the code before the compiled box-QP solver was made one family and were unchanged by it.
 
 A deliberate change of the numbers (or another platform's libm, whose ``acos``/``cos`` enter the closed-form
-eigenvalues) changes them: check the new numbers against the reference path first (``test_kernels.py``), then
-print the new digests with ``python -m tests._numba.test_golden`` and replace them here, saying why in the commit.
+eigenvalues, or BLAS kernels: each entry lists the digests of the platforms it was recorded on) changes them: check the new numbers against the reference path first (``test_kernels.py``), then
+print the new digests with ``python -m tests._numba.test_golden`` and replace them here (or, for a new platform
+with unchanged code, add them), saying why in the commit.
 """
 
 from __future__ import annotations
@@ -45,15 +46,20 @@ records must say: every QP proved (status optimal or global), gap 0, no branch-a
 
 QP_FIELDS = ("u", "objective", "status", "path", "kkt", "lambda_min", "iterations", "active")
 
-GOLDEN = {
-    "solve_box_qp": "495b203d3ff8cf47a4338701",
-    "workspace": "a4e40c010f131ad0047aa87a",
-    "study_paper": "def5a2d7636d7ab475a60c0e",
-    "study_3x2": "342abe41ca877efbbd2edabd",
-    "study_paper_diverged": "none",
-    "study_3x2_diverged": "none",
-    "study_paper_qp_records": "exact",
-    "study_3x2_qp_records": "exact",
+GOLDEN: dict[str, tuple[str, ...]] = {
+    # The solver digests depend on the BLAS kernels OpenBLAS picks for the CPU: the compiled kernels call LAPACK's
+    # symmetric eigenvalue routine (through scipy) for lambda_min above three variables, and the test problems are
+    # built with numpy's QR. The first digest of each was recorded with OpenBLAS's SkylakeX (AVX-512) kernels, the
+    # second on an AMD Zen 5 machine whose OpenBLAS takes other kernels (OPENBLAS_CORETYPE=SkylakeX there gives the
+    # first); the study digests are the same on both.
+    "solve_box_qp": ("495b203d3ff8cf47a4338701", "81d691510416c4bfa0140428"),
+    "workspace": ("a4e40c010f131ad0047aa87a", "37f1bf0eb260c6a8f4c38d53"),
+    "study_paper": ("def5a2d7636d7ab475a60c0e",),
+    "study_3x2": ("342abe41ca877efbbd2edabd",),
+    "study_paper_diverged": ("none",),
+    "study_3x2_diverged": ("none",),
+    "study_paper_qp_records": ("exact",),
+    "study_3x2_qp_records": ("exact",),
 }
 
 
@@ -126,7 +132,7 @@ def current() -> dict[str, str]:
 
 @pytest.mark.parametrize("name", list(GOLDEN))
 def test_compiled_results_are_the_recorded_bits(name, current):
-    assert current[name] == GOLDEN[name], f"{name}: the compiled numbers changed (see the module docstring)"
+    assert current[name] in GOLDEN[name], f"{name}: the compiled numbers changed (see the module docstring)"
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ rule that picks it, against brute force over active sets and against SCIP.
 from __future__ import annotations
 
 import itertools
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -183,3 +184,52 @@ def test_paper_constrained_dual_qps_quick(N, soft):
 @pytest.mark.parametrize("soft", [False, True])
 def test_paper_constrained_dual_qps_n10(soft):
     assert _check_against_scip(10, soft, 3, seed=30 + soft) >= 1
+
+
+def _best_kkt_point_small_faces(H, f, lb, ub, G, h):
+    """As :func:`_active_set_minimum`, enumerating only the active sets of at most k constraints (many rows)."""
+    k, m = f.size, h.size
+    best = np.inf
+    for bnd in itertools.product((0, 1, 2), repeat=k):
+        nb = sum(1 for b in bnd if b)
+        for size in range(k - nb + 1):
+            for rows in itertools.combinations(range(m), size):
+                A = [np.eye(k)[j] for j in range(k) if bnd[j]] + [G[r] for r in rows]
+                b = [lb[j] if bnd[j] == 1 else ub[j] for j in range(k) if bnd[j]] + [h[r] for r in rows]
+                na = len(A)
+                K = np.zeros((k + na, k + na))
+                K[:k, :k] = H
+                if na:
+                    K[:k, k:] = np.array(A).T
+                    K[k:, :k] = np.array(A)
+                if np.linalg.cond(K) > 1e12:
+                    continue
+                u = np.linalg.solve(K, np.concatenate([-f, np.array(b, dtype=float)]))[:k]
+                if np.all(u >= lb - 1e-11) and np.all(u <= ub + 1e-11) and np.all(G @ u <= h + 1e-11):
+                    best = min(best, float(0.5 * u @ H @ u + f @ u))
+    return best
+
+
+def test_direction_search_never_takes_a_failed_node_as_incumbent():
+    """A constrained dual QP of a study (3 concave directions, 21 rows) on which a node relaxation fails.
+
+    Found on OpenBLAS's Haswell/Zen kernels, whose rounding makes one child's relaxation fail: the direction
+    search then stored that child's placeholder point (0, infeasible for the rows) and, popping it with its
+    parent's finite bound, took it as the incumbent: status global at objective 0, an infeasible point (only
+    the final KKT check caught it). A failed node now keeps its code; the search proves the true minimum.
+    """
+    from dualmpc._numba import bnb as BK
+
+    d = np.load(Path(__file__).resolve().parents[1] / "data" / "bnb_dir_failed_relaxation.npz")
+    H, f, lb, ub, G, h = (d[key] for key in ("H", "f", "lb", "ub", "G", "h"))
+    ref = _best_kkt_point_small_faces(H, f, lb, ub, G, h)
+    assert np.isfinite(ref) and ref > 600.0  # the origin (objective 0) violates a row by 0.43
+    u, info = np.empty(3), np.empty(BK.N_INFO)
+    st = BK.bnb_dir(H, f, lb, ub, G, h, 1e-9, 20_000, 1e-12, 1e-10, u, info)
+    assert st == C.STATUS_GLOBAL
+    assert np.max(G @ u - h) <= 1e-9 and np.all(u >= lb) and np.all(u <= ub)
+    q = float(0.5 * u @ H @ u + f @ u)
+    assert abs(q - ref) <= 1e-9 * abs(ref), (q, ref)
+    assert info[BK.B_LOWER] <= ref + 1e-12 * abs(ref)
+    sol = solve_qp(H, f, lb, ub, G, h)
+    assert sol.status == C.STATUS_GLOBAL and abs(float(sol.objective) - ref) <= 1e-9 * abs(ref)

@@ -871,6 +871,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
     nv = np.empty((cap, k))
     ng = np.empty((cap, ns))
     nlb = np.empty(cap)
+    ncode = np.empty(cap, dtype=np.int64)
     keys = np.empty(cap)
     ids = np.empty(cap, dtype=np.int64)
     tie = np.empty(cap, dtype=np.int64)
@@ -962,6 +963,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                                 nv = _grow2(nv, cap2)
                                 ng = _grow2(ng, cap2)
                                 nlb = _grow1(nlb, cap2)
+                                ncode = _grow1(ncode, cap2)
                                 keys = _grow1(keys, cap2)
                                 ids = _grow1(ids, cap2)
                                 tie = _grow1(tie, cap2)
@@ -976,6 +978,7 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
                         for j in range(k):
                             nv[slot, j] = cv[j]
                         nlb[slot] = clb
+                        ncode[slot] = ccode
                         count += 1
                         nheap = _heap_push(keys, ids, tie, nheap, clb, slot, count)
         have = False
@@ -995,7 +998,9 @@ def bnb_dir(H, f, lb, ub, G, h, gap_tol, node_limit, pd_tol, tol, u, info):  # p
             v[j] = nv[slot, j]
         free_slots[nfree] = slot
         nfree += 1
-        code = 0 if np.isfinite(node_lb) else 2
+        # a node whose relaxation failed keeps its parent's bound but has no relaxation point: its stored v is a
+        # placeholder (not feasible for the rows), never an incumbent, and it is split at the middle
+        code = ncode[slot]
         have = True
     if m == 0 and np.isfinite(upper):
         upper = _polish(H, f, lb, ub, k, u, w, gw, upper)
