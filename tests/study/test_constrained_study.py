@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import tomllib
+import warnings
 
 import numpy as np
 import pytest
@@ -107,8 +108,6 @@ def test_refusals_name_their_keys():
     short = base.replace(**SHORT)
     with pytest.raises(OutOfRangeError, match=r"backend, constraints: expected backend 'auto' or 'numpy'"):
         run_study(short, backend="numba")
-    with pytest.raises(OutOfRangeError, match=r"constraints: expected the full form"):
-        run_study(short, summary=True)
     _, _, spec = _setup(short)
     noise = np.zeros((1, 2, 2))
     with pytest.raises(OutOfRangeError, match=r"backend, constraints"):
@@ -296,3 +295,43 @@ def test_cli_writes_the_safety_figures_and_section(tmp_path, capsys):
     assert written["constraints"]["x_max"] == [1.0, 1.5]
     ds = dm.read_results(out / "results.nc")
     assert "violation" in ds and ds["violation"].dims == ("method", "episode", "time", "constraint")
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# the summary form
+
+
+def test_the_summary_form_keeps_the_safety_of_the_full_form(tmp_path):
+    """Chunked summary statistics of a constrained study against the full form of the same episodes."""
+    from dualmpc.model.safety import worst_violation
+    from dualmpc.plots.paper import save_figures
+    from dualmpc.results.schema import CONSTRAINED_SUMMARY, SUMMARY_VARIABLES
+
+    cfg = _with(paper_config().replace(steps=10, episodes=5), x_min=[-1.0, -0.3], x_max=[1.0, 0.3], soft=["x"],
+                du_min=[-3.0], du_max=[3.0])  # fmt: skip
+    full = run_study(cfg, backend="numpy")
+    summ = run_study(cfg, backend="numpy", summary=True, chunk_episodes=2)
+    assert summ.attrs["form"] == "summary"
+    for name in ("ep_violation_steps", "ep_violation_max", "ep_failure", "ep_fallback_steps", "ep_slack_mean"):
+        np.testing.assert_array_equal(summ[name].values, full[name].values, err_msg=name)
+    assert float(full["ep_failure"].sum()) >= 1  # the bounds are crossed: the test compares something
+    for name in CONSTRAINED_SUMMARY:
+        assert summ[name].dims == SUMMARY_VARIABLES[name].dims, name
+    worst = worst_violation(full["violation"].transpose("method", "episode", "time", "constraint").values)
+    stat = summ["violation_worst"].transpose("stat", "method", "time")
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # t = 0: no state bound applies
+        want_mean, want_max = np.nanmean(worst, axis=1), np.nanmax(worst, axis=1)
+        share = np.nanmean(np.where(np.isnan(worst), np.nan, worst > 0), axis=1)
+        slack = np.nanmean(full["slack_max"].transpose("method", "episode", "time").values, axis=1)
+    np.testing.assert_allclose(stat.sel({"stat": "mean"}).values, want_mean, rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(stat.sel({"stat": "max"}).values, want_max)
+    got_share = summ["violating"].transpose("stat", "method", "time").sel({"stat": "mean"}).values
+    np.testing.assert_allclose(got_share, share, rtol=1e-12, atol=1e-15)
+    assert np.nanmax(share) > 0
+    got_slack = summ["slack_max"].transpose("stat", "method", "time").sel({"stat": "mean"}).values
+    np.testing.assert_allclose(got_slack, slack, rtol=1e-12, atol=1e-15)
+    assert safety_table(summ) == safety_table(full)
+    assert "## Safety of exploration" in render_markdown(summ)
+    written = {p.name for p in save_figures(summ, tmp_path, formats=("png",))}
+    assert {"fig_safety_states.png", "fig_violations.png"} <= written

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from dualmpc.exceptions import OutOfRangeError
-from dualmpc.results.schema import EPISODE_VARIABLES
+from dualmpc.results.schema import CONSTRAINED_ONLY, EPISODE_VARIABLES
 from dualmpc.study.config import paper_config
 from dualmpc.study.run import run_study
 from dualmpc.sweep.units import _leaves, combine_nodes, dyadic_cover, reduce_node
@@ -62,7 +62,7 @@ def test_agrees_with_run_study(ref):
         at = {"alpha": p.grid_index[0], "N": p.grid_index[1]}
         assert p.assignment == {"study.alpha": GRID["study.alpha"][at["alpha"]], "cost.N": GRID["cost.N"][at["N"]]}
         full = run_study(p.config, backend="numba")  # the sweep's pinned backend
-        for name in [*EPISODE_VARIABLES, "post_E_par", "ep_post_J_final"]:
+        for name in [*(n for n in EPISODE_VARIABLES if n not in CONSTRAINED_ONLY), "post_E_par", "ep_post_J_final"]:
             np.testing.assert_array_equal(ds[name].isel(at).values, full[name].values, err_msg=name)
         summ = run_study(p.config, summary=True, backend="numba")
         for name in ("J_reg", "x", "S", "E_par", "tr_Sigma", "nonconvex_dual", "post_J_reg", "u"):

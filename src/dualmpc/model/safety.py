@@ -11,6 +11,8 @@ predictions of an MPC):
   ``C[j] x_t + D[j] u_t - d[j]`` at ``t = 0 .. T-1``, each clipped below at 0 (0 inside the bound);
   NaN where the constraint does not apply (state bounds at ``t = 0``, whose ``x_0`` no controller
   chose; stage rows at ``t = T``, which has no input) and where the trajectory is NaN;
+* :func:`worst_violation` reduces them per time: the largest violation over the constraints (what
+  the summary form keeps over episodes, and what the safety figure plots);
 * :func:`episode_safety` reduces them per episode: the number of violating times, the largest
   violation and the failure flag (any violation > 0).
 
@@ -26,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["constraint_labels", "episode_safety", "violations"]
+__all__ = ["constraint_labels", "episode_safety", "violations", "worst_violation"]
 
 F64 = NDArray[np.float64]
 
@@ -143,9 +145,20 @@ def episode_safety(violation: ArrayLike) -> dict[str, Any]:
         skipped; 0 for an episode without any finite entry); ``failure`` (...): 1.0 where
         ``max > 0``, else 0.0.
     """
-    v = np.asarray(violation, dtype=float)
+    per_time = np.nan_to_num(worst_violation(violation), nan=-np.inf)  # (..., T + 1)
     with np.errstate(invalid="ignore"):
-        per_time = np.max(np.where(np.isnan(v), -np.inf, v), axis=-1, initial=-np.inf)  # (..., T + 1)
         steps = np.sum(per_time > 0.0, axis=-1).astype(float)
         vmax = np.maximum(np.max(per_time, axis=-1, initial=-np.inf), 0.0)
     return {"steps": steps, "max": vmax, "failure": (vmax > 0.0).astype(float)}
+
+
+def worst_violation(violation: ArrayLike) -> F64:
+    """The largest violation over the constraints at each time, shape (..., T + 1), of :func:`violations`.
+
+    NaN where no constraint applies at that time (or every entry is NaN): ``t = 0`` without stage rows,
+    the steps of a stopped episode.
+    """
+    v = np.asarray(violation, dtype=float)
+    with np.errstate(invalid="ignore"):
+        worst = np.max(np.where(np.isnan(v), -np.inf, v), axis=-1, initial=-np.inf)
+    return np.where(np.isfinite(worst), worst, np.nan)

@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 from dualmpc._codes import NONCONVEX_PATHS
 from dualmpc._files import write_with
 from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError, ResultsError
+from dualmpc.model.safety import worst_violation
 
 __all__ = [
     "METHOD_COLORS",
@@ -874,32 +875,45 @@ def fig_safety_states(ds: xr.Dataset) -> Figure:
     Parameters
     ----------
     ds : xarray.Dataset
-        A full-form results Dataset of a constrained study.
+        A results Dataset of a constrained study; of the summary form, the median, 5-95% band and range
+        of every episode's states instead of the trajectories.
 
     Returns
     -------
     matplotlib.figure.Figure
     """
-    _check_dataset(ds, ("x", "violation"), "fig_safety_states")
+    summary = _is_summary(ds)
+    _check_dataset(ds, ("x", "violation_worst" if summary else "violation"), "fig_safety_states")
     t, tlabel = _time_axis(ds)
     methods = _names(ds, "method")
     states = _names(ds, "state")
     n = len(states)
     lo, hi = _state_bounds(ds, n)
-    x = np.asarray(ds["x"].transpose("method", "episode", "time", "state").values, dtype=float)
     E = min(ds.sizes["episode"], MAX_DRAWN)
+    if summary:  # statistics over every episode: the median, the 5-95% band and the range (min to max)
+        xs = ds["x"].transpose("stat", "method", "time", "state")
+        x = np.stack([np.asarray(xs.sel({"stat": q}).values, dtype=float) for q in ("min", "q05", "q50", "q95", "max")])
+        reach = float(np.nanmax(np.abs(x)))
+    else:
+        x = np.asarray(ds["x"].transpose("method", "episode", "time", "state").values, dtype=float)
+        reach = float(np.nanmax(np.abs(x)))
     fig = _new_figure(len(methods), n, width=4.6 * n, height=2.6 * len(methods) + 0.6)
     axes = _grid(fig, len(methods) * n, n)
     for i, mth in enumerate(methods):
         color = _color(mth, methods)
         for j, name in enumerate(states):
             ax = axes[i * n + j]
-            for e in range(E):
-                ax.plot(t, x[i, e, :, j], color=color, lw=0.7, alpha=0.45)
+            if summary:
+                ax.fill_between(t, x[0, i, :, j], x[4, i, :, j], color=color, alpha=0.12, lw=0)
+                ax.fill_between(t, x[1, i, :, j], x[3, i, :, j], color=color, alpha=0.3, lw=0)
+                ax.plot(t, x[2, i, :, j], color=color, lw=1.4)
+            else:
+                for e in range(E):
+                    ax.plot(t, x[i, e, :, j], color=color, lw=0.7, alpha=0.45)
             for bound, side in ((hi[j], 1.0), (lo[j], -1.0)):
                 if np.isfinite(bound):
                     ax.axhline(bound, color="tab:red", ls="--", lw=1.0)
-                    top = max(float(np.nanmax(np.abs(x[:, :, :, j]))), abs(float(bound))) * 1.05 * side
+                    top = max(reach, abs(float(bound))) * 1.05 * side
                     ax.axhspan(bound, top, color="tab:red", alpha=0.06, lw=0)
             _finish(
                 ax,
@@ -907,7 +921,13 @@ def fig_safety_states(ds: xr.Dataset) -> Figure:
                 xlabel=tlabel,
                 ylabel=f"${name[0]}_{{{name[1:]}}}$ [-]",
             )
-    fig.suptitle(f"True states against the state bounds (dashed), {E} episode{'s' * (E != 1)} per method")
+    if summary:
+        E_all = ds.sizes["episode"]
+        fig.suptitle(
+            f"True states against the state bounds (dashed): median, 5-95% band and range over {E_all} episodes"
+        )
+    else:
+        fig.suptitle(f"True states against the state bounds (dashed), {E} episode{'s' * (E != 1)} per method")
     return fig
 
 
@@ -920,29 +940,35 @@ def fig_violations(ds: xr.Dataset) -> Figure:
     Parameters
     ----------
     ds : xarray.Dataset
-        A full-form results Dataset of a constrained study.
+        A results Dataset of a constrained study (either form; the summary form's ``violation_worst`` and
+        ``violating`` statistics give the same curves).
 
     Returns
     -------
     matplotlib.figure.Figure
     """
-    _check_dataset(ds, ("violation",), "fig_violations")
+    _check_dataset(ds, ("violation_worst", "violating") if _is_summary(ds) else ("violation",), "fig_violations")
     t, tlabel = _time_axis(ds)
     methods = _names(ds, "method")
-    v = np.asarray(ds["violation"].transpose("method", "episode", "time", "constraint").values, dtype=float)
-    with np.errstate(invalid="ignore"):
-        per_time = np.max(np.where(np.isnan(v), -np.inf, v), axis=-1, initial=-np.inf)  # (M, E, T + 1)
-    defined = np.isfinite(per_time)
-    per_time = np.where(defined, per_time, np.nan)
+    if _is_summary(ds):  # the statistics over episodes the study kept
+        stat = {name: ds[name].transpose("stat", "method", "time") for name in ("violation_worst", "violating")}
+        means = np.asarray(stat["violation_worst"].sel({"stat": "mean"}).values, dtype=float)
+        worsts = np.asarray(stat["violation_worst"].sel({"stat": "max"}).values, dtype=float)
+        shares = np.asarray(stat["violating"].sel({"stat": "mean"}).values, dtype=float)
+    else:
+        v = np.asarray(ds["violation"].transpose("method", "episode", "time", "constraint").values, dtype=float)
+        per_time = worst_violation(v)  # (M, E, T + 1)
+        defined = np.isfinite(per_time)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN time (t = 0 without stage rows)
+            means = np.nanmean(per_time, axis=1)
+            worsts = np.nanmax(per_time, axis=1)
+            shares = np.nanmean(np.where(defined, per_time > 0.0, np.nan), axis=1)
     fig = _new_figure(1, 2, width=2 * 5.6, height=3.9)
     ax_a, ax_b = _grid(fig, 2, 2)
     for i, mth in enumerate(methods):
         color = _color(mth, methods)
-        with np.errstate(invalid="ignore"), warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN time (t = 0 without stage rows)
-            mean = np.nanmean(per_time[i], axis=0)
-            worst = np.nanmax(per_time[i], axis=0)
-            share = np.nanmean(np.where(defined[i], per_time[i] > 0.0, np.nan), axis=0)
+        mean, worst, share = means[i], worsts[i], shares[i]
         ax_a.plot(t, mean, color=color, lw=1.6)
         ax_a.plot(t, worst, color=color, lw=0.9, ls=":")
         ax_b.plot(t, share, color=color, lw=1.6)
@@ -1044,7 +1070,7 @@ def start_figures(
     _check_dataset(ds, (), "save_figures")
     folder, fmts = _output_target(out_dir, formats)
     stems = [stem for stem in _FIGURES if not (stem == "fig_alpha" and "post_J_reg" not in ds.variables)]
-    if "violation" in ds.variables:  # a constrained study: its safety figures
+    if "violation" in ds.variables or "violation_worst" in ds.variables:  # a constrained study: its safety figures
         stems += list(SAFETY_FIGURES)
     paths = [folder / f"{stem}.{fmt}" for stem in stems for fmt in fmts]
     workers = min(len(stems), _render_workers())

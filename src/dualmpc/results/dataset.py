@@ -64,8 +64,8 @@ def build_dataset(
     """Assemble the Dataset of section 4 (the full form) from the closed-loop traces.
 
     ``constraint_labels``: the ``constraint`` coordinate of a constrained study, whose ``learn`` then
-    holds ``violation``, ``slack_max`` and ``fallback`` (D-SAFETY); they and their per-episode
-    statistics are added.
+    holds ``violation``, ``slack_max`` and ``fallback`` (D-SAFETY); they are added, their per-episode
+    statistics come with ``episode_stats`` (:func:`~dualmpc.results.episodes.episode_statistics`).
     """
     E = noise.shape[0]
     T = noise.shape[1]
@@ -114,20 +114,12 @@ def build_dataset(
         put("post_diverged_step", post["diverged_step"].astype(np.int32))
     for name, arr in (episode_stats or {}).items():
         put(name, arr)
-    if "violation" in learn:
-        from dualmpc.model.safety import episode_safety
-
+    if "violation" in learn:  # its per-episode statistics come with episode_stats
         assert constraint_labels is not None
         coords["constraint"] = list(constraint_labels)
         put("violation", learn["violation"])
         put("slack_max", _pad(learn["slack_max"], 2, np.nan))
         put("fallback", _pad(learn["fallback"].astype(np.int8), 2, -1))
-        ep = episode_safety(learn["violation"])
-        put("ep_violation_steps", ep["steps"])
-        put("ep_violation_max", ep["max"])
-        put("ep_failure", ep["failure"])
-        put("ep_fallback_steps", np.sum(learn["fallback"] == 1, axis=-1).astype(float))
-        put("ep_slack_mean", np.nanmean(learn["slack_max"], axis=-1))
     assert data["theta_hat"].shape[-1] == p
     ds = xr.Dataset(data, coords=coords)
     ds.attrs.update(attrs)

@@ -7,6 +7,7 @@ early-minus-late differences and per-episode Spearman correlations.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -126,6 +127,17 @@ def episode_statistics(learn: dict[str, Any], t_seconds: F64) -> dict[str, F64]:
             out["ep_sqp_residual_max"] = np.where(
                 has, np.max(np.nan_to_num(learn["sqp_residual"], nan=-1.0), axis=-1), np.nan
             )
+    if "violation" in learn:  # a constrained study: the safety of its true closed loop (D-SAFETY)
+        from dualmpc.model.safety import episode_safety
+
+        ep = episode_safety(learn["violation"])
+        out["ep_violation_steps"] = ep["steps"]
+        out["ep_violation_max"] = ep["max"]
+        out["ep_failure"] = ep["failure"]
+        out["ep_fallback_steps"] = np.sum(learn["fallback"] == 1, axis=-1).astype(float)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # an episode stopped at t = 0: no slack at all
+            out["ep_slack_mean"] = np.nanmean(learn["slack_max"], axis=-1)
     stats = {k: np.asarray(v, dtype=np.float64) for k, v in out.items()}
     if "diverged_step" in learn:
         stats["diverged_step"] = np.asarray(learn["diverged_step"], dtype=np.int32)

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 __all__ = [
     "CONSTRAINED_ONLY",
+    "CONSTRAINED_SUMMARY",
     "EPISODE_VARIABLES",
     "EQUATION_NUMBERS",
     "QUANTILES",
@@ -245,23 +246,6 @@ _FULL = [
         "0 where not, -1 none (constraints only)",
         "D-CONSTRAINTS", "D-SAFETY",
     ),
-    _v(
-        "full", "ep_violation_steps", ("method", "episode"),
-        "number of times t at which the true closed loop violates a state constraint (constraints only)", "D-SAFETY",
-    ),
-    _v(
-        "full", "ep_violation_max", ("method", "episode"),
-        "largest violation over times and constraints, 0 if none (constraints only)", "D-SAFETY",
-    ),
-    _v(
-        "full", "ep_failure", ("method", "episode"),
-        "1 where the episode violates a state constraint (ep_violation_max > 0), else 0 (constraints only)", "D-SAFETY",
-    ),
-    _v(
-        "full", "ep_fallback_steps", ("method", "episode"),
-        "steps whose applied QP fell back to all-soft (constraints only)", "D-SAFETY",
-    ),
-    _v("full", "ep_slack_mean", ("method", "episode"), "time-mean of slack_max over t = 0..T-1 (constraints only)", "D-SAFETY"),
     _v("full", "post_x", (*_POST, "state"), "post-learning state: CE MPC (alpha = 0) with the frozen model", "D-POST-LEARNING"),
     _v("full", "post_u", (*_POST, "input"), "post-learning input", "D-POST-LEARNING"),
     _v("full", "post_stage_cost", _POST, "post-learning stage cost", "eq:ell_reg"),
@@ -298,6 +282,19 @@ _EPISODE = [
         ),
         ("ep_corr_S_trSigma", "Spearman rank correlation of S_t and tr Sigma_t over t = 0..T-1", "D-CLAIM-WINDOWS"),
         ("ep_corr_S_Morc", "Spearman rank correlation of S_t and M_orc_t over t = 0..T-1", "D-CLAIM-WINDOWS"),
+        (
+            "ep_violation_steps",
+            "number of times t at which the true closed loop violates a state constraint (constraints only)",
+            "D-SAFETY",
+        ),
+        ("ep_violation_max", "largest violation over times and constraints, 0 if none (constraints only)", "D-SAFETY"),
+        (
+            "ep_failure",
+            "1 where the episode violates a state constraint (ep_violation_max > 0), else 0 (constraints only)",
+            "D-SAFETY",
+        ),
+        ("ep_fallback_steps", "steps whose applied QP fell back to all-soft (constraints only)", "D-SAFETY"),
+        ("ep_slack_mean", "time-mean of slack_max over t = 0..T-1 (constraints only)", "D-SAFETY"),
         ("ep_sqp_iter_mean", "dual_horizon: mean SQP iterations per step (NaN for the other methods)", "D-HORIZON-SQP"),
         (
             "ep_sqp_unconverged",
@@ -350,6 +347,28 @@ _SUMMARY = [
         "1 where the dual shadow QP was non-convex (its mean: the share)",
         "D-NONCONVEX",
     ),
+    _v(
+        "summary",
+        "violation_worst",
+        _SMT,
+        "largest violation over the state constraints at t (0 inside them; NaN where none applies; constraints only)",
+        "D-SAFETY",
+    ),
+    _v(
+        "summary",
+        "violating",
+        _SMT,
+        "1 where the true closed loop violates some state constraint at t (its mean: the share; constraints only)",
+        "D-SAFETY",
+    ),
+    _v("summary", "slack_max", _SMT, "largest slack of the applied method's own QP (constraints only)", "D-SAFETY"),
+    _v(
+        "summary",
+        "fallback",
+        _SMT,
+        "1 where the applied QP fell back to all-soft (its mean: the share; constraints only)",
+        "D-SAFETY",
+    ),
     _v("summary", "post_x", (*_SOT, "state"), "post-learning state", "D-POST-LEARNING"),
     _v("summary", "post_u", (*_SOT, "input"), "post-learning input", "D-POST-LEARNING"),
     _v("summary", "post_stage_cost", _SOT, "post-learning stage cost", "eq:ell_reg"),
@@ -398,8 +417,11 @@ CONSTRAINED_ONLY = (
     "ep_fallback_steps",
     "ep_slack_mean",
 )
-"""The safety records (D-SAFETY): only in the results of a study with a ``[constraints]`` section, with the
-``constraint`` coordinate of :func:`dualmpc.model.safety.constraint_labels`."""
+"""The safety records (D-SAFETY): only in the results of a study with a ``[constraints]`` section (the full form's
+records with the ``constraint`` coordinate of :func:`dualmpc.model.safety.constraint_labels`, and the per-episode
+statistics of both forms)."""
+CONSTRAINED_SUMMARY = ("violation_worst", "violating", "slack_max", "fallback")
+"""The summary form's statistics over episodes of a constrained study only (D-SAFETY)."""
 
 SCHEMA: dict[str, dict[str, Variable]] = {
     form: {v.name: v for v in group}

@@ -27,12 +27,12 @@ from dualmpc import _validate as v
 from dualmpc._runtime import Backend, available_memory, resolve_backend
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.model.belief import mat
-from dualmpc.model.safety import constraint_labels
+from dualmpc.model.safety import constraint_labels, worst_violation
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
 from dualmpc.results.io import check_attrs_writable
 from dualmpc.results.running import RunningSummary
-from dualmpc.results.schema import STEP_SCALARS
+from dualmpc.results.schema import CONSTRAINED_SUMMARY, STEP_SCALARS
 from dualmpc.study.closed_loop import simulate_learning
 from dualmpc.study.config import StudyConfig, paper_config
 from dualmpc.study.kernels import resolve_specialize
@@ -217,6 +217,13 @@ def _summarise_chunk(
     }
     for name in _SUMMARISED:
         per_step[name] = learn[name]
+    if "violation" in learn:
+        worst = worst_violation(learn["violation"])
+        per_step["violation_worst"] = worst
+        with np.errstate(invalid="ignore"):
+            per_step["violating"] = np.where(np.isnan(worst), np.nan, worst > 0.0)
+        per_step["slack_max"] = learn["slack_max"]
+        per_step["fallback"] = np.where(learn["fallback"] < 0, np.nan, learn["fallback"]).astype(np.float64)
     if post is not None:
         per_step["post_x"] = post["x"]
         per_step["post_u"] = post["u"]
@@ -339,11 +346,6 @@ def run_study(
             "summary form does not keep), found summary=True; run the full form (dualmpc paper --full) or "
             "set study.sensitivity = false"
         )
-    if summary and constrained:
-        raise OutOfRangeError(
-            "constraints: expected the full form for a study with constraints (the summary form keeps no safety "
-            "records yet), found summary=True; run the full form (dualmpc paper --full), or fewer episodes"
-        )
     if not summary:
         _check_fits_in_memory(cfg, ep_hi - ep_lo)
         episodes = np.arange(ep_lo, ep_hi)
@@ -385,6 +387,9 @@ def run_study(
     }
     for name in _SUMMARISED:
         acc[name] = RunningSummary((M, T))
+    if constrained:  # the safety of the true closed loop, per time over episodes (D-SAFETY)
+        for name in CONSTRAINED_SUMMARY:
+            acc[name] = RunningSummary((M, T + 1) if name in ("violation_worst", "violating") else (M, T))
     if s.post_learning:
         K = len(models)
         acc["post_x"] = RunningSummary((K, T + 1, n))

@@ -40,8 +40,9 @@ from numpy.typing import NDArray
 
 from dualmpc._codes import NONCONVEX_PATHS, STATUS_GAP
 from dualmpc._runtime import Backend
+from dualmpc.model.safety import worst_violation
 from dualmpc.results.running import NBINS, bin_index
-from dualmpc.results.schema import EPISODE_VARIABLES, SUMMARY_VARIABLES
+from dualmpc.results.schema import CONSTRAINED_ONLY, CONSTRAINED_SUMMARY, EPISODE_VARIABLES, SUMMARY_VARIABLES
 from dualmpc.study.config import StudyConfig
 from dualmpc.study.run import run_study
 
@@ -214,6 +215,8 @@ def cell_layout(cfg: StudyConfig) -> list[tuple[str, tuple[int, ...]]]:
         dims = svar.dims
         if dims[1] == "model" and not cfg.study.post_learning:
             continue
+        if name in CONSTRAINED_SUMMARY and cfg.constraints is None:
+            continue
         shape = [M if dims[1] == "method" else K, T + 1]
         if "state" in dims:
             shape.append(system.n)
@@ -225,7 +228,8 @@ def cell_layout(cfg: StudyConfig) -> list[tuple[str, tuple[int, ...]]]:
 
 def episode_variables(cfg: StudyConfig) -> list[str]:
     """The per-episode variables a unit of a point with config ``cfg`` keeps."""
-    return [*EPISODE_VARIABLES, *(EP_MODEL_VARIABLES if cfg.study.post_learning else ())]
+    names = [name for name in EPISODE_VARIABLES if cfg.constraints is not None or name not in CONSTRAINED_ONLY]
+    return [*names, *(EP_MODEL_VARIABLES if cfg.study.post_learning else ())]
 
 
 def compute_unit(task: UnitTask) -> dict[str, Any]:
@@ -256,6 +260,13 @@ def compute_unit(task: UnitTask) -> dict[str, Any]:
         elif name == "unproved_dual":
             q = ds["qp_status_dual"].transpose("method", "episode", ...).values
             arr = np.where(q < 0, np.nan, (q == STATUS_GAP).astype(np.float64))
+        elif name in ("violation_worst", "violating"):  # the summary form's safety statistics (D-SAFETY)
+            worst = worst_violation(ds["violation"].transpose("method", "episode", "time", "constraint").values)
+            with np.errstate(invalid="ignore"):
+                arr = worst if name == "violation_worst" else np.where(np.isnan(worst), np.nan, worst > 0.0)
+        elif name == "fallback":
+            q = ds["fallback"].transpose("method", "episode", ...).values
+            arr = np.where(q < 0, np.nan, q.astype(np.float64))
         else:
             first = SUMMARY_VARIABLES[name].dims[1]
             arr = ds[name].transpose(first, "episode", ...).values.astype(np.float64)
