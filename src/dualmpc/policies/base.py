@@ -34,6 +34,7 @@ from dualmpc.qp.dense import QPSolution
 __all__ = [
     "FunctionPolicy",
     "MPCCost",
+    "PREV_INPUT_KEYWORD",
     "Policy",
     "PolicyResult",
     "check_belief",
@@ -43,6 +44,7 @@ __all__ = [
     "check_state",
     "check_step",
     "is_randomized",
+    "names_keyword",
     "require_rng",
 ]
 
@@ -50,6 +52,10 @@ F64 = NDArray[np.float64]
 
 CALL_KEYWORDS = ("t", "rng")
 """The keywords of the :class:`Policy` protocol, in the order they are documented."""
+
+PREV_INPUT_KEYWORD = "u_prev"
+"""The optional keyword of the previous applied input (``u_{-1}`` of input-rate limits), beyond the protocol:
+given only to a policy whose call names it (:func:`names_keyword`)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -391,6 +397,20 @@ def call_keywords(fn: object) -> frozenset[str]:
     return frozenset(name for name in named if name in CALL_KEYWORDS)
 
 
+def names_keyword(fn: object, name: str) -> bool:
+    """Whether ``fn``'s signature names a parameter ``name`` that can be passed by keyword.
+
+    A ``**kwargs`` parameter does not count (unlike :func:`call_keywords`): an optional keyword beyond the
+    protocol goes only to a callable that asks for it by name. A callable without an inspectable signature
+    names nothing.
+    """
+    try:
+        params = inspect.signature(fn).parameters.values()  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return False
+    return any(p.name == name and p.kind in (p.KEYWORD_ONLY, p.POSITIONAL_OR_KEYWORD) for p in params)
+
+
 def is_randomized(policy: object) -> bool:
     """Whether ``policy`` draws random numbers from the ``rng`` it is given.
 
@@ -421,12 +441,19 @@ class FunctionPolicy:
     fn: Callable[..., Any]
     m: int
     _keywords: frozenset[str] = field(init=False, repr=False, default=frozenset())
+    _takes_u_prev: bool = field(init=False, repr=False, default=False)
 
     def __post_init__(self) -> None:
         if not callable(self.fn):
             raise InvalidTypeError(f"fn: expected a callable (x, belief) -> u, found {type(self.fn).__name__}")
         object.__setattr__(self, "m", v.integer("m", self.m, low=1))
         object.__setattr__(self, "_keywords", call_keywords(self.fn))
+        object.__setattr__(self, "_takes_u_prev", names_keyword(self.fn, PREV_INPUT_KEYWORD))
+
+    @property
+    def takes_u_prev(self) -> bool:
+        """Whether the wrapped callable names a ``u_prev`` parameter (then it is given the previous input)."""
+        return self._takes_u_prev
 
     @property
     def randomized(self) -> bool:
@@ -434,9 +461,18 @@ class FunctionPolicy:
         return is_randomized(self.fn)
 
     def __call__(
-        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
+        self,
+        x: ArrayLike,
+        belief: Belief,
+        *,
+        t: int = 0,
+        rng: np.random.Generator | None = None,
+        u_prev: ArrayLike | None = None,
     ) -> PolicyResult:
         """Call the wrapped function and check its output.
+
+        ``u_prev`` (the input applied at the previous step, shape (..., m)) is passed on only to a
+        callable that names a ``u_prev`` parameter (:attr:`takes_u_prev`), and only when given.
 
         Returns
         -------
@@ -455,7 +491,10 @@ class FunctionPolicy:
         xa = check_state(x, b.n)
         v.batch_shape(x=xa.shape[:-1], belief=b.batch_shape)
         given = {"t": check_step(t), "rng": check_rng(rng)}
-        out = self.fn(xa, b, **{k: val for k, val in given.items() if k in self._keywords})
+        kwargs = {k: val for k, val in given.items() if k in self._keywords}
+        if self._takes_u_prev and u_prev is not None:
+            kwargs[PREV_INPUT_KEYWORD] = u_prev
+        out = self.fn(xa, b, **kwargs)
         if isinstance(out, PolicyResult):
             return out
         u = v.array("policy output u", out, (self.m,))

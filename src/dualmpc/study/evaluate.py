@@ -19,6 +19,16 @@ once per episode, at step ``t`` of episode ``e`` with a generator of
 same draws at a step, so ``S`` and ``G`` measure the policy's law, not its noise. A policy that
 draws nothing gets ``rng=None``.
 
+Constraints (``config.constraints``, D-CONSTRAINTS, D-SAFETY): the default blind counterpart and the
+oracle are then the constrained CE MPC and oracle, and the true closed loop's safety is recorded from its
+states and applied inputs (:func:`dualmpc.model.safety.violations`, :func:`~dualmpc.model.safety.episode_safety`),
+whatever the policy does with the constraints. Every policy that takes a ``u_prev`` keyword
+(:func:`~dualmpc.policies.adapt.takes_u_prev`: the built-in ones but the horizon dual, and a user's
+callable naming ``u_prev``) is given the input the evaluated policy applied at the previous step
+(``constraints.u_init``, zeros by default, at ``t = 0``), as the study's closed loop gives each method
+its own: the policy, its blind counterpart, the policy at ``(1 + eps) Sigma`` and the oracle all see
+the evaluated policy's ``u_prev``.
+
 This runs on the numpy path, one call per step for all episodes at once (``batched=True``: the
 policy gets ``x`` of shape (E, n) and a Belief with batch shape (E,)) or one call per episode
 (``batched=False``, and for randomised policies).
@@ -26,6 +36,7 @@ policy gets ``x`` of shape (E, n) and a Belief with batch shape (E,)) or one cal
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -36,7 +47,8 @@ from numpy.typing import NDArray
 from dualmpc import _validate as v
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError, ShapeError
 from dualmpc.model.belief import Belief, blr_update_unchecked, mat
-from dualmpc.policies.adapt import as_policy
+from dualmpc.model.safety import constraint_labels, episode_safety, violations
+from dualmpc.policies.adapt import as_policy, takes_u_prev
 from dualmpc.policies.base import Policy, is_randomized
 from dualmpc.policies.mpc import CEPolicy, OraclePolicy
 from dualmpc.study.config import StudyConfig, paper_config
@@ -64,11 +76,25 @@ def _step_streams(seed: int, episodes: int) -> Streams:
     return at
 
 
-def _call(policy: Policy, x: F64, belief: Belief, m: int, batched: bool, name: str, t: int, rngs: Streams) -> F64:
-    """``u`` (E, m) of ``policy`` for every episode at step ``t``; a randomised policy per episode."""
+def _call(
+    policy: Policy,
+    x: F64,
+    belief: Belief,
+    m: int,
+    batched: bool,
+    name: str,
+    t: int,
+    rngs: Streams,
+    u_prev: F64 | None = None,
+) -> F64:
+    """``u`` (E, m) of ``policy`` for every episode at step ``t``; a randomised policy per episode.
+
+    ``u_prev`` (E, m), when given, is passed as the ``u_prev`` keyword (row ``e`` to episode ``e``).
+    """
     randomized = is_randomized(policy)
     if batched and not randomized:
-        u = v.array(f"{name} output u", policy(x, belief, t=t, rng=None).u, (m,))
+        extra = {} if u_prev is None else {"u_prev": u_prev}
+        u = v.array(f"{name} output u", policy(x, belief, t=t, rng=None, **extra).u, (m,))
         if u.shape != (*x.shape[:-1], m):
             raise ShapeError(f"{name} output u: expected shape {(*x.shape[:-1], m)}, found {u.shape}")
         return u
@@ -76,7 +102,8 @@ def _call(policy: Policy, x: F64, belief: Belief, m: int, batched: bool, name: s
     rows = []
     for e in range(x.shape[0]):
         b = Belief(belief.theta[e], belief.Sigma[e], belief.n, validate=False)
-        u = policy(x[e], b, t=t, rng=None if gens is None else gens[e]).u
+        extra = {} if u_prev is None else {"u_prev": u_prev[e]}
+        u = policy(x[e], b, t=t, rng=None if gens is None else gens[e], **extra).u
         rows.append(v.array(f"{name} output u", np.reshape(u, (m,)), (m,), batch=False))
     return np.stack(rows)
 
@@ -122,9 +149,12 @@ def evaluate_policy(
         :class:`~dualmpc.policies.exploration.ThompsonPolicy`) included.
     config : StudyConfig, optional
         System, prior, cost (for the oracle, the default blind counterpart and the stage cost),
-        ``x0``, ``steps``, ``episodes``, ``seed``, ``eps`` and ``belief_form``; the paper's by default.
+        ``x0``, ``steps``, ``episodes``, ``seed``, ``eps``, ``belief_form`` and ``constraints`` (the
+        ``[constraints]`` section: the constrained oracle and default blind counterpart, ``u_init``, and
+        the safety records of the result); the paper's by default.
     blind : callable, optional
-        The policy's covariance-blind counterpart for ``S_t``; CE MPC (eq. (10)) by default.
+        The policy's covariance-blind counterpart for ``S_t``; CE MPC (eq. (10)) by default, with
+        ``config.constraints`` when the config has them.
     batched : bool
         Call the policies once per step for all episodes (default) or once per episode. A randomised
         policy is called once per episode either way (module docstring), so both give the same numbers.
@@ -147,6 +177,11 @@ def evaluate_policy(
         ``config.study.divergence_bound`` or was not finite, -1 if none; such an episode is stopped there,
         its later entries NaN, as in a study (D-DIVERGENCE; the policy is still called for it with
         ``x0`` and the prior as placeholders while other episodes run).
+        With ``config.constraints`` also the safety records of the true closed loop (D-SAFETY), named as
+        in a study: ``violation`` (episode, time, constraint) of :func:`dualmpc.model.safety.violations`,
+        with the ``constraint`` coordinate of :func:`~dualmpc.model.safety.constraint_labels`, and per
+        episode ``ep_violation_steps``, ``ep_violation_max`` and ``ep_failure``
+        (:func:`~dualmpc.model.safety.episode_safety`).
 
     Raises
     ------
@@ -171,9 +206,12 @@ def evaluate_policy(
     theta0, Sigma0 = cfg.prior.build(system)
     s = cfg.study
     n, m, p, E, T = system.n, system.m, system.p, s.episodes, s.steps
+    cons = None if cfg.constraints is None else cfg.constraints.build(cost)
+    u_init = np.zeros(m) if cfg.constraints is None else cfg.constraints.initial_input(cost)
     pol = as_policy(policy, m=m)
-    blind_pol = CEPolicy(cost) if blind is None else as_policy(blind, m=m)
-    oracle = OraclePolicy(cost, system)
+    blind_pol = CEPolicy(cost, constraints=cons) if blind is None else as_policy(blind, m=m)
+    oracle = OraclePolicy(cost, system, constraints=cons)
+    pol_prev, blind_prev = takes_u_prev(pol), takes_u_prev(blind_pol)
     noise = episode_noise(s.seed, np.arange(E), T, n, system.sigma_w2, phase=LEARN_PHASE)
     rngs = _step_streams(s.seed, E)
 
@@ -190,12 +228,14 @@ def evaluate_policy(
         theta_star = true_model_draws(s.seed, np.arange(E), theta0, Sigma0)
         Th_true = mat(theta_star, n)
         A_true, B_true = Th_true[..., :n], Th_true[..., n:]
-        ce_true = CEPolicy(cost)
+        # the oracle knows the model: it does not back off (as in the study's closed loop)
+        ce_true = CEPolicy(cost, constraints=None if cons is None else dataclasses.replace(cons, tighten="none"))
     else:
         theta_star = system.theta
     clipped = np.zeros((E, T + 1), dtype=bool)
     other_clipped = 0
     x0, div = x[0].copy(), np.full(E, -1, dtype=np.int32)
+    u_prev = np.broadcast_to(u_init, (E, m)).copy()  # the input the policy applied at the previous step
     for t in range(T + 1):
         xs[:, t] = x
         E_par[:, t] = np.linalg.norm(theta - theta_star, axis=-1)
@@ -208,11 +248,17 @@ def evaluate_policy(
             x = np.where(stopped[:, None], x0, x)
             theta = np.where(stopped[:, None], theta0, theta)
             Sigma = np.where(stopped[:, None, None], Sigma0, Sigma)
+            u_prev = np.where(stopped[:, None], u_init, u_prev)
         belief = Belief(theta, Sigma, n, validate=False)
-        u = _call(pol, x, belief, m, batched, "policy", t, rngs)
-        u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs)
-        u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy", t, rngs)
-        u_o = ce_true.solve_model(x, A_true, B_true).u if s.true_model == "prior" else oracle(x).u
+        up_pol = u_prev if pol_prev else None
+        u = _call(pol, x, belief, m, batched, "policy", t, rngs, up_pol)
+        u_b = _call(blind_pol, x, belief, m, batched, "blind", t, rngs, u_prev if blind_prev else None)
+        u_e = _call(pol, x, belief.scaled(1.0 + s.eps), m, batched, "policy", t, rngs, up_pol)
+        up_or = None if cons is None else u_prev
+        if s.true_model == "prior":
+            u_o = ce_true.solve_model(x, A_true, B_true, u_prev=up_or).u
+        else:
+            u_o = oracle(x, u_prev=up_or).u
         u, clipped[:, t] = _in_box(u, cost, out_of_box, "policy output u", t)
         u_b, out_b = _in_box(u_b, cost, out_of_box, "blind output u", t)
         u_e, out_e = _in_box(u_e, cost, out_of_box, "policy output u at (1 + eps) Sigma", t)
@@ -231,6 +277,7 @@ def evaluate_policy(
             theta, Sigma, np.concatenate([x, u], axis=-1), x_next, system.sigma_w2, s.belief_form
         )
         x = x_next
+        u_prev = u
     J = np.cumsum(np.nan_to_num(scal["stage_cost"]), axis=-1)
     J[:, T] = nan
     blank_learning({"x": xs, "tr_Sigma": trS, "E_par": E_par, "J_reg": J, **per_input, **scal}, div)
@@ -246,16 +293,22 @@ def evaluate_policy(
     }
     data.update({k: ((*dims, "input"), val) for k, val in per_input.items()})
     data.update({k: (dims, val) for k, val in scal.items()})
-    ds = xr.Dataset(
-        data,
-        coords={
-            "episode": np.arange(E),
-            "time": np.arange(T + 1),
-            "t_seconds": ("time", cfg.system.Ts * np.arange(T + 1)),
-            "state": [f"x{i + 1}" for i in range(n)],
-            "input": [f"u{i + 1}" for i in range(m)],
-        },
-    )
+    coords: dict[str, Any] = {
+        "episode": np.arange(E),
+        "time": np.arange(T + 1),
+        "t_seconds": ("time", cfg.system.Ts * np.arange(T + 1)),
+        "state": [f"x{i + 1}" for i in range(n)],
+        "input": [f"u{i + 1}" for i in range(m)],
+    }
+    if cons is not None:  # the safety of the true closed loop (D-SAFETY), from its blanked trajectories
+        viol = violations(xs, per_input["u"], x_min=cons.x_min, x_max=cons.x_max, C=cons.C, D=cons.D, d=cons.d)
+        coords["constraint"] = constraint_labels(n, x_min=cons.x_min, x_max=cons.x_max, d=cons.d)
+        ep = episode_safety(viol)
+        data["violation"] = ((*dims, "constraint"), viol)
+        data["ep_violation_steps"] = ("episode", ep["steps"])
+        data["ep_violation_max"] = ("episode", ep["max"])
+        data["ep_failure"] = ("episode", ep["failure"])
+    ds = xr.Dataset(data, coords=coords)
     ds.attrs.update({"config_toml": cfg.to_toml(), "seed": int(s.seed), "blind": "CE MPC" if blind is None else "user"})
     ds.attrs["true_model"] = s.true_model
     if s.true_model == "prior":
