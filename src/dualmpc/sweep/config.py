@@ -10,7 +10,8 @@ A sweep is a base :class:`~dualmpc.study.config.StudyConfig` plus a ``[sweep]`` 
     mode = "grid"                # "grid" (every combination) or "list" (the given points); inferred when omitted
     chunk_episodes = 64          # episodes per work unit (a unit is a point's chunk of episodes)
     traces = false               # also keep every per-episode, per-time trace (memory ~ episodes)
-    backend = "numba"            # the compiled kernels (default) or "numpy" (see dualmpc.sweep.units)
+    backend = "numba"            # the compiled kernels (default) or "numpy" (see dualmpc.sweep.units);
+                                 # a sweep with a [constraints] section: "numpy" (its default; "numba" is refused)
     out = "results/sweep"        # output folder (the command's --out wins)
 
     [sweep.grid]                 # field path "table.key" of StudyConfig -> values
@@ -29,6 +30,14 @@ match), an empty grid, field or list and repeated grid values raise
 :class:`~dualmpc.exceptions.ConfigError`, NaN or infinity raise
 :class:`~dualmpc.exceptions.NonFiniteError` naming the field and position, and the
 :class:`StudyConfig` of every point is built and validated up front (an error names the point).
+
+Constraints (D-CONSTRAINTS, D-SAFETY): the base study may hold a ``[constraints]`` section, which every
+point's study then carries, and its keys are swept like any other field (``"constraints.x_max" =
+[[1.0, 1.5], [2.0, 2.0]]``; swept values must be finite, so an unbounded entry is a large number here).
+Constrained studies run on the numpy path only: such a sweep's ``backend`` is ``"numpy"`` unless given,
+and ``backend = "numba"`` is refused (:class:`~dualmpc.exceptions.OutOfRangeError` naming
+``sweep.backend`` and ``constraints``). A bad constraint value raises the error of
+:class:`~dualmpc.study.config.ConstraintsConfig`, naming ``constraints.<key>`` (and the point).
 
 The canonical form (:meth:`SweepConfig.to_toml`) identifies a sweep's results: its sha256
 (:meth:`SweepConfig.config_hash`) is what a resumed run must match (D-SWEEP-RESUME).
@@ -111,6 +120,19 @@ def _check_path(where: str, path: Any) -> str:
         )
     keys = sorted(f.name for f in fields(SECTIONS[table]))
     raise UnknownKeywordError(f"{where}: unknown field {path!r}: expected a key of [{table}] among {keys}{hint}")
+
+
+def _constrained(data: dict[str, Any], sweep: dict[str, Any]) -> bool:
+    """Whether a sweep's base tables or its swept fields hold constraints (a ``[constraints]`` table)."""
+    if data.get("constraints") is not None:
+        return True
+    grid, entries = sweep.get("grid"), sweep.get("list")
+    tables: list[dict[str, Any]] = []
+    if isinstance(grid, dict):
+        tables.append(grid)
+    if isinstance(entries, list):
+        tables += [e for e in entries if isinstance(e, dict)]
+    return any(str(key).partition(".")[0] == "constraints" for t in tables for key in t)
 
 
 def _check_finite(where: str, value: Any) -> None:
@@ -243,7 +265,8 @@ class SweepConfig:
     traces : bool
         Keep every per-episode per-time trace too.
     backend : {"numba", "numpy"}
-        Compute backend of every unit (pinned, never chosen by job size: D-SWEEP-EXACT).
+        Compute backend of every unit (pinned, never chosen by job size: D-SWEEP-EXACT); ``"numpy"``
+        for a sweep whose points have constraints (the compiled kernels take none).
     out : str or None
         Output folder named by the config (the command's ``--out`` wins).
     points : tuple of SweepPoint
@@ -253,6 +276,8 @@ class SweepConfig:
     ------
     ConfigError
         When the points do not all have the same ``study.methods``; see :meth:`from_dict` for the rest.
+    OutOfRangeError
+        When ``backend`` is ``"numba"`` and a point has constraints (naming ``sweep.backend`` and ``constraints``).
     """
 
     base: StudyConfig
@@ -270,6 +295,13 @@ class SweepConfig:
         methods = {tuple(p.config.study.methods) for p in self.points}
         if len(methods) > 1:
             raise ConfigError(f"sweep: expected the same study.methods at every point, found {sorted(methods)}")
+        constrained = [p.index for p in self.points if p.config.constraints is not None]
+        if constrained and self.backend == "numba":
+            raise OutOfRangeError(
+                f"sweep.backend, constraints: expected backend 'numpy' for a sweep with constraints (the compiled "
+                f"kernels take no state or rate constraints), found 'numba' with constraints at point "
+                f'{constrained[0]}; set sweep.backend = "numpy" or leave it out'
+            )
 
     # ---- construction -------------------------------------------------------------------
     @classmethod
@@ -326,7 +358,9 @@ class SweepConfig:
         traces = sweep.get("traces", False)
         if not isinstance(traces, bool):
             raise InvalidTypeError(f"sweep.traces: expected true or false, found {traces!r}")
-        backend = sweep.get("backend", "numba")
+        backend = sweep.get("backend")
+        if backend is None:  # the compiled kernels, but for constrained studies (the numpy path only)
+            backend = "numpy" if _constrained(data, sweep) else "numba"
         if backend not in ("numba", "numpy"):
             raise OutOfRangeError(f"sweep.backend: expected 'numba' or 'numpy', found {backend!r}")
         out = sweep.get("out")
@@ -396,7 +430,7 @@ class SweepConfig:
         points: Sequence[dict[str, Any]] | None = None,
         chunk_episodes: int = DEFAULT_CHUNK_EPISODES,
         traces: bool = False,
-        backend: str = "numba",
+        backend: str | None = None,
         out: str | None = None,
     ) -> SweepConfig:
         """Build from keywords: ``SweepConfig.create(cfg, grid={"study.alpha": {"log": [1e-6, 1, 13]}})``.
@@ -410,7 +444,8 @@ class SweepConfig:
         points : sequence of dict, optional
             List mode: one mapping field path -> value per point. Give ``grid`` or ``points``.
         chunk_episodes, traces, backend, out
-            As the attributes of the same names.
+            As the attributes of the same names; ``backend`` None (default): ``"numba"``, or ``"numpy"``
+            when the base config or a swept field has constraints.
 
         Returns
         -------
@@ -420,7 +455,9 @@ class SweepConfig:
         base_cfg = paper_config() if base is None else base
         if not isinstance(base_cfg, StudyConfig):
             raise InvalidTypeError(f"base: expected a StudyConfig, found {type(base_cfg).__name__}")
-        sweep: dict[str, Any] = {"chunk_episodes": chunk_episodes, "traces": traces, "backend": backend}
+        sweep: dict[str, Any] = {"chunk_episodes": chunk_episodes, "traces": traces}
+        if backend is not None:
+            sweep["backend"] = backend
         if grid is not None:
             sweep["grid"] = grid
         if points is not None:

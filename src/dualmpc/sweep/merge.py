@@ -5,7 +5,15 @@ table's name) in grid mode, or ``point`` in list mode (the swept fields are coor
 then the study dimensions ``stat``, ``method``, ``model``, ``episode``, ``time``, ``state``,
 ``input``. Per-time variables (names as in the summary form) have dims ``(*point_dims, stat,
 method|model, time[, state|input])``; per-episode ones ``(*point_dims, method|model, episode)``.
-Points with fewer steps, episodes, states or inputs than others are padded with NaN. The
+Points with fewer steps, episodes, states or inputs than others are padded with NaN.
+A sweep with constraints (D-SAFETY) also holds the per-episode safety records ``ep_violation_steps``,
+``ep_violation_max``, ``ep_failure``, ``ep_fallback_steps``, ``ep_slack_mean`` ``(*point_dims, method,
+episode)`` and, per point and method ``(*point_dims, method)``, the summary of the study report's safety
+table (:func:`~dualmpc.analysis.report.safety_table`): ``failure_count``, ``safety_episodes`` (the
+episodes counted: finished and not diverged), ``failure_rate`` with its 95% Wilson interval
+``failure_rate_low`` / ``failure_rate_high`` (:func:`~dualmpc.analysis.stats.wilson_interval`),
+``violation_cvar90`` (:func:`~dualmpc.analysis.stats.cvar` at level 0.9 of the episodes' largest
+violation) and ``violation_max``; NaN at a point without constraints or without counted episodes. The
 per-time statistics are the root of the fixed binary tree over episodes
 (:func:`~dualmpc.sweep.units.combine_nodes`, D-SWEEP-EXACT). ``sweep.nc`` is netCDF chunked one
 point per chunk, zlib-compressed, written atomically.
@@ -32,6 +40,7 @@ import xarray as xr
 from numpy.typing import NDArray
 
 from dualmpc._version import __version__
+from dualmpc.analysis.report import CVAR_LEVEL, safety_table
 from dualmpc.exceptions import SweepError, SweepIncompleteError
 from dualmpc.results.io import write_results
 from dualmpc.results.running import NBINS, RunningSummary
@@ -45,7 +54,15 @@ from dualmpc.sweep.store import (
     read_unit,
     stored_config,
 )
-from dualmpc.sweep.units import EP_MODEL_VARIABLES, Moments, Unit, cell_layout, combine_nodes, episode_variables
+from dualmpc.sweep.units import (
+    EP_MODEL_VARIABLES,
+    EP_SAFETY_VARIABLES,
+    Moments,
+    Unit,
+    cell_layout,
+    combine_nodes,
+    episode_variables,
+)
 
 __all__ = ["collect_sweep", "merge_folder", "read_sweep", "write_sweep"]
 
@@ -182,6 +199,10 @@ def _merge_point(
                 "unit %s: expected %d cells, found %d; left out", u.name, cells, arrays["node_count"].shape[1]
             )
             continue
+        lacking = [name for name in ep if f"ep:{name}" not in arrays]
+        if lacking:  # e.g. a constrained unit computed before units kept the safety records
+            logger.warning("unit %s: expected the per-episode variables %s, found none; left out", u.name, lacking)
+            continue
         units_done += 1
         backends.add(str(arrays["__meta__"].get("backend")))
         for i, (j, k) in enumerate(zip(arrays["node_level"], arrays["node_index"], strict=True)):
@@ -279,7 +300,7 @@ def merge_folder(folder: Path, sweep: SweepConfig, *, allow_partial: bool, comma
                 (*pdims, *tdims), grid(_stack([m["traces"].get(name) for m in merged])),
                 attrs={"long_name": f"trace_{name}", "description": desc + " (every episode)"},
             )  # fmt: skip
-    for name in [*EPISODE_VARIABLES, *EP_MODEL_VARIABLES]:
+    for name in [*EPISODE_VARIABLES, *EP_MODEL_VARIABLES, *EP_SAFETY_VARIABLES]:
         per = [m["ep"].get(name) for m in merged]
         if all(a is None for a in per):
             continue
@@ -335,6 +356,8 @@ def merge_folder(folder: Path, sweep: SweepConfig, *, allow_partial: bool, comma
             coords[name] = ("point", _coord_values(vals), {"field": f})
         coords["point"] = np.arange(P)
     ds = xr.Dataset(data, coords=coords)
+    if "ep_failure" in ds:
+        _add_safety_summary(ds, pdims, pshape, methods)
     backends = sorted(set().union(*(m["backends"] for m in merged)))
     ds.attrs.update(
         {
@@ -369,6 +392,36 @@ def merge_folder(folder: Path, sweep: SweepConfig, *, allow_partial: bool, comma
     if command is not None:
         ds.attrs["command"] = command
     return ds
+
+
+_SAFETY_SUMMARY = {
+    "failure_count": ("failures", "episodes whose true closed loop violates a state constraint (D-SAFETY)"),
+    "safety_episodes": ("episodes", "episodes counted in the safety summary (finished, not diverged)"),
+    "failure_rate": ("failure_rate", "share of the counted episodes that violate a state constraint"),
+    "failure_rate_low": ("failure_low", "lower end of the 95% Wilson interval of failure_rate"),
+    "failure_rate_high": ("failure_high", "upper end of the 95% Wilson interval of failure_rate"),
+    "violation_cvar90": (
+        "cvar_violation",
+        f"CVaR at level {CVAR_LEVEL:g} of the episodes' largest violation (ep_violation_max)",
+    ),
+    "violation_max": ("max_violation", "largest violation over the counted episodes"),
+}
+"""Per point and method: sweep variable -> (field of :class:`~dualmpc.analysis.report.SafetyRow`, meaning)."""
+
+
+def _add_safety_summary(ds: xr.Dataset, pdims: tuple[str, ...], pshape: tuple[int, ...], methods: list[str]) -> None:
+    """Add the per-point safety summary (:data:`_SAFETY_SUMMARY`) from the per-episode records, in place."""
+    out = {name: np.full((*pshape, len(methods)), np.nan) for name in _SAFETY_SUMMARY}
+    for idx in np.ndindex(*pshape):
+        point = ds.isel(dict(zip(pdims, idx, strict=True)))
+        if not np.isfinite(point["ep_failure"].values).any():  # no constraints here, or nothing finished
+            continue
+        for row in safety_table(point):
+            j = methods.index(row.method)
+            for name, (key, _desc) in _SAFETY_SUMMARY.items():
+                out[name][(*idx, j)] = float(getattr(row, key))
+    for name, (_key, desc) in _SAFETY_SUMMARY.items():
+        ds[name] = xr.Variable((*pdims, "method"), out[name], attrs={"long_name": name, "description": desc})
 
 
 def _with_encoding(ds: xr.Dataset) -> xr.Dataset:

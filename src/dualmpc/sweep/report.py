@@ -29,6 +29,7 @@ __all__ = [
     "WILSON_Z",
     "compare_points",
     "is_systems_sweep",
+    "render_safety_points",
     "render_sweep_report",
     "render_systems_summary",
     "render_yardstick_points",
@@ -227,7 +228,8 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
     -------
     str
         Markdown. The comparison covers the cumulative cost and, when present, the post-learning
-        cost; without both ``dual`` and ``ce`` among the methods it is left out.
+        cost; without both ``dual`` and ``ce`` among the methods it is left out. A sweep with
+        constraints also gets its safety table (:func:`render_safety_points`).
     """
     pdims = json.loads(ds.attrs["point_dims"])
     methods = [str(x) for x in ds["method"].values]
@@ -242,6 +244,7 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
         "",
     ]
     lines += [_divergence_line(ds, pdims, methods), ""]
+    lines += render_safety_points(ds)
     if not ("dual" in methods and "ce" in methods):
         lines.append("The comparison of dual and CE needs both methods in study.methods; not evaluated.")
         return "\n".join(lines) + "\n"
@@ -310,6 +313,56 @@ def render_sweep_report(ds: xr.Dataset, *, command: str | None = None) -> str:
         lines += ["", *render_systems_summary(systems_summary(ds))]
     lines += render_yardstick_points(ds)
     return "\n".join(lines) + "\n"
+
+
+def render_safety_points(ds: xr.Dataset) -> list[str]:
+    """The safety section of a sweep with constraints (D-SAFETY): one row per point and method.
+
+    Reads the per-point safety summary of the merged sweep (:mod:`dualmpc.sweep.merge`): the failure
+    rate (episodes whose true closed loop violates a state constraint) with its 95% Wilson interval
+    (:func:`~dualmpc.analysis.stats.wilson_interval`), the CVaR at level 0.9 of the episodes' largest
+    violation (:func:`~dualmpc.analysis.stats.cvar`) and the largest violation.
+
+    Parameters
+    ----------
+    ds : xarray.Dataset
+        A sweep Dataset.
+
+    Returns
+    -------
+    list of str
+        Markdown lines; empty for a sweep without constraints.
+    """
+    if "failure_rate" not in ds:
+        return []
+    pdims = json.loads(ds.attrs["point_dims"])
+    methods = [str(x) for x in ds["method"].values]
+    lines = [
+        "## Safety (D-SAFETY)",
+        "",
+        "Failures: episodes whose true closed loop exceeds a state constraint of the [constraints] section "
+        "(episodes that diverged are left out); failure rate with its 95% Wilson interval; CVaR90: the mean of "
+        "the worst 10% of the episodes' largest violations.",
+        "",
+    ]
+    head = [*pdims, "method", "failures", "failure rate [95% CI]", "CVaR90 largest violation", "largest violation"]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for idx in np.ndindex(*(ds.sizes[d] for d in pdims)):
+        labels = [_label(ds[d].values[i].item()) for d, i in zip(pdims, idx, strict=True)]
+        for j, mth in enumerate(methods):
+            at = (*idx, j)
+            K = float(ds["safety_episodes"].values[at])
+            if not np.isfinite(K):
+                lines.append("| " + " | ".join([*labels, mth, "n/a", "n/a", "n/a", "n/a"]) + " |")
+                continue
+            rate = (
+                f"{_fmt(float(ds['failure_rate'].values[at]))} [{_fmt(float(ds['failure_rate_low'].values[at]))}, "
+                f"{_fmt(float(ds['failure_rate_high'].values[at]))}]"
+            )
+            row = [*labels, mth, f"{int(ds['failure_count'].values[at])}/{int(K)}", rate]
+            row += [_fmt(float(ds["violation_cvar90"].values[at])), _fmt(float(ds["violation_max"].values[at]))]
+            lines.append("| " + " | ".join(row) + " |")
+    return [*lines, ""]
 
 
 def render_yardstick_points(ds: xr.Dataset) -> list[str]:

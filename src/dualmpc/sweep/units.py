@@ -6,7 +6,9 @@ form, so a worker's memory grows with ``chunk_episodes``: about 0.2 MB per episo
 ``e`` has its own noise stream (:func:`~dualmpc.study.noise.episode_noise`, D-NOISE-STREAMS), so its
 numbers do not depend on the unit, the worker or the machine it runs on. A unit keeps
 
-* the per-episode statistics ``ep_*``, ``post_E_par``, ``ep_post_J_final`` of its episodes, exactly;
+* the per-episode statistics ``ep_*``, ``post_E_par``, ``ep_post_J_final`` of its episodes, exactly
+  (with constraints also the per-episode safety records ``ep_violation_steps``, ``ep_violation_max``,
+  ``ep_failure``, ``ep_fallback_steps``, ``ep_slack_mean``: :data:`EP_SAFETY_VARIABLES`, D-SAFETY);
 * for the per-time variables (those of the summary form, :data:`dualmpc.results.schema.SUMMARY_VARIABLES`):
   the minimum, maximum and histogram counts (exact, order-free), and count, mean and M2 as
   nodes of one **fixed binary tree over the episode index**: leaf ``e`` is episode ``e``, node
@@ -41,13 +43,14 @@ from numpy.typing import NDArray
 from dualmpc._codes import NONCONVEX_PATHS, STATUS_GAP
 from dualmpc._runtime import Backend
 from dualmpc.results.running import NBINS, bin_index
-from dualmpc.results.schema import EPISODE_VARIABLES, SUMMARY_VARIABLES
+from dualmpc.results.schema import CONSTRAINED_ONLY, EPISODE_VARIABLES, SUMMARY_VARIABLES
 from dualmpc.study.config import StudyConfig
 from dualmpc.study.run import run_study
 
 __all__ = [
     "runtime_versions",
     "EP_MODEL_VARIABLES",
+    "EP_SAFETY_VARIABLES",
     "Moments",
     "Unit",
     "UnitTask",
@@ -66,6 +69,9 @@ Moments = tuple[F64, F64, F64]
 
 EP_MODEL_VARIABLES = ("post_E_par", "ep_post_J_final", "post_diverged_step")
 """Per-episode variables over ``model`` (the post-learning evaluation), kept when ``study.post_learning``."""
+
+EP_SAFETY_VARIABLES = tuple(name for name in CONSTRAINED_ONLY if name.startswith("ep_"))
+"""Per-episode safety records over ``method`` (D-SAFETY), kept when the point's study has constraints."""
 
 
 @dataclass(frozen=True, order=True)
@@ -224,8 +230,12 @@ def cell_layout(cfg: StudyConfig) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def episode_variables(cfg: StudyConfig) -> list[str]:
-    """The per-episode variables a unit of a point with config ``cfg`` keeps."""
-    return [*EPISODE_VARIABLES, *(EP_MODEL_VARIABLES if cfg.study.post_learning else ())]
+    """The per-episode variables a unit of a point with config ``cfg`` keeps (safety ones with constraints)."""
+    return [
+        *EPISODE_VARIABLES,
+        *(EP_MODEL_VARIABLES if cfg.study.post_learning else ()),
+        *(EP_SAFETY_VARIABLES if cfg.constraints is not None else ()),
+    ]
 
 
 def compute_unit(task: UnitTask) -> dict[str, Any]:
