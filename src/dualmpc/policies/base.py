@@ -491,7 +491,7 @@ class FunctionPolicy:
         xa = check_state(x, b.n)
         v.batch_shape(x=xa.shape[:-1], belief=b.batch_shape)
         given = {"t": check_step(t), "rng": check_rng(rng)}
-        kwargs = {k: val for k, val in given.items() if k in self._keywords}
+        kwargs: dict[str, Any] = {k: val for k, val in given.items() if k in self._keywords}
         if self._takes_u_prev and u_prev is not None:
             kwargs[PREV_INPUT_KEYWORD] = u_prev
         out = self.fn(xa, b, **kwargs)
