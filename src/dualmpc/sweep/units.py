@@ -6,7 +6,9 @@ form, so a worker's memory grows with ``chunk_episodes``: about 0.2 MB per episo
 ``e`` has its own noise stream (:func:`~dualmpc.study.noise.episode_noise`, D-NOISE-STREAMS), so its
 numbers do not depend on the unit, the worker or the machine it runs on. A unit keeps
 
-* the per-episode statistics ``ep_*``, ``post_E_par``, ``ep_post_J_final`` of its episodes, exactly;
+* the per-episode statistics ``ep_*``, ``post_E_par``, ``ep_post_J_final`` of its episodes, exactly
+  (with constraints also the per-episode safety records ``ep_violation_steps``, ``ep_violation_max``,
+  ``ep_failure``, ``ep_fallback_steps``, ``ep_slack_mean``, D-SAFETY);
 * for the per-time variables (those of the summary form, :data:`dualmpc.results.schema.SUMMARY_VARIABLES`):
   the minimum, maximum and histogram counts (exact, order-free), and count, mean and M2 as
   nodes of one **fixed binary tree over the episode index**: leaf ``e`` is episode ``e``, node
@@ -227,7 +229,7 @@ def cell_layout(cfg: StudyConfig) -> list[tuple[str, tuple[int, ...]]]:
 
 
 def episode_variables(cfg: StudyConfig) -> list[str]:
-    """The per-episode variables a unit of a point with config ``cfg`` keeps."""
+    """The per-episode variables a unit of a point with config ``cfg`` keeps (the safety ones with constraints)."""
     names = [name for name in EPISODE_VARIABLES if cfg.constraints is not None or name not in CONSTRAINED_ONLY]
     return [*names, *(EP_MODEL_VARIABLES if cfg.study.post_learning else ())]
 
