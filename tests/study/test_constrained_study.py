@@ -335,3 +335,69 @@ def test_the_summary_form_keeps_the_safety_of_the_full_form(tmp_path):
     assert "## Safety of exploration" in render_markdown(summ)
     written = {p.name for p in save_figures(summ, tmp_path, formats=("png",))}
     assert {"fig_safety_states.png", "fig_violations.png"} <= written
+
+
+def _kkt_polish(H, f, lb, ub, G, h, u, tol=1e-6):
+    """The stationary point on the face of ``u`` (bounds and rows active to ``tol``): the reference's own polish
+    of SCIP's point, which meets the rows only to SCIP's feasibility tolerance (least squares on the KKT system)."""
+    k = f.size
+    A = np.concatenate([-np.eye(k), np.eye(k), G])
+    b = np.concatenate([-lb, ub, h])
+    act = np.abs(A @ u - b) <= tol * np.maximum(1.0, np.abs(b))
+    na = int(act.sum())
+    K = np.zeros((k + na, k + na))
+    K[:k, :k] = H
+    K[:k, k:] = A[act].T
+    K[k:, :k] = A[act]
+    sol = np.linalg.lstsq(K, np.concatenate([-f, b[act]]), rcond=None)[0]
+    lam = np.zeros(b.size)
+    lam[act] = sol[k:]
+    return sol[:k], lam, A, b
+
+
+@pytest.mark.parametrize("soft", [False, True])
+def test_nonconvex_dual_shadows_against_scip_at_the_logged_beliefs(soft):
+    """The non-convex constrained dual QPs of a study, rebuilt from the logged beliefs by simulation, re-solved
+    globally by SCIP (polished on its face): the logged dual inputs agree to 1e-7."""
+    from dualmpc.model.information import info_weight_unchecked
+    from tests.qp.reference import scip_global
+
+    cons_kw = {"x_min": [-1.0, -1.5], "x_max": [1.0, 1.5], "soft": ["x"] if soft else []}
+    cfg = _with(paper_config().replace(methods=["dual"], steps=10, episodes=2), **cons_kw)
+    ds = run_study(cfg, backend="numpy")
+    cons = MPCConstraints(x_min=np.array([-1.0, -1.5]), x_max=np.array([1.0, 1.5]))
+    cost, s2, alpha = cfg.cost.build(), cfg.system.sigma_w2, cfg.study.alpha
+    d = ds.sel({"method": "dual"})
+    nonconvex = np.argwhere(d["lambda_min_H"].values[:, :-1] < 0.0)
+    assert len(nonconvex) >= 4  # the dual QP is non-convex in the first steps at the paper's prior
+    checked = 0
+    for e, t in nonconvex[:6]:
+        if d["fallback"].values[e, t] == 1:
+            continue
+        Theta = mat(d["theta_hat"].values[e, t], 2)
+        A, B, x = Theta[:, :2], Theta[:, 2:], d["x"].values[e, t]
+        Sigma = d["Sigma"].values[e, t]
+        L = cost.stage - alpha * info_weight_unchecked(Sigma, s2, 2)
+        H, f = _simulated_cost(A, B, x, L, cost.P, cost.N, 1)
+        G, h = _rows_from_simulation(cons, A, B, x, np.zeros(1), cost.N)
+        lb, ub = cost.lb, cost.ub
+        if soft:  # one slack per state row, L1 + L2 priced, s >= 0 (the bound 1e3 is never reached)
+            r, k = h.size, f.size
+            l1, l2 = cfg.constraints.slack_l1, cfg.constraints.slack_l2
+            H = np.block([[H, np.zeros((k, r))], [np.zeros((r, k)), l2 * np.eye(r)]])
+            f = np.concatenate([f, np.full(r, l1)])
+            G = np.concatenate([G, -np.eye(r)], axis=1)
+            lb, ub = np.concatenate([lb, np.zeros(r)]), np.concatenate([ub, np.full(r, 1e3)])
+        ref = scip_global(H, f, lb, ub, G, h, time_limit=30.0, gap=1e-12)
+        if not ref.proved_optimal:
+            continue
+        u_ref, lam, Aall, ball = _kkt_polish(H, f, lb, ub, G, h, ref.u)
+        assert np.max(Aall @ u_ref - ball) <= 1e-9 * max(1.0, float(np.max(np.abs(ball[np.isfinite(ball)]))))
+        # the polish loses nothing: SCIP's value lies below the true minimum by at most about y' (A u - b)_+ (its
+        # point meets the rows to its feasibility tolerance; y the face's multipliers, up to slack_l1 = 1e4)
+        q = 0.5 * u_ref @ H @ u_ref + f @ u_ref
+        allowed = 1e-9 * max(1.0, abs(ref.objective)) + float(np.abs(lam) @ np.maximum(Aall @ ref.u - ball, 0.0))
+        assert q <= ref.objective + allowed, (q, ref.objective, allowed)
+        assert abs(float(d["u_dual"].values[e, t, 0]) - u_ref[0]) <= 1e-7 * max(1.0, abs(u_ref[0])), (e, t)
+        checked += 1
+    assert checked >= 3, checked
