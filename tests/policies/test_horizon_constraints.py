@@ -189,6 +189,9 @@ def test_rate_limits_hold_and_u_prev_is_required(paper):
     assert np.all(out.info["status"] == SQP_CONVERGED)
     free = _policy(paper, None).solve_model(x, paper.A0, paper.B0, Sigma)
     assert np.any(np.abs(out.U - free.U) > 1e-3)
+    one = pol(x[2], dm.Belief(paper.theta0, Sigma[2], 2), u_prev=u_prev[2])  # unbatched: the batch's item
+    np.testing.assert_allclose(one.U, out.U[2], rtol=0, atol=1e-12)
+    assert one.info["slack"].shape == (0,) and one.info["fallback"].shape == ()
     with pytest.raises(ShapeError, match=r"u_prev: expected the previous input"):
         pol(x, belief)
 

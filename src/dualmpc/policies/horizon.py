@@ -51,8 +51,11 @@ all-soft problem there, and its SQP is all-soft too, flagged in ``fallback``); w
 (the back-off is not recomputed along the SQP). Each subproblem is the quadratic model over the
 polytope, solved globally by :func:`~dualmpc.qp.dense.solve_qp` (branch and bound where indefinite);
 the polytope is convex, so every point of the segment to its solution is feasible and the
-backtracking on the exact ``Phi`` keeps feasibility. After each accepted step the slacks are reset to
-the violations ``max(0, g'U - h)`` along the prediction. The fallback step is the projected-gradient
+backtracking on the exact ``Phi`` keeps feasibility. Where the backtracking along that step fails (an
+indefinite model's global minimiser far away, uphill at first), the subproblem is solved again within
+a quarter of the failed step's length (``|d|_inf``, up to three times: an ``l_inf`` trust region, in
+which the model is a local one). After each accepted step the slacks are reset to
+the violations ``max(0, g'U - h)`` along the prediction. The last fallback is the projected-gradient
 *segment* ``z + t (P(z - grad Phi) - z)`` (``z = [U; s]``, ``P`` the Euclidean projection onto the
 polytope, a convex QP with ``H = I``) instead of the box's arc. The stopping residual is
 ``r = ||z - P(z - grad Phi)||_inf / max(1, ||grad J||_inf)``, 0 exactly at a KKT point of
@@ -116,6 +119,8 @@ HORIZON_INFO = ("iterations", "status", "residual", "J", "J_start", "gradient_st
 _ARMIJO = 1e-4
 _ROUNDING = 64 * float(np.finfo(np.float64).eps)
 _BACKTRACKS = 40
+_TRUST_RETRIES = 3
+"""With constraints: QP steps re-solved within a quarter of the last one's length after a failed line search."""
 
 
 def predict_covariances(Sigma: F64, Z: F64, sigma_w2: float, n: int) -> tuple[F64, F64]:
@@ -671,7 +676,7 @@ class HorizonDualPolicy:
         return HorizonResult(
             u=U_out[..., 0, :],
             U=U_out,
-            **{name: value.reshape(*batch, *value.shape[1:]) for name, value in out.items()},
+            **{name: value.reshape((*batch, *value.shape[1:])) for name, value in out.items()},
             fallback=fb.reshape(batch),
             rows=rows,
             backoff=backoff,
@@ -777,15 +782,42 @@ class HorizonDualPolicy:
             f_a = np.concatenate(
                 [ga[:, :k] - np.einsum("bij,bj->bi", Hc, zc[:, :k]), np.full((idx.size, nsl), l1)], axis=-1
             )  # the model g'd + d'H d / 2 of J plus the exact penalty, in the new point z + d
-            sol = solve_qp(
-                H_a, f_a, lb_a, ub_a, G_a, h_a, tol=QP_RETRY_TOL, on_failure="flag", validate=False,
-                nonconvex=self.nonconvex,
-            )  # fmt: skip
-            ok = np.all(np.isfinite(sol.u), axis=-1)
-            d_qp = np.where(ok[:, None], sol.u - zc, 0.0)  # a failed subproblem proposes no step
-            z_new, took = self._line_search_rows(
-                objective, slack_of, penalty, idx, zc, J[idx] + pen[idx], ga, H_a, d_qp, w_pg[idx] - zc
-            )
+            lo = np.array(lb_a, copy=True)
+            hi = np.array(ub_a, copy=True)
+            Phi = J[idx] + pen[idx]
+            z_new = zc.copy()
+            took = np.zeros(idx.size, dtype=np.int8)
+            radius = np.full(idx.size, np.inf)
+            for attempt in range(_TRUST_RETRIES + 1):
+                sel = np.flatnonzero(took == 0) if attempt else np.arange(idx.size)
+                if attempt:  # the step to the model's minimiser failed: again within a quarter of its length
+                    sel = sel[np.isfinite(radius[sel]) & (radius[sel] > 0.0)]
+                    radius[sel] *= 0.25
+                    lo[sel, :k] = np.maximum(lb_a[sel, :k], zc[sel, :k] - radius[sel, None])
+                    hi[sel, :k] = np.minimum(ub_a[sel, :k], zc[sel, :k] + radius[sel, None])
+                if sel.size == 0:
+                    break
+                sol = solve_qp(
+                    H_a[sel], f_a[sel], lo[sel], hi[sel], G_a[sel], h_a[sel], tol=QP_RETRY_TOL, on_failure="flag",
+                    validate=False, nonconvex=self.nonconvex,
+                )  # fmt: skip
+                ok = np.all(np.isfinite(sol.u), axis=-1)
+                d_qp = np.where(ok[:, None], sol.u - zc[sel], 0.0)  # a failed subproblem proposes no step
+                radius[sel] = np.max(np.abs(d_qp[:, :k]), axis=-1)
+                slope = np.einsum("bi,bi->b", ga[sel], d_qp)
+                curv = np.einsum("bi,bij,bj->b", d_qp, H_a[sel], d_qp)
+                z_sel, ok_sel = self._backtrack(
+                    objective, slack_of, penalty, idx[sel], zc[sel], Phi[sel], d_qp, slope, curv, _BACKTRACKS
+                )
+                z_new[sel[ok_sel]], took[sel[ok_sel]] = z_sel[ok_sel], 1
+            sel = np.flatnonzero(took == 0)
+            if sel.size:  # the projected-gradient segment
+                d_pg = w_pg[idx[sel]] - zc[sel]
+                slope = np.einsum("bi,bi->b", ga[sel], d_pg)
+                z_sel, ok_sel = self._backtrack(
+                    objective, slack_of, penalty, idx[sel], zc[sel], Phi[sel], d_pg, slope, np.zeros(sel.size), 60
+                )
+                z_new[sel[ok_sel]], took[sel[ok_sel]] = z_sel[ok_sel], 2
             iters[idx] += 1
             gsteps[idx] += (took == 2).astype(np.int32)
             moved = took > 0
@@ -812,7 +844,7 @@ class HorizonDualPolicy:
             "iterations": iters, "status": status, "gradient_steps": gsteps, "slack": slack,
         }  # fmt: skip
 
-    def _line_search_rows(
+    def _backtrack(
         self,
         objective: Any,
         slack_of: Any,
@@ -820,54 +852,47 @@ class HorizonDualPolicy:
         idx: NDArray[np.intp],
         zc: F64,
         Phi: F64,
-        ga: F64,
-        H_a: F64,
-        d_qp: F64,
-        d_pg: F64,
-    ) -> tuple[F64, NDArray[np.int8]]:
-        """Backtracking along the QP step, then along the projected-gradient segment, on the merit ``Phi``.
+        d: F64,
+        slope: F64,
+        curv: F64,
+        halvings: int,
+    ) -> tuple[F64, NDArray[np.bool_]]:
+        """Backtracking on the merit ``Phi`` along ``z + t d``, ``t = 1, 1/2, ..., 2^-halvings``.
 
-        Both directions end in the polytope, which is convex, so every trial ``z + t d`` (``t <= 1``)
-        is feasible. A trial's merit is ``J(U) + penalty(max(0, g'U - h))`` (never above
-        ``Phi(U, s)``). QP step: accepted as in :meth:`_line_search` (``t = 1, 1/2, ..., 2^-40``,
-        sufficient decrease relative to the quadratic model). Gradient segment: ``d = P(z - grad Phi) - z``
-        (the projection the stopping residual is computed from), Armijo's rule
-        ``Phi(z + t d) <= Phi(z) + 1e-4 t grad Phi' d``, ``t = 1, 1/2, ..., 2^-60``. Below the rounding
-        level of ``Phi`` a step that does not increase it beyond that level is accepted. Returns the
-        new points and, per problem, 1 (QP step), 2 (gradient step) or 0 (neither decreased ``Phi``).
+        ``d`` ends in the polytope, which is convex, so every trial is feasible. A trial's merit is
+        ``J(U) + penalty(max(0, g'U - h))`` (never above ``Phi(U, s)``). It is accepted when its predicted
+        decrease ``pred(t) = -(t slope + t^2 curv / 2)`` is positive and ``Phi(z + t d) <= Phi(z) - 1e-4 pred(t)``
+        (the QP step: ``slope = grad Phi' d``, ``curv = d' H d``, as in :meth:`_line_search`; the
+        projected-gradient segment: ``curv = 0``, Armijo's rule); below the rounding level of ``Phi``
+        (``64 eps max(1, |Phi|)``) a trial that does not increase it beyond that level is accepted. Returns
+        the new points and, per problem, whether a trial was accepted.
         """
-        k = self.cost.N * self.cost.m
+        N, m = self.cost.N, self.cost.m
+        k = N * m
         nb = idx.size
         z_new = zc.copy()
-        took = np.zeros(nb, dtype=np.int8)
-
-        def search(code: int, d: F64, pred_of: Any, halvings: int) -> None:
-            pending = took == 0
-            t = np.ones(nb)
-            for _ in range(halvings + 1):
-                sel = np.flatnonzero(pending)
-                if sel.size == 0:
-                    return
-                pred = pred_of(sel, t[sel])
-                good = pred > 0.0
-                pending[sel[~good]] = False  # no predicted decrease left along this path
-                sel, pred = sel[good], pred[good]
-                if sel.size == 0:
-                    return
-                trial = zc[sel] + t[sel, None] * d[sel]
-                Ut = trial[:, :k].reshape(sel.size, self.cost.N, self.cost.m)
-                Jt, _, _ = objective(idx[sel], Ut, False)
-                Pt = Jt + penalty(slack_of(idx[sel], Ut))
-                floor = _ROUNDING * np.maximum(1.0, np.abs(Phi[sel]))
-                ok = (Pt <= Phi[sel] - _ARMIJO * pred) | ((pred <= floor) & (Pt <= Phi[sel] + floor))
-                acc = sel[ok]
-                z_new[acc], took[acc] = trial[ok], code
-                pending[acc] = False
-                t[sel[~ok]] *= 0.5
-
-        slope = np.einsum("bi,bi->b", ga, d_qp)
-        curv = np.einsum("bi,bij,bj->b", d_qp, H_a, d_qp)
-        search(1, d_qp, lambda sel, t: -(t * slope[sel] + 0.5 * t * t * curv[sel]), _BACKTRACKS)
-        slope_pg = np.einsum("bi,bi->b", ga, d_pg)
-        search(2, d_pg, lambda sel, t: -t * slope_pg[sel], 60)
-        return z_new, took
+        accepted = np.zeros(nb, dtype=bool)
+        pending = np.ones(nb, dtype=bool)
+        t = np.ones(nb)
+        for _ in range(halvings + 1):
+            sel = np.flatnonzero(pending)
+            if sel.size == 0:
+                break
+            pred = -(t[sel] * slope[sel] + 0.5 * t[sel] * t[sel] * curv[sel])
+            good = pred > 0.0
+            pending[sel[~good]] = False  # no predicted decrease left along this path
+            sel, pred = sel[good], pred[good]
+            if sel.size == 0:
+                break
+            trial = zc[sel] + t[sel, None] * d[sel]
+            Ut = trial[:, :k].reshape(sel.size, N, m)
+            Jt, _, _ = objective(idx[sel], Ut, False)
+            Pt = Jt + penalty(slack_of(idx[sel], Ut))
+            floor = _ROUNDING * np.maximum(1.0, np.abs(Phi[sel]))
+            ok = (Pt <= Phi[sel] - _ARMIJO * pred) | ((pred <= floor) & (Pt <= Phi[sel] + floor))
+            acc = sel[ok]
+            z_new[acc] = trial[ok]
+            accepted[acc] = True
+            pending[acc] = False
+            t[sel[~ok]] *= 0.5
+        return z_new, accepted
