@@ -233,3 +233,17 @@ def test_direction_search_never_takes_a_failed_node_as_incumbent():
     assert info[BK.B_LOWER] <= ref + 1e-12 * abs(ref)
     sol = solve_qp(H, f, lb, ub, G, h)
     assert sol.status == C.STATUS_GLOBAL and abs(float(sol.objective) - ref) <= 1e-9 * abs(ref)
+
+
+def test_the_searches_of_a_batch_give_the_same_bits_on_any_thread_count_and_backend():
+    """The non-convex problems of a batch are searched on threads, one problem per task, after one batched
+    feasibility solve: neither the thread count nor the convex path's backend changes a bit."""
+    qps = paper_constrained_qps(3, False, 16, seed=4)
+    H, f, lb, ub, G, h = (np.stack([q[i] for q in qps]) for i in range(6))
+    h[0, :2] -= 100.0  # x1 <= 1 - 100 and -x1 <= 1 - 100 at the first step: no feasible point
+    runs = [solve_qp(H, f, lb, ub, G, h, on_failure="flag", threads=t, backend=b)
+            for t, b in ((1, "numpy"), (2, "numba"), (2, "auto"))]  # fmt: skip
+    assert np.sum(runs[0].status == C.STATUS_GLOBAL) >= 6 and runs[0].status[0] == C.STATUS_INFEASIBLE
+    for other in runs[1:]:
+        for name in ("u", "objective", "status", "lower_bound", "nodes", "kkt", "y", "z_lb", "z_ub", "path"):
+            np.testing.assert_array_equal(getattr(other, name), getattr(runs[0], name), err_msg=name)

@@ -775,7 +775,8 @@ def solve_qp(
     if glob.any():
         _solve_global(
             Hf, ff, lbf, ubf, Gf, hf, np.flatnonzero(glob), R, objective, kkt, fres, fgap, path, lower, nodes,
-            tol=tol, pd_tol=pd_tol, max_iter=mi, gap_tol=gap_tol, node_limit=node_limit,
+            tol=tol, pd_tol=pd_tol, max_iter=mi, gap_tol=gap_tol, node_limit=node_limit, backend=backend,
+            threads=threads,
         )  # fmt: skip
     status = R["status"]
     if on_failure == "raise" and np.any(status == STATUS_FAILED):
@@ -868,44 +869,60 @@ def _solve_global(
     max_iter: int,
     gap_tol: float,
     node_limit: int,
+    backend: Literal["auto", "numba", "numpy"] = "auto",
+    threads: int | None = None,
 ) -> None:
     """The non-convex problems ``idx`` of a flat batch by branch and bound (decision D-GLOBAL-BNB), in place.
 
-    Feasibility first: the convex QP ``min 1/2 |U|^2`` over the same constraints; an infeasible problem keeps
-    that solve's checked Farkas certificate. Then :func:`dualmpc._numba.bnb.bnb_solve` (no rows) or
+    Feasibility first: the convex QPs ``min 1/2 |U|^2`` over the same constraints, all in one batch on the
+    convex path of ``backend``; an infeasible problem keeps that solve's checked Farkas certificate. Then :func:`dualmpc._numba.bnb.bnb_solve` (no rows) or
     :func:`dualmpc._numba.bnb_rows.bnb_rows_solve` (rows; those with ``h = +inf`` left out: the direction search
     or the variable search by the number of concave directions, each handing over to the other at its node
     limit). The point is certified as a KKT point with multipliers fitted by non-negative least squares on the
     constraints active at it (the status is failed if that residual exceeds ``tol``), and the gap certifies
-    global optimality.
+    global optimality. The problems are searched on ``threads`` threads, one problem per task (the compiled
+    searches release the GIL; each problem's answer is independent of the others and of the thread count).
     """
     from scipy.optimize import nnls
 
     from dualmpc._numba import bnb as BK
     from dualmpc._numba import bnb_rows as BR
+    from dualmpc._runtime import default_threads, resolve_backend, run_split
 
     k = ff.shape[1]
     m = hf.shape[1]
     for i in idx:
-        H, f, lb, ub, G, h = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (Hf, ff, lbf, ubf, Gf, hf))
-        if not (np.all(np.isfinite(lb)) and np.all(np.isfinite(ub))):
+        if not (np.all(np.isfinite(lbf[i])) and np.all(np.isfinite(ubf[i]))):
             raise NonConvexError(
                 f"lb, ub: expected finite bounds for a non-convex QP (it may be unbounded), found +-inf in "
-                f"problem {int(i)} (lambda_min(H) = {float(np.linalg.eigvalsh(H)[0]):.6g})"
+                f"problem {int(i)} (lambda_min(H) = {float(np.linalg.eigvalsh(Hf[i])[0]):.6g})"
             )
-        one = (np.eye(k)[None], np.zeros((1, k)), lb[None], ub[None], G[None], h[None])
-        feas = _solve_numpy(*one, None, tol, pd_tol, max_iter, ())
+    # feasibility of all of them at once: the convex QP min 1/2 |U|^2 over the same constraints
+    nf = idx.size
+    one = (np.broadcast_to(np.eye(k), (nf, k, k)), np.zeros((nf, k)), lbf[idx], ubf[idx], Gf[idx], hf[idx])
+    if resolve_backend(backend, work=nf, small=1) == "numba":
+        Hn, fn, ln, un, Gn, hn = (np.ascontiguousarray(a) for a in one)
+        feas = _solve_numba(Hn, fn, ln, un, Gn, hn, None, tol, pd_tol, max_iter, (nf,), threads)
+        _, _, fr, fg = feas["computed"]
+    else:
+        feas = _solve_numpy(*one, None, tol, pd_tol, max_iter, (nf,))
         _, _, fr, fg = _certify(feas, *one, tol)
-        path[i] = C.PATH_BNB
-        if feas["status"][0] == STATUS_INFEASIBLE:
+    path[idx] = C.PATH_BNB
+    todo = []
+    for j, i in enumerate(idx):
+        if feas["status"][j] == STATUS_INFEASIBLE:
             R["status"][i] = STATUS_INFEASIBLE
             for key in ("farkas_y", "farkas_zl", "farkas_zu"):
-                R[key][i] = feas[key][0]
-            fres[i], fgap[i] = fr[0], fg[0]
-            continue
-        if feas["status"][0] != STATUS_OPTIMAL:
+                R[key][i] = feas[key][j]
+            fres[i], fgap[i] = fr[j], fg[j]
+        elif feas["status"][j] != STATUS_OPTIMAL:
             R["status"][i] = STATUS_FAILED
-            continue
+        else:
+            todo.append(int(i))
+
+    def search(i: int) -> None:
+        """The branch and bound of problem ``i`` and the certificate of its point (the search releases the GIL)."""
+        H, f, lb, ub, G, h = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (Hf, ff, lbf, ubf, Gf, hf))
         keep = np.isfinite(h)
         u = np.empty(k)
         info = np.empty(BK.N_INFO)
@@ -917,7 +934,7 @@ def _solve_global(
         nodes[i] = int(info[BK.B_NODES])
         if sta not in (C.STATUS_GLOBAL, C.STATUS_GAP) or not np.all(np.isfinite(u)):
             R["status"][i] = STATUS_FAILED
-            continue
+            return
         A = np.vstack([-np.eye(k), np.eye(k), G])
         c = np.concatenate([-lb, ub, h])
         if keep.any():  # the search's point is a relaxation's minimiser: polish it on its face
@@ -936,6 +953,15 @@ def _solve_global(
         objective[i] = float(0.5 * u @ H @ u + f @ u)
         lower[i] = float(info[BK.B_LOWER])
         R["status"][i] = sta if r <= tol else STATUS_FAILED
+
+    # one problem per task: each is independent of the others, so the thread count changes no number
+    nthreads = default_threads() if threads is None else threads
+
+    def block(a: int, b: int) -> None:
+        for j in range(a, b):
+            search(todo[j])
+
+    run_split(block, len(todo), nthreads, block=1)
 
 
 def _solve_numba(
