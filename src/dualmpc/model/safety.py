@@ -12,7 +12,8 @@ predictions of an MPC):
   NaN where the constraint does not apply (state bounds at ``t = 0``, whose ``x_0`` no controller
   chose; stage rows at ``t = T``, which has no input) and where the trajectory is NaN;
 * :func:`worst_violation` reduces them per time: the largest violation over the constraints (what
-  the summary form keeps over episodes, and what the safety figure plots);
+  the summary form keeps over episodes, and what the safety figure plots), and :func:`violating`
+  flags the times at which it is positive;
 * :func:`episode_safety` reduces them per episode: the number of violating times, the largest
   violation and the failure flag (any violation > 0).
 
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["constraint_labels", "episode_safety", "violations", "worst_violation"]
+__all__ = ["constraint_labels", "episode_safety", "violating", "violations", "worst_violation"]
 
 F64 = NDArray[np.float64]
 
@@ -162,3 +163,14 @@ def worst_violation(violation: ArrayLike) -> F64:
     with np.errstate(invalid="ignore"):
         worst = np.max(np.where(np.isnan(v), -np.inf, v), axis=-1, initial=-np.inf)
     return np.where(np.isfinite(worst), worst, np.nan)
+
+
+def violating(worst: ArrayLike) -> F64:
+    """Whether some constraint is violated at each time: 1.0 where :func:`worst_violation` is positive.
+
+    0.0 where it is 0, NaN where it is NaN; the mean over episodes is the share of episodes violating at
+    each time.
+    """
+    w = np.asarray(worst, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isnan(w), np.nan, (w > 0.0).astype(float))

@@ -58,7 +58,7 @@ from numpy.typing import NDArray
 from dualmpc._codes import NONCONVEX_PATHS
 from dualmpc._files import write_with
 from dualmpc.exceptions import ConfigError, InvalidTypeError, OutOfRangeError, ResultsError
-from dualmpc.model.safety import worst_violation
+from dualmpc.model.safety import violating, worst_violation
 
 __all__ = [
     "METHOD_COLORS",
@@ -958,12 +958,11 @@ def fig_violations(ds: xr.Dataset) -> Figure:
     else:
         v = np.asarray(ds["violation"].transpose("method", "episode", "time", "constraint").values, dtype=float)
         per_time = worst_violation(v)  # (M, E, T + 1)
-        defined = np.isfinite(per_time)
         with np.errstate(invalid="ignore"), warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN time (t = 0 without stage rows)
             means = np.nanmean(per_time, axis=1)
             worsts = np.nanmax(per_time, axis=1)
-            shares = np.nanmean(np.where(defined, per_time > 0.0, np.nan), axis=1)
+            shares = np.nanmean(violating(per_time), axis=1)
     fig = _new_figure(1, 2, width=2 * 5.6, height=3.9)
     ax_a, ax_b = _grid(fig, 2, 2)
     for i, mth in enumerate(methods):

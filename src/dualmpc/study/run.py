@@ -27,7 +27,7 @@ from dualmpc import _validate as v
 from dualmpc._runtime import Backend, available_memory, resolve_backend
 from dualmpc.exceptions import InvalidTypeError, OutOfRangeError
 from dualmpc.model.belief import mat
-from dualmpc.model.safety import constraint_labels, worst_violation
+from dualmpc.model.safety import constraint_labels, violating, worst_violation
 from dualmpc.results.dataset import build_dataset, build_summary_dataset
 from dualmpc.results.episodes import episode_statistics
 from dualmpc.results.io import check_attrs_writable
@@ -220,8 +220,7 @@ def _summarise_chunk(
     if "violation" in learn:
         worst = worst_violation(learn["violation"])
         per_step["violation_worst"] = worst
-        with np.errstate(invalid="ignore"):
-            per_step["violating"] = np.where(np.isnan(worst), np.nan, worst > 0.0)
+        per_step["violating"] = violating(worst)
         per_step["slack_max"] = learn["slack_max"]
         per_step["fallback"] = np.where(learn["fallback"] < 0, np.nan, learn["fallback"]).astype(np.float64)
     if post is not None:

@@ -42,7 +42,7 @@ from numpy.typing import NDArray
 
 from dualmpc._codes import NONCONVEX_PATHS, STATUS_GAP
 from dualmpc._runtime import Backend
-from dualmpc.model.safety import worst_violation
+from dualmpc.model.safety import violating, worst_violation
 from dualmpc.results.running import NBINS, bin_index
 from dualmpc.results.schema import CONSTRAINED_ONLY, CONSTRAINED_SUMMARY, EPISODE_VARIABLES, SUMMARY_VARIABLES
 from dualmpc.study.config import StudyConfig
@@ -264,8 +264,7 @@ def compute_unit(task: UnitTask) -> dict[str, Any]:
             arr = np.where(q < 0, np.nan, (q == STATUS_GAP).astype(np.float64))
         elif name in ("violation_worst", "violating"):  # the summary form's safety statistics (D-SAFETY)
             worst = worst_violation(ds["violation"].transpose("method", "episode", "time", "constraint").values)
-            with np.errstate(invalid="ignore"):
-                arr = worst if name == "violation_worst" else np.where(np.isnan(worst), np.nan, worst > 0.0)
+            arr = worst if name == "violation_worst" else violating(worst)
         elif name == "fallback":
             q = ds["fallback"].transpose("method", "episode", ...).values
             arr = np.where(q < 0, np.nan, q.astype(np.float64))
