@@ -360,7 +360,7 @@ def test_the_summary_form_keeps_the_safety_of_the_full_form(tmp_path):
     got_slack = summ["slack_max"].transpose("stat", "method", "time").sel({"stat": "mean"}).values
     np.testing.assert_allclose(got_slack, slack, rtol=1e-12, atol=1e-15)
     assert safety_table(summ) == safety_table(full)
-    assert "## Safety of exploration" in render_markdown(summ)
+    assert "## Safety of exploration" in render_markdown(summ) and "study (D-SAFETY)" in render_markdown(summ)
     written = {p.name for p in save_figures(summ, tmp_path, formats=("png",))}
     assert {"fig_safety_states.png", "fig_violations.png"} <= written
 

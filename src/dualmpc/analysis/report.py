@@ -347,12 +347,13 @@ def _safety_lines(ds: xr.Dataset) -> list[str]:
     rows = safety_table(ds)
     if not rows:
         return []
-    labels = ", ".join(f"`{c}`" for c in ds["constraint"].values) if "constraint" in ds.coords else ""
+    # the summary form keeps no per-constraint records, so no constraint coordinate to name them by
+    labels = ", ".join(f"`{c}`" for c in ds["constraint"].values) + "; " if "constraint" in ds.coords else ""
     lines = [
         "",
         "## Safety of exploration",
         "",
-        f"The true closed loop against the state constraints of the study ({labels}; D-SAFETY). An episode fails "
+        f"The true closed loop against the state constraints of the study ({labels}D-SAFETY). An episode fails "
         "when its true state (or stage row) goes beyond a bound at any time. Failure rate with a 95% Wilson "
         f"interval; CVaR{round(100 * CVAR_LEVEL)} of the episodes' largest violation (Rockafellar-Uryasev, "
         f"empirical: the mean of the worst {100 * (1 - CVAR_LEVEL):.0f}% of episodes); slack: the time-mean of the "
