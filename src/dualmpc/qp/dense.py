@@ -880,8 +880,9 @@ def _solve_global(
     or the variable search by the number of concave directions, each handing over to the other at its node
     limit). The point is certified as a KKT point with multipliers fitted by non-negative least squares on the
     constraints active at it (the status is failed if that residual exceeds ``tol``), and the gap certifies
-    global optimality. The problems are searched on ``threads`` threads, one problem per task (the compiled
-    searches release the GIL; each problem's answer is independent of the others and of the thread count).
+    global optimality. The searches run on ``threads`` threads, one problem per task (compiled, they release the
+    GIL; each problem's answer is independent of the others and of the thread count); the polish and the
+    certificate run after them in the calling thread.
     """
     from scipy.optimize import nnls
 
@@ -920,21 +921,38 @@ def _solve_global(
         else:
             todo.append(int(i))
 
-    def search(i: int) -> None:
-        """The branch and bound of problem ``i`` and the certificate of its point (the search releases the GIL)."""
+    found = np.empty((len(todo), k))
+    infos = np.empty((len(todo), BK.N_INFO))
+    codes = np.empty(len(todo), dtype=np.int64)
+
+    def search(j: int) -> None:
+        """The branch and bound of problem ``todo[j]``: compiled, it releases the GIL and touches only its own row."""
+        i = todo[j]
         H, f, lb, ub, G, h = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (Hf, ff, lbf, ubf, Gf, hf))
         keep = np.isfinite(h)
-        u = np.empty(k)
-        info = np.empty(BK.N_INFO)
+        u, info = found[j], infos[j]
         if keep.any():
             Gk, hk = np.ascontiguousarray(G[keep]), np.ascontiguousarray(h[keep])
-            sta = int(BR.bnb_rows_solve(H, f, lb, ub, Gk, hk, gap_tol, node_limit, pd_tol, tol, u, info))
+            codes[j] = BR.bnb_rows_solve(H, f, lb, ub, Gk, hk, gap_tol, node_limit, pd_tol, tol, u, info)
         else:
-            sta = int(BK.bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info))
+            codes[j] = BK.bnb_solve(H, f, lb, ub, gap_tol, node_limit, pd_tol, tol, u, info)
+
+    def block(a: int, b: int) -> None:
+        for j in range(a, b):
+            search(j)
+
+    # the searches on threads, one problem per task (each independent: the thread count changes no number); the
+    # polish and the certificate after them, in this thread
+    nthreads = default_threads() if threads is None else threads
+    run_split(block, len(todo), nthreads, block=1)
+    for j, i in enumerate(todo):
+        H, f, lb, ub, G, h = (np.ascontiguousarray(a[i], dtype=np.float64) for a in (Hf, ff, lbf, ubf, Gf, hf))
+        keep = np.isfinite(h)
+        u, info, sta = found[j].copy(), infos[j], int(codes[j])
         nodes[i] = int(info[BK.B_NODES])
         if sta not in (C.STATUS_GLOBAL, C.STATUS_GAP) or not np.all(np.isfinite(u)):
             R["status"][i] = STATUS_FAILED
-            return
+            continue
         A = np.vstack([-np.eye(k), np.eye(k), G])
         c = np.concatenate([-lb, ub, h])
         if keep.any():  # the search's point is a relaxation's minimiser: polish it on its face
@@ -953,15 +971,6 @@ def _solve_global(
         objective[i] = float(0.5 * u @ H @ u + f @ u)
         lower[i] = float(info[BK.B_LOWER])
         R["status"][i] = sta if r <= tol else STATUS_FAILED
-
-    # one problem per task: each is independent of the others, so the thread count changes no number
-    nthreads = default_threads() if threads is None else threads
-
-    def block(a: int, b: int) -> None:
-        for j in range(a, b):
-            search(todo[j])
-
-    run_split(block, len(todo), nthreads, block=1)
 
 
 def _solve_numba(
