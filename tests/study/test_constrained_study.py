@@ -98,6 +98,8 @@ def test_bad_toml_values_name_their_key():
 
 def test_refusals_name_their_keys():
     base = preset_config("paper_constrained")
+    with pytest.raises(ConfigError, match=r"constraints, study\.methods: .* found \['dual_horizon'\]"):
+        base.replace(methods=["dual", "dual_horizon"])
     gain = dataclasses.replace(preset_config("scalar_gain"), constraints=ConstraintsConfig(x_max=[5.0]))
     with pytest.raises(ConfigError, match=r"constraints, study\.methods: .* found .*'bayes_optimal'\]"):
         gain.validate()
@@ -110,6 +112,8 @@ def test_refusals_name_their_keys():
     noise = np.zeros((1, 2, 2))
     with pytest.raises(OutOfRangeError, match=r"backend, constraints"):
         simulate_learning(spec, noise, backend="numba")
+    with pytest.raises(ConfigError, match=r"constraints, study\.methods"):
+        simulate_learning(dataclasses.replace(spec, methods=("dual", "dual_horizon")), noise, backend="numpy")
 
 
 # ----------------------------------------------------------------------------------------------------------------------
@@ -143,38 +147,6 @@ def test_constraints_that_never_bind_change_nothing():
     # the presets' bounds |x1| <= 1, |x2| <= 1.5 bind: the unconstrained dual's velocity passes 2 in its first steps
     x_dual = free["x"].sel({"method": "dual"}).values
     assert np.max(x_dual[..., 1]) > 2.0 and np.max(np.abs(free["x"].sel({"method": "oracle"}).values)) < 1.0
-
-
-def test_dual_horizon_takes_the_constraints():
-    cfg = paper_config().replace(methods=["dual", "dual_horizon"], **SHORT)
-    big = 1e6
-    free = run_study(cfg, backend="numpy")
-    loose = run_study(_with(cfg, x_min=[-big, -big], x_max=[big, big], du_min=[-big], du_max=[big], soft=["x"]),
-                      backend="numpy")  # fmt: skip
-    hz = {"method": "dual_horizon"}
-    np.testing.assert_allclose(loose["u"].sel(hz).values, free["u"].sel(hz).values, rtol=0, atol=1e-9)
-    # |x2| <= 0.5 binds (the free dual_horizon's velocity reaches 1.08), soft, with rate limits
-    cons = {"x_min": [-1.0, -0.5], "x_max": [1.0, 0.5], "soft": ["x"], "du_min": [-2.0], "du_max": [2.0]}
-    ds = run_study(_with(cfg, **cons), backend="numpy")
-    assert np.max(free["x"].sel(hz).values[..., 1]) > 1.0
-    for name in ("violation", "slack_max", "fallback", "ep_violation_max", "ep_failure"):
-        assert name in ds, name
-    steps = slice(0, -1)
-    slack = ds["slack_max"].sel(hz).isel(time=steps).values
-    assert np.all(np.isfinite(slack)) and np.all(slack >= 0.0)
-    assert np.all(ds["fallback"].sel(hz).isel(time=steps).values == 0)
-    viol = ds["violation"].sel(hz).values
-    assert np.all(np.isfinite(viol[:, 1:])) and np.all(viol[np.isfinite(viol)] >= 0.0)
-    assert np.all(ds["sqp_status"].sel(hz).isel(time=steps).values == 0)
-    assert np.all(ds["sqp_residual"].sel(hz).isel(time=steps).values <= cfg.study.horizon_tol)
-    u = ds["u"].sel(hz).values[:, :-1, 0]
-    du = np.diff(np.concatenate([np.zeros((2, 1)), u], axis=-1), axis=-1)
-    assert np.max(np.abs(du)) <= 2.0 + 1e-9  # the rate limits are hard
-    assert np.max(np.abs(ds["x"].sel(hz).values[..., 1])) < np.max(np.abs(free["x"].sel(hz).values[..., 1]))
-    # an infeasible hard start falls back, and dual_horizon records it
-    hard = run_study(_with(cfg.replace(steps=4), x_max=[np.inf, 0.05], du_min=[-0.1], du_max=[0.1]), backend="numpy")
-    assert np.all(hard["fallback"].sel(hz).values[:, 0] == 1)
-    assert np.all(hard["slack_max"].sel(hz).values[:, 0] > 0.0)
 
 
 @pytest.fixture(scope="module")

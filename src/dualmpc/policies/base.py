@@ -222,8 +222,7 @@ class PolicyResult:
         dual MPC puts its SQP diagnostics here (``iterations``, ``status``, ``residual``, ``J``,
         ``J_start``, ``gradient_steps``; :class:`~dualmpc.policies.horizon.HorizonDualPolicy`); a
         policy with constraints puts ``slack``, ``fallback``, ``status``, ``rows`` and ``backoff`` here
-        (:class:`~dualmpc.policies.constraints.ConstrainedSolution`; the covariance-propagated dual
-        keeps ``status`` for its SQP and adds ``penalty`` and ``start_status``, the starting dual QP's).
+        (:class:`~dualmpc.policies.constraints.ConstrainedSolution`).
     """
 
     u: F64

@@ -38,38 +38,13 @@ never worse in ``J`` than the fixed-covariance dual plan it starts from.
 decreases ``J``; with ``max_iter`` after ``max_iter`` iterations. The result carries the
 iterations, the residual, the status and ``J`` at the start and the end (``D-HORIZON-SQP``).
 
-**Constraints** (``constraints=``, :class:`~dualmpc.policies.constraints.MPCConstraints`,
-``D-CONSTRAINTS``). The states are predicted with the posterior mean model, so every state row and
-rate row is exactly linear in ``U``: the rows ``G U <= h`` of the fixed-covariance dual MPC
-(:func:`~dualmpc.policies.constraints.constraint_rows`, ``u_prev`` for the rate limits). A soft row
-gets a slack ``s >= 0`` (``g'U - s <= h``) priced by ``slack_l1 sum(s) + slack_l2 |s|^2 / 2``, added to
-``J``; the SQP minimises that merit ``Phi`` over the polytope of the box, the rows and the slacks
-(:func:`~dualmpc.policies.constraints.augmented_qp`). It starts from the constrained fixed-covariance
-dual plan (feasible for the hard rows; an item whose hard problem was infeasible fell back to the
-all-soft problem there, and its SQP is all-soft too, flagged in ``fallback``); with
-``tighten="sigma"`` the rows keep the back-off the starting dual solve computed from its own first plan
-(the back-off is not recomputed along the SQP). Each subproblem is the quadratic model over the
-polytope, solved globally by :func:`~dualmpc.qp.dense.solve_qp` (branch and bound where indefinite);
-the polytope is convex, so every point of the segment to its solution is feasible and the
-backtracking on the exact ``Phi`` keeps feasibility. Where the backtracking along that step fails (an
-indefinite model's global minimiser far away, uphill at first), the subproblem is solved again within
-a quarter of the failed step's length (``|d|_inf``, up to three times: an ``l_inf`` trust region, in
-which the model is a local one). After each accepted step the slacks are reset to
-the violations ``max(0, g'U - h)`` along the prediction. The last fallback is the projected-gradient
-*segment* ``z + t (P(z - grad Phi) - z)`` (``z = [U; s]``, ``P`` the Euclidean projection onto the
-polytope, a convex QP with ``H = I``) instead of the box's arc. The stopping residual is
-``r = ||z - P(z - grad Phi)||_inf / max(1, ||grad J||_inf)``, 0 exactly at a KKT point of
-``min Phi`` over the polytope (it reduces to the box's ``r`` without rows and slacks; without
-constraints the box path above runs unchanged).
-
 Every function broadcasts over leading batch dimensions.
 """
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -79,19 +54,9 @@ from dualmpc.exceptions import OutOfRangeError
 from dualmpc.model.belief import Belief, phi_times, sigma_phi_t
 from dualmpc.model.information import info_weight_unchecked
 from dualmpc.policies.base import MPCCost, PolicyResult, check_call
-from dualmpc.policies.constraints import (
-    QP_RETRY_TOL,
-    ConstraintRows,
-    MPCConstraints,
-    augmented_qp,
-    check_constraints,
-    check_u_prev,
-    constraint_rows,
-)
 from dualmpc.policies.mpc import DualPolicy
 from dualmpc.qp.box import solve_box_qp
-from dualmpc.qp.condense import CondensedQP, condense_stages, predict_states
-from dualmpc.qp.dense import solve_qp
+from dualmpc.qp.condense import condense_stages, predict_states
 
 __all__ = [
     "HORIZON_INFO",
@@ -119,8 +84,6 @@ HORIZON_INFO = ("iterations", "status", "residual", "J", "J_start", "gradient_st
 _ARMIJO = 1e-4
 _ROUNDING = 64 * float(np.finfo(np.float64).eps)
 _BACKTRACKS = 40
-_TRUST_RETRIES = 3
-"""With constraints: QP steps re-solved within a quarter of the last one's length after a failed line search."""
 
 
 def predict_covariances(Sigma: F64, Z: F64, sigma_w2: float, n: int) -> tuple[F64, F64]:
@@ -239,20 +202,6 @@ class HorizonResult:
         :data:`SQP_CONVERGED`, :data:`SQP_MAX_ITER` or :data:`SQP_STALLED`.
     gradient_steps : ndarray of int, shape (...)
         Iterations that fell back to a projected-gradient step.
-    penalty, penalty_start : ndarray, shape (...) or None
-        With constraints: the slack penalty ``slack_l1 sum(s) + slack_l2 |s|^2 / 2`` at the answer and at the
-        start (0 without soft rows); the SQP decreases ``J + penalty``. None without constraints.
-    slack : ndarray, shape (..., r_state) or None
-        With constraints: the slack of each state row, its violation ``max(0, g'U - h)`` along the prediction
-        (0 for a row that was hard in that item's solve). None without constraints.
-    fallback : ndarray of bool, shape (...) or None
-        With constraints: the items whose hard problem was infeasible at the start, solved all-soft.
-    rows : ConstraintRows or None
-        With constraints: the rows ``G U <= h`` solved (backed off with ``tighten="sigma"``).
-    backoff : ndarray, shape (..., r_state) or None
-        With ``tighten="sigma"`` and the start solved here: the back-off of the state rows.
-    start_status : ndarray of int8, shape (...) or None
-        With constraints and the start solved here: the final QP status of the starting dual solve.
     """
 
     u: F64
@@ -263,13 +212,6 @@ class HorizonResult:
     iterations: NDArray[np.int32]
     status: NDArray[np.int8]
     gradient_steps: NDArray[np.int32]
-    penalty: F64 | None = None
-    penalty_start: F64 | None = None
-    slack: F64 | None = None
-    fallback: NDArray[np.bool_] | None = None
-    rows: ConstraintRows | None = None
-    backoff: F64 | None = None
-    start_status: NDArray[np.int8] | None = None
 
     @property
     def converged(self) -> NDArray[np.bool_]:
@@ -305,18 +247,12 @@ class HorizonDualPolicy:
     hessian : {"exact", "frozen"}
         The SQP's Hessian: central differences of the exact gradient, or the Hessian with the
         predicted covariances frozen along the current plan (module docstring).
-    constraints : MPCConstraints, optional
-        State and input-rate constraints (``D-CONSTRAINTS``), predicted with the posterior mean, so
-        exactly linear in ``U``: the rows of the fixed-covariance dual MPC
-        (:func:`~dualmpc.policies.constraints.constraint_rows`). The SQP then starts from the
-        constrained dual plan and keeps its rows (module docstring, "Constraints"). None (default):
-        the input box alone.
 
     Raises
     ------
-    InvalidTypeError, OutOfRangeError, NonFiniteError, ShapeError
-        As :class:`~dualmpc.policies.mpc.DualPolicy` for ``cost``, ``alpha``, ``sigma_w2`` and
-        ``constraints``; ``max_iter < 1``, ``tol <= 0``, ``nonconvex="clip"`` or an unknown ``hessian``.
+    InvalidTypeError, OutOfRangeError, NonFiniteError
+        As :class:`~dualmpc.policies.mpc.DualPolicy` for ``cost``, ``alpha`` and ``sigma_w2``;
+        ``max_iter < 1``, ``tol <= 0``, ``nonconvex="clip"`` or an unknown ``hessian``.
     """
 
     cost: MPCCost
@@ -326,14 +262,11 @@ class HorizonDualPolicy:
     tol: float = 1e-8
     nonconvex: Literal["global", "raise"] = "global"
     hessian: Literal["exact", "frozen"] = "exact"
-    constraints: MPCConstraints | None = None
     randomized: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         if self.nonconvex not in ("global", "raise"):
             raise OutOfRangeError(f"nonconvex: expected 'global' or 'raise', found {self.nonconvex!r}")
-        if self.constraints is not None:
-            check_constraints(self.constraints, self.cost)
         start = self._start()  # checks cost, alpha and sigma_w2 as the fixed-covariance dual does
         object.__setattr__(self, "alpha", start.alpha)
         object.__setattr__(self, "sigma_w2", start.sigma_w2)
@@ -343,80 +276,29 @@ class HorizonDualPolicy:
             raise OutOfRangeError(f"hessian: expected 'exact' or 'frozen', found {self.hessian!r}")
 
     def __call__(
-        self,
-        x: ArrayLike,
-        belief: Belief,
-        *,
-        t: int = 0,
-        rng: np.random.Generator | None = None,
-        u_prev: ArrayLike | None = None,
+        self, x: ArrayLike, belief: Belief, *, t: int = 0, rng: np.random.Generator | None = None
     ) -> PolicyResult:
         """First input for each state and belief of the batch: the :class:`~dualmpc.policies.base.Policy` call.
 
         The belief's mean is the planning model, its covariance ``Sigma_0``; ``t`` and ``rng`` are
-        ignored. ``u_prev`` (..., m) is the input applied at the previous step, ``u_{-1}`` of the
-        input-rate limits (needed when the constraints set them, else ignored). The result holds
-        ``u``, the plan ``U`` and, in ``info``, the SQP diagnostics of :class:`HorizonResult` named
-        in :data:`HORIZON_INFO` (arrays of the batch shape); with constraints also ``slack``,
-        ``fallback``, ``penalty``, ``rows``, ``start_status`` (the starting dual QP's status; the
-        SQP's own is ``status``) and, when tightened, ``backoff``. Bad arguments raise as in
-        :func:`~dualmpc.policies.base.check_call`, ``u_prev`` as in
-        :func:`~dualmpc.policies.constraints.check_u_prev`; with ``nonconvex="raise"`` a non-convex
-        QP raises :class:`~dualmpc.exceptions.NonConvexError`.
+        ignored. The result holds ``u``, the plan ``U`` and, in ``info``, the SQP diagnostics of
+        :class:`HorizonResult` named in :data:`HORIZON_INFO` (arrays of the batch shape). Bad
+        arguments raise as in :func:`~dualmpc.policies.base.check_call`; with ``nonconvex="raise"``
+        a non-convex QP raises :class:`~dualmpc.exceptions.NonConvexError`.
         """
         xa, b, _ = check_call(self.cost, x, belief, t, rng)
-        up = None if self.constraints is None else check_u_prev(u_prev, self.constraints, self.cost)
-        res = self.solve_model(xa, b.A, b.B, b.Sigma, u_prev=up)
-        info: dict[str, Any] = {name: getattr(res, name) for name in HORIZON_INFO}
-        if self.constraints is not None:
-            for name in ("slack", "fallback", "penalty", "rows", "start_status", "backoff"):
-                if getattr(res, name) is not None:
-                    info[name] = getattr(res, name)
+        res = self.solve_model(xa, b.A, b.B, b.Sigma)
+        info = {name: getattr(res, name) for name in HORIZON_INFO}
         return PolicyResult(u=res.u, U=res.U, info=info)
 
     def solve_model(
-        self,
-        x: F64,
-        A: F64,
-        B: F64,
-        Sigma: F64,
-        *,
-        U0: F64 | None = None,
-        warm_start: ArrayLike | None = None,
-        u_prev: F64 | None = None,
-        rows: ConstraintRows | None = None,
-        fallback: ArrayLike | None = None,
+        self, x: F64, A: F64, B: F64, Sigma: F64, *, U0: F64 | None = None, warm_start: ArrayLike | None = None
     ) -> HorizonResult:
         """Solve for model matrices ``A`` (..., n, n), ``B`` (..., n, m) and covariance ``Sigma`` (..., p, p).
 
-        Parameters
-        ----------
-        x, A, B, Sigma : ndarray
-            The (unchecked) state, planning model and covariance.
-        U0 : ndarray, shape (..., N, m), optional
-            The starting plan (default: the fixed-covariance dual plan, with the constraints when
-            there are some, solved here). With constraints it must satisfy the hard rows (not checked).
-        warm_start : array_like of int, optional
-            Without constraints: an active set for the QP subproblems (shape (..., N m)). With
-            constraints: the working set of the starting dual solve (the subproblems start cold).
-        u_prev : ndarray, shape (..., m), optional
-            The previous input of the rate limits (used only with constraints).
-        rows : ConstraintRows, optional
-            With constraints and ``U0``: the rows the start was solved with (e.g. ``info["rows"]`` of
-            the constrained dual, backed off when it was tightened); default the rows of
-            :func:`~dualmpc.policies.constraints.constraint_rows` at ``u_prev``, without back-off.
-        fallback : array_like of bool, shape (...), optional
-            With constraints and ``U0``: the items whose start is the all-soft problem (the dual's
-            ``info["fallback"]``); those are solved all-soft. Default: none.
-
-        Returns
-        -------
-        HorizonResult
+        ``U0`` (..., N, m) is the starting plan (default: the fixed-covariance dual plan, solved
+        here); ``warm_start`` is an active set for the QP subproblems (shape (..., N m)).
         """
-        if self.constraints is not None:
-            return self._solve_with_rows(
-                x, A, B, Sigma, U0=U0, warm_start=warm_start, u_prev=u_prev, rows=rows, fallback=fallback
-            )
         cost = self.cost
         N, m = cost.N, cost.m
         if U0 is None:
@@ -504,10 +386,8 @@ class HorizonDualPolicy:
         )
 
     def _start(self) -> DualPolicy:
-        """The fixed-covariance dual MPC (with the same constraints) whose plan the SQP starts from."""
-        return DualPolicy(
-            self.cost, alpha=self.alpha, sigma_w2=self.sigma_w2, nonconvex=self.nonconvex, constraints=self.constraints
-        )
+        """The fixed-covariance dual MPC whose plan the SQP starts from."""
+        return DualPolicy(self.cost, alpha=self.alpha, sigma_w2=self.sigma_w2, nonconvex=self.nonconvex)
 
     def _hessian(self, objective: object, model: tuple[F64, F64, F64], idx: NDArray[np.intp], Uc: F64, Sig: F64) -> F64:
         """Hessian of ``J`` at ``Uc``: central differences of the exact gradient (step 1e-6 x box width).
@@ -609,290 +489,3 @@ class HorizonDualPolicy:
             s0,
         )
         return U_new, took
-
-    # ------------------------------------------------------------------------------------------------------------------
-    # with constraints: the rows G U <= h (and the slacks of the soft ones) in every subproblem
-
-    def _solve_with_rows(
-        self,
-        x: F64,
-        A: F64,
-        B: F64,
-        Sigma: F64,
-        *,
-        U0: F64 | None,
-        warm_start: ArrayLike | None,
-        u_prev: F64 | None,
-        rows: ConstraintRows | None,
-        fallback: ArrayLike | None,
-    ) -> HorizonResult:
-        """:meth:`solve_model` with constraints: the start, then the SQP per soft pattern (module docstring)."""
-        cost, cons = self.cost, self.constraints
-        assert cons is not None
-        N, m = cost.N, cost.m
-        backoff = start_status = None
-        if U0 is None:
-            r0 = self._start().solve_model(x, A, B, Sigma, warm_start=warm_start, u_prev=u_prev)
-            assert r0.U is not None
-            U0, rows = r0.U, r0.info["rows"]
-            fallback, start_status = r0.info["fallback"], np.asarray(r0.info["status"])
-            backoff = r0.info.get("backoff")
-        elif rows is None:
-            rows = constraint_rows(cons, A, B, x, N, u_prev=u_prev)
-        assert rows is not None
-        batch = np.broadcast_shapes(
-            x.shape[:-1], A.shape[:-2], B.shape[:-2], Sigma.shape[:-2], U0.shape[:-2], rows.G.shape[:-2],
-            rows.h.shape[:-1], np.shape(fallback) if fallback is not None else (),
-        )  # fmt: skip
-        flat = int(np.prod(batch)) if batch else 1
-
-        def flat_of(a: F64, ntail: int) -> F64:
-            tail = a.shape[a.ndim - ntail :]
-            return np.broadcast_to(a, (*batch, *tail)).reshape(flat, *tail)
-
-        A_f, B_f, x_f, S_f = flat_of(A, 2), flat_of(B, 2), flat_of(x, 1), flat_of(Sigma, 2)
-        U_f, G_f, h_f = flat_of(U0, 2).copy(), flat_of(rows.G, 2), flat_of(rows.h, 1)
-        fb: NDArray[np.bool_] = np.zeros(flat, dtype=bool)
-        if fallback is not None:
-            fb = np.broadcast_to(np.asarray(fallback, dtype=bool), batch).reshape(flat).copy()
-        ns = rows.n_state
-        out: dict[str, NDArray[Any]] = {
-            "J": np.empty(flat), "J_start": np.empty(flat), "penalty": np.empty(flat), "penalty_start": np.empty(flat),
-            "residual": np.empty(flat), "iterations": np.zeros(flat, dtype=np.int32),
-            "status": np.empty(flat, dtype=np.int8), "gradient_steps": np.zeros(flat, dtype=np.int32),
-            "slack": np.zeros((flat, ns)),
-        }  # fmt: skip
-        all_soft = np.concatenate([np.ones(ns, dtype=bool), np.zeros(rows.soft.size - ns, dtype=bool)])
-        for soft, items in ((rows.soft, np.flatnonzero(~fb)), (all_soft, np.flatnonzero(fb))):
-            if items.size == 0:
-                continue
-            group = self._sqp_rows(
-                A_f[items], B_f[items], x_f[items], S_f[items], U_f[items], G_f[items], h_f[items], rows, soft
-            )
-            U_f[items] = group.pop("U")
-            for name, value in group.items():
-                out[name][items] = value
-        U_out = U_f.reshape(*batch, N, m)
-        return HorizonResult(
-            u=U_out[..., 0, :],
-            U=U_out,
-            **{name: value.reshape((*batch, *value.shape[1:])) for name, value in out.items()},
-            fallback=fb.reshape(batch),
-            rows=rows,
-            backoff=backoff,
-            start_status=start_status,
-        )
-
-    def _sqp_rows(
-        self,
-        A: F64,
-        B: F64,
-        x: F64,
-        Sigma: F64,
-        U0: F64,
-        G: F64,
-        h: F64,
-        rows: ConstraintRows,
-        soft: NDArray[np.bool_],
-    ) -> dict[str, Any]:
-        """The SQP over ``z = [U; s]`` for a flat batch whose items share the soft rows ``soft``.
-
-        Merit ``Phi = J(U) + slack_l1 sum(s) + slack_l2 |s|^2 / 2`` over the polytope of the box,
-        ``0 <= s <= s_max`` and the rows ``g' U - s <= h`` (soft) / ``g' U <= h`` (hard)
-        (:func:`~dualmpc.policies.constraints.augmented_qp`). After every accepted step the slacks are
-        reset to the violations ``max(0, g' U - h)`` of their rows (which lowers ``Phi`` and stays
-        feasible), so ``Phi`` is then the exact penalty function of ``U`` that the trial points are
-        measured with.
-        """
-        cost, cons = self.cost, self.constraints
-        assert cons is not None
-        N, m = cost.N, cost.m
-        k = N * m
-        nb = U0.shape[0]
-        sidx = np.flatnonzero(soft)
-        l1, l2 = cons.slack_l1, cons.slack_l2
-
-        def objective(idx: NDArray[np.intp], Uc: F64, grad: bool) -> tuple[F64, F64 | None, F64]:
-            return horizon_objective(
-                A[idx], B[idx], x[idx], Sigma[idx], Uc, cost, alpha=self.alpha, sigma_w2=self.sigma_w2, grad=grad
-            )
-
-        def slack_of(idx: NDArray[np.intp], Uc: F64) -> F64:
-            lhs = np.einsum("brk,bk->br", G[idx][:, sidx], Uc.reshape(idx.size, k))
-            return np.maximum(0.0, lhs - h[idx][:, sidx])
-
-        def penalty(s: F64) -> F64:
-            return np.asarray(l1 * np.sum(s, axis=-1) + 0.5 * l2 * np.sum(s * s, axis=-1))
-
-        def polytope(idx: NDArray[np.intp]) -> tuple[F64, F64, F64, F64]:
-            """Bounds and rows of the polytope over ``[U; s]`` for the items ``idx``."""
-            sub = dataclasses.replace(rows, G=G[idx], h=h[idx], soft=soft)
-            zero = CondensedQP(H=np.zeros((idx.size, k, k)), f=np.zeros((idx.size, k)), c=np.zeros(idx.size))
-            _, _, lb_a, ub_a, G_a, h_a = augmented_qp(zero, cost.lb, cost.ub, sub, soft, l1, l2)
-            return np.broadcast_to(lb_a, ub_a.shape), ub_a, G_a, h_a
-
-        def project(idx: NDArray[np.intp], z: F64, g_aug: F64) -> tuple[F64, F64]:
-            """``P(z - grad Phi)`` onto the polytope (a convex QP with ``H = I``) and its distance from ``z``."""
-            lb_a, ub_a, G_a, h_a = polytope(idx)
-            eye = np.broadcast_to(np.eye(z.shape[-1]), (idx.size, z.shape[-1], z.shape[-1]))
-            sol = solve_qp(
-                eye, g_aug - z, lb_a, ub_a, G_a, h_a, tol=QP_RETRY_TOL, on_failure="flag", validate=False,
-                nonconvex="raise",
-            )  # fmt: skip
-            w = np.where(np.isfinite(sol.u), sol.u, z)
-            dist = np.where(np.all(np.isfinite(sol.u), axis=-1), np.max(np.abs(z - w), axis=-1), np.inf)
-            return w, dist
-
-        def gradient(g: F64, s: F64) -> F64:
-            return np.concatenate([g.reshape(g.shape[0], k), l1 + l2 * s], axis=-1)
-
-        all_idx = np.arange(nb)
-        U = U0.copy()
-        J, g, Sig = objective(all_idx, U, True)
-        assert g is not None
-        s = slack_of(all_idx, U)
-        pen = penalty(s)
-        J_start, pen_start = J.copy(), pen.copy()
-
-        def residual_of(g: F64, dist: F64) -> F64:
-            return np.asarray(dist / np.maximum(1.0, np.max(np.abs(g), axis=(-2, -1))))
-
-        def zvec(Uc: F64, sc: F64) -> F64:
-            return np.concatenate([Uc.reshape(Uc.shape[0], k), sc], axis=-1)
-
-        w_pg, dist = project(all_idx, zvec(U, s), gradient(g, s))
-        res = residual_of(g, dist)
-        iters = np.zeros(nb, dtype=np.int32)
-        gsteps = np.zeros(nb, dtype=np.int32)
-        status = np.full(nb, SQP_MAX_ITER, dtype=np.int8)
-        status[res <= self.tol] = SQP_CONVERGED
-        active = status != SQP_CONVERGED
-        for _ in range(self.max_iter):
-            idx = np.flatnonzero(active)
-            if idx.size == 0:
-                break
-            Uc, gc, sc = U[idx], g[idx], s[idx]
-            zc, ga = zvec(Uc, sc), gradient(gc, sc)
-            Hc = self._hessian(objective, (A, B, x), idx, Uc, Sig[idx])
-            lb_a, ub_a, G_a, h_a = polytope(idx)
-            nsl = sidx.size
-            H_a = np.zeros((idx.size, k + nsl, k + nsl))
-            H_a[:, :k, :k] = Hc
-            H_a[:, k:, k:] = l2 * np.eye(nsl)
-            f_a = np.concatenate(
-                [ga[:, :k] - np.einsum("bij,bj->bi", Hc, zc[:, :k]), np.full((idx.size, nsl), l1)], axis=-1
-            )  # the model g'd + d'H d / 2 of J plus the exact penalty, in the new point z + d
-            lo = np.array(lb_a, copy=True)
-            hi = np.array(ub_a, copy=True)
-            Phi = J[idx] + pen[idx]
-            z_new = zc.copy()
-            took = np.zeros(idx.size, dtype=np.int8)
-            radius = np.full(idx.size, np.inf)
-            for attempt in range(_TRUST_RETRIES + 1):
-                sel = np.flatnonzero(took == 0) if attempt else np.arange(idx.size)
-                if attempt:  # the step to the model's minimiser failed: again within a quarter of its length
-                    sel = sel[np.isfinite(radius[sel]) & (radius[sel] > 0.0)]
-                    radius[sel] *= 0.25
-                    lo[sel, :k] = np.maximum(lb_a[sel, :k], zc[sel, :k] - radius[sel, None])
-                    hi[sel, :k] = np.minimum(ub_a[sel, :k], zc[sel, :k] + radius[sel, None])
-                if sel.size == 0:
-                    break
-                sol = solve_qp(
-                    H_a[sel], f_a[sel], lo[sel], hi[sel], G_a[sel], h_a[sel], tol=QP_RETRY_TOL, on_failure="flag",
-                    validate=False, nonconvex=self.nonconvex,
-                )  # fmt: skip
-                ok = np.all(np.isfinite(sol.u), axis=-1)
-                d_qp = np.where(ok[:, None], sol.u - zc[sel], 0.0)  # a failed subproblem proposes no step
-                radius[sel] = np.max(np.abs(d_qp[:, :k]), axis=-1)
-                slope = np.einsum("bi,bi->b", ga[sel], d_qp)
-                curv = np.einsum("bi,bij,bj->b", d_qp, H_a[sel], d_qp)
-                z_sel, ok_sel = self._backtrack(
-                    objective, slack_of, penalty, idx[sel], zc[sel], Phi[sel], d_qp, slope, curv, _BACKTRACKS
-                )
-                z_new[sel[ok_sel]], took[sel[ok_sel]] = z_sel[ok_sel], 1
-            sel = np.flatnonzero(took == 0)
-            if sel.size:  # the projected-gradient segment
-                d_pg = w_pg[idx[sel]] - zc[sel]
-                slope = np.einsum("bi,bi->b", ga[sel], d_pg)
-                z_sel, ok_sel = self._backtrack(
-                    objective, slack_of, penalty, idx[sel], zc[sel], Phi[sel], d_pg, slope, np.zeros(sel.size), 60
-                )
-                z_new[sel[ok_sel]], took[sel[ok_sel]] = z_sel[ok_sel], 2
-            iters[idx] += 1
-            gsteps[idx] += (took == 2).astype(np.int32)
-            moved = took > 0
-            stalled = idx[~moved]
-            status[stalled] = SQP_STALLED
-            active[stalled] = False
-            upd = idx[moved]
-            if upd.size:
-                U[upd] = z_new[moved, :k].reshape(upd.size, N, m)
-                Jn, gn, Sn = objective(upd, U[upd], True)
-                assert gn is not None
-                J[upd], g[upd], Sig[upd] = Jn, gn, Sn
-                s[upd] = slack_of(upd, U[upd])
-                pen[upd] = penalty(s[upd])
-                w_pg[upd], dist[upd] = project(upd, zvec(U[upd], s[upd]), gradient(gn, s[upd]))
-                res[upd] = residual_of(gn, dist[upd])
-                done = upd[res[upd] <= self.tol]
-                status[done] = SQP_CONVERGED
-                active[done] = False
-        slack = np.zeros((nb, rows.n_state))
-        slack[:, sidx] = s
-        return {
-            "U": U, "J": J, "J_start": J_start, "penalty": pen, "penalty_start": pen_start, "residual": res,
-            "iterations": iters, "status": status, "gradient_steps": gsteps, "slack": slack,
-        }  # fmt: skip
-
-    def _backtrack(
-        self,
-        objective: Any,
-        slack_of: Any,
-        penalty: Any,
-        idx: NDArray[np.intp],
-        zc: F64,
-        Phi: F64,
-        d: F64,
-        slope: F64,
-        curv: F64,
-        halvings: int,
-    ) -> tuple[F64, NDArray[np.bool_]]:
-        """Backtracking on the merit ``Phi`` along ``z + t d``, ``t = 1, 1/2, ..., 2^-halvings``.
-
-        ``d`` ends in the polytope, which is convex, so every trial is feasible. A trial's merit is
-        ``J(U) + penalty(max(0, g'U - h))`` (never above ``Phi(U, s)``). It is accepted when its predicted
-        decrease ``pred(t) = -(t slope + t^2 curv / 2)`` is positive and ``Phi(z + t d) <= Phi(z) - 1e-4 pred(t)``
-        (the QP step: ``slope = grad Phi' d``, ``curv = d' H d``, as in :meth:`_line_search`; the
-        projected-gradient segment: ``curv = 0``, Armijo's rule); below the rounding level of ``Phi``
-        (``64 eps max(1, |Phi|)``) a trial that does not increase it beyond that level is accepted. Returns
-        the new points and, per problem, whether a trial was accepted.
-        """
-        N, m = self.cost.N, self.cost.m
-        k = N * m
-        nb = idx.size
-        z_new = zc.copy()
-        accepted = np.zeros(nb, dtype=bool)
-        pending = np.ones(nb, dtype=bool)
-        t = np.ones(nb)
-        for _ in range(halvings + 1):
-            sel = np.flatnonzero(pending)
-            if sel.size == 0:
-                break
-            pred = -(t[sel] * slope[sel] + 0.5 * t[sel] * t[sel] * curv[sel])
-            good = pred > 0.0
-            pending[sel[~good]] = False  # no predicted decrease left along this path
-            sel, pred = sel[good], pred[good]
-            if sel.size == 0:
-                break
-            trial = zc[sel] + t[sel, None] * d[sel]
-            Ut = trial[:, :k].reshape(sel.size, N, m)
-            Jt, _, _ = objective(idx[sel], Ut, False)
-            Pt = Jt + penalty(slack_of(idx[sel], Ut))
-            floor = _ROUNDING * np.maximum(1.0, np.abs(Phi[sel]))
-            ok = (Pt <= Phi[sel] - _ARMIJO * pred) | ((pred <= floor) & (Pt <= Phi[sel] + floor))
-            acc = sel[ok]
-            z_new[acc] = trial[ok]
-            accepted[acc] = True
-            pending[acc] = False
-            t[sel[~ok]] *= 0.5
-        return z_new, accepted

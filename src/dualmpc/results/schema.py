@@ -225,7 +225,7 @@ _FULL = [
     ),
     _v(
         "full", "sqp_residual", MET,
-        "dual_horizon: first-order residual max abs(U - P_box(U - grad J)) / max(1, max abs(grad J)) of the answer; with constraints P projects [U; s] onto the polytope of the rows (NaN for the others)",
+        "dual_horizon: first-order residual max abs(U - P_box(U - grad J)) / max(1, max abs(grad J)) of the answer (NaN for the others)",
         "D-HORIZON-SQP",
     ),
     _v(

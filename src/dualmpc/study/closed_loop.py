@@ -41,16 +41,13 @@ compiled kernels implement every method but ``dual_horizon``, which runs on the 
 merges them).
 
 Constraints (``spec.constraints``, D-CONSTRAINTS): every shadow solve (CE, dual at ``Sigma_t`` and
-at ``(1 + eps) Sigma_t``, oracle) and the solves of ``ce_excite``, ``thompson`` and
-``dual_horizon`` are the constrained problems, on the numpy path only; ``dual_horizon``'s SQP
-starts from the step's constrained dual plan and keeps that solve's rows (its back-off with
-``tighten="sigma"``) and its fallback to all-soft. Each (method, episode) carries its own ``u_prev``,
+at ``(1 + eps) Sigma_t``, oracle) and the solves of ``ce_excite`` and ``thompson`` are the
+constrained problems, on the numpy path only. Each (method, episode) carries its own ``u_prev``,
 the input it applied at the previous step (``spec.u_init`` at ``t = 0``), and the shadow solves of
 method ``i`` use method ``i``'s ``u_prev``, so ``S_t`` and ``G_t`` measure the constrained policies.
 The loop then also returns the safety records of the true closed loop (D-SAFETY):
 ``violation`` (:func:`dualmpc.model.safety.violations`), ``slack_max`` and ``fallback`` of the
-applied method's own QP (for ``dual_horizon`` the slacks of its SQP answer). ``bayes_optimal``
-takes no constraints yet.
+applied method's own QP. ``dual_horizon`` and ``bayes_optimal`` take no constraints yet.
 """
 
 from __future__ import annotations
@@ -311,7 +308,6 @@ def _simulate_learning_numpy(
         max_iter=spec.horizon_max_iter,
         tol=spec.horizon_tol,
         nonconvex="raise" if spec.nonconvex == "raise" else "global",
-        constraints=cons,
     )
     if spec.true_model == "prior":  # each episode's own true model (D-TRUE-MODEL), shapes (E, ...)
         theta_star = np.asarray(draws["true_theta"], dtype=float)
@@ -417,21 +413,9 @@ def _simulate_learning_numpy(
                         out["slack_max"][i, :, t], out["fallback"][i, :, t] = _slack_fallback(r_ts)
                 elif mth == "bayes_optimal":  # the DP's input at the method's own belief (D-BAYES-OPTIMAL)
                     u[i] = spec.bayes_policy(x[i], Belief(theta[i], Sigma[i], n, validate=False), t=t).u
-                else:  # dual_horizon, from the step's fixed-covariance dual plan (constrained: with its rows)
+                else:  # dual_horizon, from the step's fixed-covariance dual plan
                     assert r_du.U is not None
-                    if cons is None:
-                        r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])
-                    else:
-                        assert u_prev is not None
-                        rows = r_du.info["rows"]
-                        r_hz = horizon.solve_model(
-                            x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i], u_prev=u_prev[i],
-                            rows=dataclasses.replace(rows, G=rows.G[i], h=rows.h[i]),
-                            fallback=np.asarray(r_du.info["fallback"])[i],
-                        )  # fmt: skip
-                        assert r_hz.slack is not None and r_hz.fallback is not None
-                        out["slack_max"][i, :, t] = np.max(r_hz.slack, axis=-1, initial=0.0)
-                        out["fallback"][i, :, t] = r_hz.fallback.astype(np.int8)
+                    r_hz = horizon.solve_model(x[i], A_hat[i], B_hat[i], Sigma[i], U0=r_du.U[i])
                     u[i] = r_hz.u
                     out["sqp_iterations"][i, :, t] = r_hz.iterations
                     out["sqp_status"][i, :, t] = r_hz.status

@@ -24,12 +24,13 @@ GENERAL_METHODS = (*KERNEL_METHODS, "dual_horizon")
 ALL_METHODS = (*GENERAL_METHODS, "bayes_optimal")
 """Every applied method a study can run; ``bayes_optimal`` (the DP yardstick, :mod:`dualmpc.study.bayes`) and
 ``dual_horizon`` run on numpy."""
-CONSTRAINED_METHODS = (*PAPER_METHODS, "ce_excite", "thompson", "dual_horizon")
-"""The applied methods that take state and rate constraints (numpy path; ``bayes_optimal`` does not yet)."""
+CONSTRAINED_METHODS = (*PAPER_METHODS, "ce_excite", "thompson")
+"""The applied methods that take state and rate constraints (numpy path; ``dual_horizon`` and ``bayes_optimal`` do
+not yet)."""
 
 
 def check_constrained_methods(methods: Iterable[str], *, sensitivity: bool = False) -> None:
-    """Refuse what a study with constraints does not support yet: ``bayes_optimal`` and ``G_exact``.
+    """Refuse what a study with constraints does not support yet: ``dual_horizon``, ``bayes_optimal``, ``G_exact``.
 
     Raises
     ------
@@ -40,8 +41,8 @@ def check_constrained_methods(methods: Iterable[str], *, sensitivity: bool = Fal
     if bad:
         raise ConfigError(
             f"constraints, study.methods: expected applied methods that take constraints "
-            f"({', '.join(CONSTRAINED_METHODS)}) in a study with constraints, found {bad}; bayes_optimal "
-            "takes no constraints yet: leave it out, or drop the [constraints] section"
+            f"({', '.join(CONSTRAINED_METHODS)}) in a study with constraints, found {bad}; dual_horizon and "
+            "bayes_optimal take no constraints yet: leave them out, or drop the [constraints] section"
         )
     if sensitivity:
         raise ConfigError(
